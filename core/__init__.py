@@ -1,0 +1,1 @@
+"""numpy-only foundation: maps, lane graph, routing, geometry, rendering. Never imports torch."""

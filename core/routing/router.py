@@ -1,0 +1,257 @@
+"""The high-level router: bidirectional A* with ALT over the lane waypoint graph, plus alternatives.
+
+``Router(graph, cost="time")`` preprocesses landmarks once; ``route(start_pose, goal)`` returns the
+lowest-cost ``Route``; ``routes(..., alternatives=k)`` adds up to k-1 distinct alternatives found with the
+penalty method and accepted under ``AlternativeBounds``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.errors import NoRouteError, PlannerError
+from core.maps.lane_index import LaneIndex
+from core.routing import search
+from core.routing.landmarks import csr, select_landmarks
+from core.routing.lane_graph import LANE_CHANGE_KINDS, CostModel, EdgeKind, LaneGraph
+
+
+@dataclass(frozen=True)
+class AlternativeBounds:
+    """An alternative is admissible if its cost <= max_stretch * best cost and at most max_shared of
+    its length lies on road sections of an already accepted route."""
+
+    max_stretch: float = 1.25
+    max_shared: float = 0.8
+    penalty_factor: float = 1.6     # multiplies the cost of edges on road sections already used
+    max_iterations: int = 12
+
+
+@dataclass(frozen=True)
+class Route:
+    """A route through the lane graph.
+
+    nodes: (M,) waypoint ids, start to goal. lane_ids: lanes in driving order (consecutive unique).
+    polyline: (M, 2) m. road_lanes: the road-route, every lane of every road section passed (parallel
+    same-direction lanes included). edge_kinds: (M-1,) EdgeKind values.
+    """
+
+    map_id: str
+    nodes: np.ndarray
+    lane_ids: tuple[int, ...]
+    polyline: np.ndarray
+    edge_kinds: np.ndarray
+    length_m: float
+    eta_s: float
+    cost: float
+    cost_model: str
+    road_lanes: frozenset[int]
+    sections: tuple[int, ...]
+    settled_nodes: int = 0
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def num_lane_changes(self) -> int:
+        return int(np.isin(self.edge_kinds, LANE_CHANGE_KINDS).sum())
+
+    def to_dict(self) -> dict:
+        return {
+            "map_id": self.map_id,
+            "lane_ids": list(self.lane_ids),
+            "road_lane_ids": sorted(self.road_lanes),
+            "polyline": np.round(self.polyline, 3).tolist(),
+            "length_m": round(self.length_m, 3),
+            "eta_s": round(self.eta_s, 3),
+            "cost": round(self.cost, 6),
+            "cost_model": self.cost_model,
+            "num_lane_changes": self.num_lane_changes,
+            "maneuvers": [EdgeKind(k).name.lower() for k in self.edge_kinds if k != EdgeKind.STAY],
+        }
+
+
+class Router:
+    def __init__(self, graph: LaneGraph, cost: str | CostModel = "time", lane_changes: bool = True,
+                 num_landmarks: int = 16, seed: int = 0):
+        self.graph = graph
+        self.cost_name = cost if isinstance(cost, str) else getattr(cost, "__name__", "custom")
+        e = graph.edges
+        w = graph.cost(cost)
+        keep = np.ones(len(w), dtype=bool) if lane_changes else ~np.isin(e.kind, LANE_CHANGE_KINDS)
+        self.lane_changes = lane_changes
+        self._edge_src, self._edge_dst, self._edge_w = e.src[keep], e.dst[keep], w[keep]
+        self._edge_kind = e.kind[keep]
+        self._edge_time = graph.travel_time_s()[keep]
+        self._edge_len = e.length_m[keep]
+        n = graph.num_nodes
+        self.fwd = csr(n, self._edge_src, self._edge_dst, self._edge_w)
+        self.rev = csr(n, self._edge_dst, self._edge_src, self._edge_w)
+        self.landmarks, self.d_from, self.d_to = select_landmarks(n, *self.fwd, count=num_landmarks, seed=seed)
+        # Admissible Euclidean scale: metres -> cost units never overestimating any edge.
+        chord = np.linalg.norm(graph.xy[self._edge_dst] - graph.xy[self._edge_src], axis=1)
+        ratio = np.where(chord > 1e-9, self._edge_w / np.maximum(chord, 1e-9), np.inf)
+        self.euclid_scale = float(min(ratio.min(), 1.0 if self.cost_name == "distance" else np.inf))
+        self._lane_index: LaneIndex | None = None
+
+    # ------------------------------------------------------------------ node-level search
+    def shortest_path(self, s: int, t: int, method: str = "bidirectional_alt",
+                      weights: np.ndarray | None = None) -> tuple[float, np.ndarray, int]:
+        """(cost, node path, settled nodes) between waypoints; ``method`` in
+        dijkstra | astar (Euclidean) | alt (unidirectional) | bidirectional_alt."""
+        fwd, rev = self.fwd, self.rev
+        if weights is not None:
+            fwd = csr(self.graph.num_nodes, self._edge_src, self._edge_dst, weights)
+            rev = csr(self.graph.num_nodes, self._edge_dst, self._edge_src, weights)
+        xy, df, dt = self.graph.xy, self.d_from, self.d_to
+        if method == "bidirectional_alt":
+            return search.bidirectional_alt(*fwd, *rev, s, t, df, dt)
+        mode = {"dijkstra": 0, "astar": 1, "alt": 2}.get(method)
+        if mode is None:
+            raise PlannerError(f"unknown search method {method!r}")
+        return search.unidirectional(*fwd, s, t, mode, xy, self.euclid_scale, df, dt)
+
+    # ------------------------------------------------------------------ routes
+    def route(self, start: tuple[float, float, float], goal: tuple[float, float] | None = None,
+              goal_lane: int | None = None, max_match_m: float = 5.0) -> Route:
+        """Lowest-cost route from a pose (x, y, heading) to a goal point or lane."""
+        return self.routes(start, goal, goal_lane, alternatives=1, max_match_m=max_match_m)[0]
+
+    def routes(self, start: tuple[float, float, float], goal: tuple[float, float] | None = None,
+               goal_lane: int | None = None, alternatives: int = 1, bounds: AlternativeBounds | None = None,
+               max_match_m: float = 5.0) -> list[Route]:
+        """The best route first, then up to ``alternatives - 1`` admissible alternatives."""
+        s = self.graph.match_pose(*start, max_distance_m=max_match_m)
+        targets = self._targets(goal, goal_lane, max_match_m)
+        best = self._best_to_targets(s, targets, None)
+        if best is None:
+            raise NoRouteError(self._no_route_reason(s, targets))
+        routes = [self._make_route(*best)]
+        if alternatives > 1:
+            routes += self._alternatives(s, targets, routes[0], alternatives - 1, bounds or AlternativeBounds())
+        return routes
+
+    def _targets(self, goal, goal_lane, max_match_m) -> list[int]:
+        if (goal is None) == (goal_lane is None):
+            raise PlannerError("give exactly one of a goal point or a goal lane")
+        if goal_lane is not None:
+            return [int(self.graph.lane_nodes(goal_lane)[0])]
+        return self.graph.match_goal(*goal, max_distance_m=max_match_m)
+
+    def _best_to_targets(self, s, targets, weights):
+        best = None
+        for t in targets:
+            cost, path, settled = self.shortest_path(s, t, weights=weights)
+            if np.isfinite(cost) and (best is None or cost < best[0]):
+                best = (cost, path, settled)
+        return best
+
+    def _no_route_reason(self, s: int, targets: list[int]) -> str:
+        g = self.graph
+        lane = int(g.lane[s])
+        reasons = []
+        for t in targets:
+            if search.alt_lower_bound(self.d_from, self.d_to, s, t) == np.inf:
+                reasons.append(f"lane {int(g.lane[t])} cannot be reached from lane {lane} (the landmarks "
+                               f"prove it: they lie in different strongly connected parts of the road network)")
+            else:
+                reasons.append(f"no path from lane {lane} to lane {int(g.lane[t])}")
+        extra = "" if self.lane_changes else " with lane changes disabled"
+        return f"no route{extra} on {g.road_map.map_id}: " + "; ".join(reasons)
+
+    def _edge_index(self, path: np.ndarray) -> np.ndarray:
+        # Search collapses parallel edges to the cheapest, so look edges up by (src, dst).
+        lookup = self._pair_to_edge()
+        return np.array([lookup[(int(a), int(b))] for a, b in zip(path[:-1], path[1:], strict=True)], dtype=np.int64)
+
+    def _pair_to_edge(self) -> dict[tuple[int, int], int]:
+        if not hasattr(self, "_pairs"):
+            pairs: dict[tuple[int, int], int] = {}
+            for i, (a, b, w) in enumerate(zip(self._edge_src.tolist(), self._edge_dst.tolist(),
+                                              self._edge_w.tolist(), strict=True)):
+                j = pairs.get((a, b))
+                if j is None or w < self._edge_w[j]:
+                    pairs[(a, b)] = i
+            self._pairs = pairs
+        return self._pairs
+
+    def _make_route(self, cost: float, path: np.ndarray, settled: int) -> Route:
+        g = self.graph
+        idx = self._edge_index(path) if len(path) > 1 else np.zeros(0, dtype=np.int64)
+        lanes: list[int] = []
+        for lid in g.lane[path].tolist():
+            if not lanes or lanes[-1] != lid:
+                lanes.append(lid)
+        sections = []
+        for lid in lanes:
+            sec = g.sections[lid]
+            if not sections or sections[-1] != sec:
+                sections.append(sec)
+        section_set = set(sections)
+        road_lanes = frozenset(l for l, sec in g.sections.items() if sec in section_set)
+        return Route(
+            map_id=g.road_map.map_id,
+            nodes=path,
+            lane_ids=tuple(lanes),
+            polyline=g.xy[path],
+            edge_kinds=self._edge_kind[idx],
+            length_m=float(self._edge_len[idx].sum()),
+            eta_s=float(self._edge_time[idx].sum()),
+            cost=float(cost),
+            cost_model=self.cost_name,
+            road_lanes=road_lanes,
+            sections=tuple(sections),
+            settled_nodes=int(settled),
+        )
+
+    def _alternatives(self, s, targets, best: Route, k: int, bounds: AlternativeBounds) -> list[Route]:
+        """Penalty method: inflate the cost of every edge on road sections already used, search again,
+        accept a candidate if, under the *original* costs, it meets ``bounds``."""
+        g = self.graph
+        edge_section = np.array([g.sections[int(l)] for l in g.lane[self._edge_src]])
+        weights = self._edge_w.copy()
+        accepted = [best]
+        for _ in range(bounds.max_iterations):
+            if len(accepted) > k:
+                break
+            used = np.isin(edge_section, list(accepted[-1].sections))
+            weights = np.where(used, weights * bounds.penalty_factor, weights)
+            found = self._best_to_targets(s, targets, weights)
+            if found is None:
+                break
+            path = found[1]
+            idx = self._edge_index(path) if len(path) > 1 else np.zeros(0, dtype=np.int64)
+            cand = self._make_route(float(self._edge_w[idx].sum()), path, found[2])
+            if cand.cost > bounds.max_stretch * best.cost:
+                break       # penalties only grow: later candidates would be worse still
+            if all(shared_fraction(g, cand, r) <= bounds.max_shared for r in accepted):
+                accepted.append(cand)
+        return accepted[1:]
+
+    # ------------------------------------------------------------------ road-route membership
+    @property
+    def lane_index(self) -> LaneIndex:
+        if self._lane_index is None:
+            self._lane_index = LaneIndex(self.graph.road_map)
+        return self._lane_index
+
+    def on_route(self, route: Route, points: np.ndarray, tolerance_m: float = 0.0) -> np.ndarray:
+        """Boolean per point ``(N, 2)``: inside some lane of the route's road-route."""
+        return self.lane_index.in_lanes(points, route.road_lanes, tolerance_m)
+
+    def box_on_route(self, route: Route, boxes: np.ndarray, tolerance_m: float = 0.0) -> np.ndarray:
+        """Boolean per box ``(N, 5)`` [x, y, length, width, heading]: all four corners on the road-route."""
+        from core.geometry import box_corners
+
+        corners = box_corners(np.atleast_2d(boxes))            # (N, 4, 2)
+        inside = self.on_route(route, corners.reshape(-1, 2), tolerance_m)
+        return inside.reshape(-1, 4).all(axis=1)
+
+
+def shared_fraction(graph: LaneGraph, a: Route, b: Route) -> float:
+    """Fraction of ``a``'s length that lies on road sections ``b`` also passes."""
+    if len(a.nodes) < 2 or a.length_m <= 0:
+        return 1.0
+    seg = np.linalg.norm(np.diff(a.polyline, axis=0), axis=1)
+    secs = np.array([graph.sections[int(l)] for l in graph.lane[a.nodes[:-1]]])
+    return float(seg[np.isin(secs, list(b.sections))].sum() / max(seg.sum(), 1e-9))

@@ -1,0 +1,1 @@
+"""Filled by a later spine issue (see README: Roadmap)."""
