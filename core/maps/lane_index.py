@@ -1,8 +1,8 @@
 """Point-in-lane queries over dense centerline samples (a KD-tree): which lanes contain a point.
 
-A point is inside a lane when its nearest sample on that lane's centerline is within half a sample
-step longitudinally and within the local half width (+ ``tolerance_m``) laterally. With 0.5 m samples
-the error against the exact lane polygon is below 1 cm on the CARLA curves (tested against shapely).
+A point is inside a lane when some sample of that lane's centerline has it within half a sample step
+longitudinally (not past the lane's ends) and within the local half width (+ ``tolerance_m``)
+laterally. Agreement with the exact lane polygons is tested against shapely (tests/test_lane_index.py).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from core.maps.types import RoadMap
 
 class LaneIndex:
     def __init__(self, road_map: RoadMap, step_m: float = 0.5):
-        xs, hs, lanes, ss, half_l, half_r = [], [], [], [], [], []
+        xs, hs, lanes, ss, half_l, half_r, lon_lo, lon_hi = [], [], [], [], [], [], [], []
         for lane in road_map.lanes.values():
             n = max(2, int(np.ceil(lane.length_m / step_m)) + 1)
             s = np.linspace(0.0, lane.length_m, n)
@@ -31,6 +31,12 @@ class LaneIndex:
             lanes.append(np.full(n, lane.id))
             half_l.append(np.interp(s, sl[ol], np.abs(dl[ol])))
             half_r.append(np.interp(s, sr[orr], np.abs(dr[orr])))
+            # Each sample covers half a step either way, but never beyond the lane's ends.
+            step = s[1] - s[0]
+            lo, hi = np.full(n, -step / 2), np.full(n, step / 2)
+            lo[0], hi[-1] = 0.0, 0.0
+            lon_lo.append(lo)
+            lon_hi.append(hi)
         self.road_map = road_map
         self.step_m = step_m
         self.xy = np.concatenate(xs)
@@ -39,6 +45,8 @@ class LaneIndex:
         self.lane = np.concatenate(lanes)
         self.half_left = np.concatenate(half_l)
         self.half_right = np.concatenate(half_r)
+        self.lon_lo = np.concatenate(lon_lo)
+        self.lon_hi = np.concatenate(lon_hi)
         self.max_half_width = float(max(self.half_left.max(), self.half_right.max()))
         self.tree = cKDTree(self.xy)
 
@@ -56,7 +64,7 @@ class LaneIndex:
                 lon = d[:, 0] * cos + d[:, 1] * sin
                 lat = -d[:, 0] * sin + d[:, 1] * cos
                 half = np.where(lat >= 0, self.half_left[c], self.half_right[c]) + tolerance_m
-                ok = (np.abs(lon) <= self.step_m / 2 + 1e-9) & (np.abs(lat) <= half)
+                ok = (lon >= self.lon_lo[c] - 1e-9) & (lon <= self.lon_hi[c] + 1e-9) & (np.abs(lat) <= half)
                 found = set(self.lane[c[ok]].tolist())
             out.append(found)
         return out

@@ -68,7 +68,7 @@ def synthetic_grid_map(
     def lateral(k: int) -> float:             # offset to the right of the road axis for lane k
         return (nl - k - 0.5) * w
 
-    for (r, c), p in centers.items():
+    for r, c in centers:
         for arm, (dr, dc) in (("E", (0, 1)), ("N", (1, 0))):
             q = (r + dr, c + dc)
             if q not in centers:
@@ -91,7 +91,8 @@ def synthetic_grid_map(
     stop_lines: list[StopLine] = []
     controllers: list[TrafficLightController] = []
     for node in centers:
-        ns_lights, ew_lights = [], []
+        ns_lights: list[int] = []
+        ew_lights: list[int] = []
         for arm_in in "ENWS":
             if (node, arm_in) not in approach:
                 continue

@@ -62,7 +62,8 @@ def assign_stop_lines(stop_lines: list[StopLine], lanes: dict[int, Lane]) -> tup
         for k in near:
             lane = lanes[ids[k]]
             s, d = project_to_polyline(p, lane.centerline)
-            if abs(d[0]) > sl.width_m / 2 + STOP_LATERAL_MARGIN_M:
+            # Some stop lines are narrower than the lane (Town06 has one 0.11 m wide): use the wider.
+            if abs(d[0]) > max(sl.width_m, lane.mean_width_m) / 2 + STOP_LATERAL_MARGIN_M:
                 continue
             h = np.interp(s[0], lane.arclength, np.unwrap(lane.headings))
             if abs(float(wrap_angle(h - sl.heading))) > STOP_MAX_HEADING_RAD:

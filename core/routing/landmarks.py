@@ -24,7 +24,9 @@ def _scipy_graph(num_nodes, indptr, indices, weights):
     return csr_matrix((np.maximum(weights, 1e-12), indices, indptr), shape=(num_nodes, num_nodes))
 
 
-def select_landmarks(num_nodes, indptr, indices, weights, count=16, seed=0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def select_landmarks(
+    num_nodes, indptr, indices, weights, count=16, seed=0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Farthest selection on the largest strongly connected component.
 
     Start from a random node; each next landmark maximises the minimum (forward + backward) distance to

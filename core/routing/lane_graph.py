@@ -172,11 +172,10 @@ class LaneGraph:
     def _build_edges(self) -> EdgeTable:
         cfg = self.config
         lanes = self.road_map.lanes
-        src, dst, kind, flags, length, speed, curv = [], [], [], [], [], [], []
+        rows: list[tuple[int, int, int, int, float, float, float]] = []
 
         def add(u, v, k, f, L, vmax, dh):
-            src.append(u), dst.append(v), kind.append(int(k)), flags.append(f)
-            length.append(L), speed.append(vmax), curv.append(abs(dh) / max(L, 1e-6))
+            rows.append((int(u), int(v), int(k), int(f), float(L), float(vmax), abs(float(dh)) / max(L, 1e-6)))
 
         for lane in lanes.values():
             first, k = self.lane_first[lane.id], self.lane_count[lane.id]
@@ -201,7 +200,7 @@ class LaneGraph:
                 dh = wrap_angle(self.heading[v] - self.heading[last])
                 add(last, v, ek, f, step + gap, min(lane.speed_limit_mps, succ.speed_limit_mps), dh)
         if cfg.lane_changes:
-            for (a, b), e in self.neighbours.items():
+            for (_a, b), e in self.neighbours.items():
                 ek = EdgeKind.LANE_CHANGE_LEFT if e["side"] > 0 else EdgeKind.LANE_CHANGE_RIGHT
                 b_first, b_k = self.lane_first[b], self.lane_count[b]
                 b_step = self._step_m(b)
@@ -214,9 +213,10 @@ class LaneGraph:
                     v = b_first + j
                     L = float(np.linalg.norm(self.xy[v] - self.xy[u]))
                     add(u, v, ek, 0, L, lanes[b].speed_limit_mps, wrap_angle(self.heading[v] - self.heading[u]))
-        as_i = lambda x: np.asarray(x, dtype=np.int64)  # noqa: E731
-        as_f = lambda x: np.asarray(x, dtype=np.float64)  # noqa: E731
-        return EdgeTable(as_i(src), as_i(dst), as_i(kind), as_i(flags), as_f(length), as_f(speed), as_f(curv))
+        cols = list(zip(*rows, strict=True))
+        ints = [np.asarray(c, dtype=np.int64) for c in cols[:4]]
+        floats = [np.asarray(c, dtype=np.float64) for c in cols[4:]]
+        return EdgeTable(*ints, *floats)
 
     def _road_sections(self) -> dict[int, int]:
         """lane id -> road-section id. A section outside junctions is a connected group of parallel

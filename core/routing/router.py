@@ -7,6 +7,7 @@ penalty method and accepted under ``AlternativeBounds``.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -121,7 +122,7 @@ class Router:
                goal_lane: int | None = None, alternatives: int = 1, bounds: AlternativeBounds | None = None,
                max_match_m: float = 5.0) -> list[Route]:
         """The best route first, then up to ``alternatives - 1`` admissible alternatives."""
-        s = self.graph.match_pose(*start, max_distance_m=max_match_m)
+        s = self.graph.match_pose(float(start[0]), float(start[1]), float(start[2]), max_distance_m=max_match_m)
         targets = self._targets(goal, goal_lane, max_match_m)
         best = self._best_to_targets(s, targets, None)
         if best is None:
@@ -136,7 +137,7 @@ class Router:
             raise PlannerError("give exactly one of a goal point or a goal lane")
         if goal_lane is not None:
             return [int(self.graph.lane_nodes(goal_lane)[0])]
-        return self.graph.match_goal(*goal, max_distance_m=max_match_m)
+        return self.graph.match_goal(float(goal[0]), float(goal[1]), max_distance_m=max_match_m)
 
     def _best_to_targets(self, s, targets, weights):
         best = None
@@ -162,7 +163,7 @@ class Router:
     def _edge_index(self, path: np.ndarray) -> np.ndarray:
         # Search collapses parallel edges to the cheapest, so look edges up by (src, dst).
         lookup = self._pair_to_edge()
-        return np.array([lookup[(int(a), int(b))] for a, b in zip(path[:-1], path[1:], strict=True)], dtype=np.int64)
+        return np.array([lookup[(int(a), int(b))] for a, b in itertools.pairwise(path)], dtype=np.int64)
 
     def _pair_to_edge(self) -> dict[tuple[int, int], int]:
         if not hasattr(self, "_pairs"):
@@ -182,7 +183,7 @@ class Router:
         for lid in g.lane[path].tolist():
             if not lanes or lanes[-1] != lid:
                 lanes.append(lid)
-        sections = []
+        sections: list[int] = []
         for lid in lanes:
             sec = g.sections[lid]
             if not sections or sections[-1] != sec:
@@ -245,7 +246,7 @@ class Router:
 
         corners = box_corners(np.atleast_2d(boxes))            # (N, 4, 2)
         inside = self.on_route(route, corners.reshape(-1, 2), tolerance_m)
-        return inside.reshape(-1, 4).all(axis=1)
+        return np.asarray(inside.reshape(-1, 4).all(axis=1))
 
 
 def shared_fraction(graph: LaneGraph, a: Route, b: Route) -> float:

@@ -70,7 +70,7 @@ def unidirectional(indptr, indices, weights, s, t, mode, xy, scale, d_from, d_to
     heap = [(0.0, s)]
     settled = 0
     while len(heap) > 0:
-        key, v = heapq.heappop(heap)
+        _, v = heapq.heappop(heap)
         if done[v]:
             continue
         done[v] = True
