@@ -18,9 +18,9 @@ $(STAMP): pyproject.toml
 # route across Town03 (best route + alternatives) and render it to town03_route.png.
 run: venv
 	$(BIN)/planner maps fetch
-	$(BIN)/planner route --map carla_Town03 --start=-88.6,-143.0,1.5708 --goal 170.0,-6.5 --alternatives 3
+	$(BIN)/planner route --map carla_Town03 --start=-76.3,-169.5,1.86 --goal 82.6,164.9 --alternatives 3
 	$(BIN)/planner render-map --map carla_Town03 --out town03_route.png \
-	    --route=-88.6,-143.0,1.5708:170.0,-6.5 --alternatives 3
+	    --route=-76.3,-169.5,1.86:82.6,164.9 --alternatives 3
 
 test: venv
 	$(BIN)/planner maps fetch

@@ -120,3 +120,20 @@ def test_match_pose_and_goal(synthetic_map):
     assert node in goals or any(g.lane[n] == lane.id for n in goals)
     with pytest.raises(OffMapError):
         g.lane_nodes(-12345)
+
+
+def test_pose_against_traffic_does_not_snap_to_the_next_lane(synthetic_map):
+    g = LaneGraph(synthetic_map)
+    # the inner westbound lane of the bottom road, facing east: the eastbound lane is 3.5 m away
+    lane = next(l for l in synthetic_map.lanes.values()
+                if not l.is_intersection and abs(l.start_heading - np.pi) < 0.1 and l.centerline[0][1] < 3)
+    p = lane.centerline[len(lane.centerline) // 2]
+    with pytest.raises(OffMapError, match="against traffic"):
+        g.match_pose(p[0], p[1], 0.0)
+
+
+def test_unknown_cost_model_is_a_planner_error(synthetic_map):
+    from core.errors import PlannerError
+
+    with pytest.raises(PlannerError, match="unknown cost model"):
+        LaneGraph(synthetic_map).cost("fuel")

@@ -89,6 +89,8 @@ def download_wheel(dest_dir: Path) -> Path:
 
 def extract_towns(wheel: Path, cache_dir: Path) -> dict[str, str]:
     """Extract the seven towns' map files into ``cache_dir/<town>/``; return {relative path: sha256}."""
+    if not wheel.is_file():
+        raise MapFetchError(f"wheel {wheel} does not exist")
     got = _sha256(wheel)
     if got != WHEEL_SHA256:
         raise MapFetchError(f"{wheel} has sha256 {got}, expected {WHEEL_SHA256} (corrupt or wrong wheel)")

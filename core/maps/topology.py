@@ -14,16 +14,23 @@ from scipy.spatial import cKDTree
 from core.geometry import project_to_polyline, wrap_angle
 from core.maps.types import Lane, StopLine
 
-LINK_TOLERANCE_M = 0.3        # lane end to successor start (the CARLA files join to < 0.1 m)
-LINK_MAX_HEADING_RAD = 1.05   # 60 deg: a continuation never reverses direction
+LINK_TOLERANCE_M = 0.1        # lane end to successor start: the CARLA files join exactly (shared points)
+LINK_MAX_HEADING_RAD = 2.6    # 150 deg: only reject a reversal; centerline ends can be kinked (Town03 36221)
 STOP_AT_END_M = 1.5           # a stop line this close to an approach lane's end belongs to that end
 STOP_LATERAL_MARGIN_M = 0.5
 STOP_MAX_HEADING_RAD = 0.6
 
 
+MIN_LANE_LENGTH_M = 0.1  # shorter lanes are degenerate (Town07 has three of length zero)
+
+
 def link_lanes(lanes: list[Lane]) -> dict[int, Lane]:
-    """Return lanes keyed by id with ``successors``/``predecessors`` from centerline end/start contact."""
-    lanes = sorted(lanes, key=lambda l: l.id)
+    """Return lanes keyed by id with ``successors``/``predecessors`` from centerline end/start contact.
+
+    Degenerate lanes shorter than the link tolerance are dropped first: their neighbours link straight
+    across them, and a pose must never match a lane that leads nowhere.
+    """
+    lanes = sorted((l for l in lanes if l.length_m >= MIN_LANE_LENGTH_M), key=lambda l: l.id)
     starts = np.array([l.centerline[0] for l in lanes])
     tree = cKDTree(starts)
     succ: dict[int, list[int]] = {l.id: [] for l in lanes}

@@ -11,6 +11,7 @@ from core.geometry import polyline_arclength, polyline_headings
 
 LIGHT_STATES = ("red", "yellow", "green", "off")
 STOP_KINDS = ("traffic_light", "stop_sign", "yield_sign")
+END_CHORD_M = 3.0
 
 
 @dataclass(frozen=True)
@@ -46,11 +47,21 @@ class Lane:
 
     @property
     def start_heading(self) -> float:
-        return float(self.headings[0])
+        """Direction of the chord over the first few metres (robust to a kinked first segment)."""
+        return self._chord_heading(0.0, min(END_CHORD_M, self.length_m))
 
     @property
     def end_heading(self) -> float:
-        return float(self.headings[-1])
+        """Direction of the chord over the last few metres: some CARLA centerlines end with a short
+        sideways jump (Town03 lane 36221) that the last segment alone would misread as a sharp turn."""
+        return self._chord_heading(max(0.0, self.length_m - END_CHORD_M), self.length_m)
+
+    def _chord_heading(self, s0: float, s1: float) -> float:
+        from core.geometry import interpolate_polyline
+
+        (a, b), h = interpolate_polyline(self.centerline, np.array([s0, s1]))
+        d = b - a
+        return float(np.arctan2(d[1], d[0])) if np.hypot(*d) > 1e-6 else float(h[0])
 
     @property
     def polygon(self) -> np.ndarray:

@@ -46,6 +46,7 @@ FLAG_FORK = 1
 FLAG_MERGE = 2
 LANE_CHANGE_KINDS = (EdgeKind.LANE_CHANGE_LEFT, EdgeKind.LANE_CHANGE_RIGHT)
 TURN_THRESHOLD_RAD = np.deg2rad(30.0)
+OPPOSITE_MARGIN_M = 1.5   # an opposite lane this much nearer than any agreeing one: the pose faces against traffic
 
 
 @dataclass(frozen=True)
@@ -249,9 +250,9 @@ class LaneGraph:
     # ------------------------------------------------------------------ queries
     def cost(self, model: str | CostModel = "time") -> np.ndarray:
         """Edge costs ``(E,)`` under a named or custom cost model."""
-        fn = COST_MODELS[model] if isinstance(model, str) else model
         if isinstance(model, str) and model not in COST_MODELS:
             raise PlannerError(f"unknown cost model {model!r}; known: {sorted(COST_MODELS)}")
+        fn = COST_MODELS[model] if isinstance(model, str) else model
         c = np.asarray(fn(self.edges, self.config), dtype=np.float64)
         if c.shape != self.edges.src.shape or not np.all(np.isfinite(c)) or np.any(c < 0):
             raise ValueError("a cost model must return finite non-negative costs, one per edge")
@@ -277,14 +278,18 @@ class LaneGraph:
                 f"{self.road_map.map_id}; the bound is {max_distance_m} m"
             )
         c = np.asarray(cand)
-        ok = np.abs(wrap_angle(self.heading[c] - heading)) <= max_heading_diff_rad
-        if not np.any(ok):
+        dist = np.linalg.norm(self.xy[c] - [x, y], axis=1)
+        dh = np.abs(wrap_angle(self.heading[c] - heading))
+        ok = dh <= max_heading_diff_rad
+        # A pose on a lane but facing against it must not snap to the next lane over.
+        opposite = dh >= np.deg2rad(135.0)
+        nearest_ok = dist[ok].min() if np.any(ok) else np.inf
+        if not np.any(ok) or (np.any(opposite) and dist[opposite].min() + OPPOSITE_MARGIN_M < nearest_ok):
             raise OffMapError(
-                f"no lane within {max_distance_m} m of ({x:.1f}, {y:.1f}) runs in heading "
-                f"{heading:.2f} rad (+-{max_heading_diff_rad:.2f}); is the pose against traffic?"
+                f"no lane near ({x:.1f}, {y:.1f}) runs in heading {heading:.2f} rad "
+                f"(+-{max_heading_diff_rad:.2f}) within {max_distance_m} m; is the pose against traffic?"
             )
-        c = c[ok]
-        return int(c[np.argmin(np.linalg.norm(self.xy[c] - [x, y], axis=1))])
+        return int(c[ok][np.argmin(dist[ok])])
 
     def match_goal(self, x: float, y: float, max_distance_m: float = 5.0) -> list[int]:
         """Candidate target waypoints for a goal point: the nearest waypoint of every lane within the

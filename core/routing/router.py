@@ -212,21 +212,24 @@ class Router:
         edge_section = np.array([g.sections[int(l)] for l in g.lane[self._edge_src]])
         weights = self._edge_w.copy()
         accepted = [best]
+        last = best
         for _ in range(bounds.max_iterations):
             if len(accepted) > k:
                 break
-            used = np.isin(edge_section, list(accepted[-1].sections))
+            # Penalise the sections of the last candidate, accepted or not, so a rejected one
+            # cannot come back round after round.
+            used = np.isin(edge_section, list(last.sections))
             weights = np.where(used, weights * bounds.penalty_factor, weights)
             found = self._best_to_targets(s, targets, weights)
             if found is None:
                 break
             path = found[1]
             idx = self._edge_index(path) if len(path) > 1 else np.zeros(0, dtype=np.int64)
-            cand = self._make_route(float(self._edge_w[idx].sum()), path, found[2])
-            if cand.cost > bounds.max_stretch * best.cost:
-                break       # penalties only grow: later candidates would be worse still
-            if all(shared_fraction(g, cand, r) <= bounds.max_shared for r in accepted):
-                accepted.append(cand)
+            last = self._make_route(float(self._edge_w[idx].sum()), path, found[2])
+            if last.cost <= bounds.max_stretch * best.cost and all(
+                shared_fraction(g, last, r) <= bounds.max_shared for r in accepted
+            ):
+                accepted.append(last)
         return accepted[1:]
 
     # ------------------------------------------------------------------ road-route membership

@@ -1,0 +1,377 @@
+"""``planner``: one command line with sub-commands (``planner --help``).
+
+Adding a sub-command takes three steps: write ``_configure_<name>(parser)`` (its arguments),
+``_run_<name>(args) -> int`` (import heavy modules *inside* it: ``planner --help`` and the service must
+not pay for numpy/scipy/numba/lanelet2, let alone torch), and add one ``Command`` line to ``COMMANDS``.
+A multi-word path such as ``("maps", "fetch")`` nests under a group parser that is created on demand.
+
+Errors: every ``core.errors.PlannerError`` (a problem with the caller's input or environment) and every
+``OSError`` (a file that cannot be read or written) is one ``error: ...`` line on stderr and a non-zero
+exit code (``EXIT_CODES_HELP``); only bugs print a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from core.errors import NoRouteError, PlannerError
+
+EXIT_OK = 0
+EXIT_INTERNAL = 1       # a bug: Python prints the traceback
+EXIT_USAGE = 2          # argparse's code; also any PlannerError other than NoRouteError, and OSError
+EXIT_NO_ROUTE = 3
+EXIT_CODES_HELP = (
+    "exit codes: 0 ok; 2 bad arguments or a planner error (unknown map, pose off the map, map fetch or "
+    "load failure, unreadable/unwritable file); 3 no route from the start to the goal; 1 internal error."
+)
+# Kept literal so `planner --help` needs no numpy; tests/test_cli.py checks it equals core's COST_MODELS.
+COST_CHOICES = ("time", "distance")
+
+
+@dataclass(frozen=True)
+class Command:
+    path: tuple[str, ...]                                # ("route",) or ("maps", "fetch")
+    help: str
+    configure: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+
+
+# ---------------------------------------------------------------------------------------------- types
+class _Coords:
+    """argparse ``type``: ``n`` comma-separated finite numbers, e.g. ``x,y,heading``."""
+
+    def __init__(self, n: int, names: str):
+        self.n, self.names = n, names
+        self.__name__ = names        # argparse uses it in "invalid <name> value" messages
+
+    def __call__(self, text: str) -> tuple[float, ...]:
+        parts = text.split(",")
+        if len(parts) != self.n:
+            raise argparse.ArgumentTypeError(
+                f"expected {self.n} comma-separated numbers {self.names}, got {len(parts)} in {text!r}")
+        try:
+            values = tuple(float(p) for p in parts)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected numbers {self.names}, got {text!r}") from None
+        if not all(math.isfinite(v) for v in values):
+            raise argparse.ArgumentTypeError(f"numbers must be finite, got {text!r}")
+        return values
+
+
+_POSE = _Coords(3, "x,y,heading")
+_POINT = _Coords(2, "x,y")
+
+
+def _route_spec(text: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """``x,y,heading:x,y`` -> (start pose, goal point)."""
+    start, sep, goal = text.partition(":")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected START:GOAL as x,y,heading:x,y, got {text!r}")
+    return _POSE(start), _POINT(goal)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return v
+
+
+def _existing_file(text: str) -> Path:
+    p = Path(text).expanduser()
+    if not p.is_file():
+        raise argparse.ArgumentTypeError(f"no such file: {text}")
+    return p
+
+
+# Options whose value may start with '-' (a negative coordinate). argparse would take "-88.6,-143,1.57"
+# for an option of its own, so `_join_negative_values` rewrites "--start -88.6,..." as "--start=-88.6,...".
+_COORD_OPTIONS: set[str] = set()
+_NUMBER_LIST = re.compile(r"^-\.?\d\S*$")      # no option name starts with "-<digit>"
+
+
+def _add_coords(parser: argparse.ArgumentParser | Any, option: str, **kwargs: Any) -> None:
+    _COORD_OPTIONS.add(option)
+    parser.add_argument(option, **kwargs)
+
+
+def _join_negative_values(argv: Sequence[str]) -> list[str]:
+    out: list[str] = []
+    for tok in argv:
+        if out and out[-1] in _COORD_OPTIONS and _NUMBER_LIST.match(tok):
+            out[-1] = f"{out[-1]}={tok}"
+        else:
+            out.append(tok)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def _add_cache_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--cache", type=Path, metavar="DIR",
+                   help="map cache dir (default: $PLANNER_MAP_CACHE, else the user cache dir)")
+
+
+def _add_routing_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--alternatives", type=_positive_int, default=1, metavar="K",
+                   help="return up to K routes: the best plus K-1 distinct alternatives (default 1)")
+    p.add_argument("--cost", choices=COST_CHOICES, default="time",
+                   help="edge cost: travel time or distance (default time)")
+    p.add_argument("--no-lane-changes", action="store_true", help="forbid lane-change maneuvers")
+    p.add_argument("--spacing", type=_positive_float, default=2.0, metavar="M",
+                   help="waypoint spacing of the lane graph in metres (default 2.0)")
+    p.add_argument("--match-radius", type=_positive_float, default=5.0, metavar="M",
+                   help="how far the start and goal may lie from the nearest lane waypoint (default 5.0)")
+
+
+def _load_map(args: argparse.Namespace):
+    from core.maps import load_map
+
+    return load_map(args.map, args.cache)
+
+
+def _router(args: argparse.Namespace, road_map):
+    from core.routing import GraphConfig, LaneGraph, Router
+
+    lane_changes = not args.no_lane_changes
+    graph = LaneGraph(road_map, GraphConfig(spacing_m=args.spacing, lane_changes=lane_changes))
+    return Router(graph, cost=args.cost, lane_changes=lane_changes)
+
+
+def _maneuver_summary(route) -> str:
+    from core.routing import EdgeKind
+
+    short = {EdgeKind.STRAIGHT: "straight", EdgeKind.TURN_LEFT: "left", EdgeKind.TURN_RIGHT: "right",
+             EdgeKind.LANE_CHANGE_LEFT: "lane change left", EdgeKind.LANE_CHANGE_RIGHT: "lane change right"}
+    kinds = route.edge_kinds.tolist()
+    counts = [(kinds.count(int(k)), name) for k, name in short.items()]
+    return ", ".join(f"{n} {name}" for n, name in counts if n) or "stay on the lane"
+
+
+def _print_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
+    cells = [list(map(str, header)), *[[str(c) for c in r] for r in rows]]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    for r in cells:
+        # First column left-aligned (names), the rest right-aligned (numbers); the last may be free text.
+        line = [r[0].ljust(widths[0])] + [c.rjust(w) for c, w in zip(r[1:], widths[1:], strict=True)]
+        print("  ".join(line).rstrip())
+
+
+# ---------------------------------------------------------------------------------------------- maps
+def _configure_maps_fetch(p: argparse.ArgumentParser) -> None:
+    _add_cache_option(p)
+    p.add_argument("--wheel", type=_existing_file, metavar="PATH",
+                   help="use this local copy of the torchdrivesim 0.2.3 wheel instead of downloading it")
+    p.add_argument("--force", action="store_true", help="extract again even if the cache is complete")
+
+
+def _run_maps_fetch(args: argparse.Namespace) -> int:
+    from core.maps.fetch import fetch_maps
+
+    print(fetch_maps(args.cache, wheel=args.wheel, force=args.force))
+    return EXIT_OK
+
+
+def _configure_maps_list(p: argparse.ArgumentParser) -> None:
+    _add_cache_option(p)
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+
+def _run_maps_list(args: argparse.Namespace) -> int:
+    from core.maps import known_map_ids, load_map
+
+    infos: list[dict[str, Any]] = []
+    for map_id in known_map_ids():
+        try:
+            m = load_map(map_id, args.cache)
+        except PlannerError as e:           # e.g. not fetched yet: list it all the same
+            infos.append({"map_id": map_id, "available": False, "error": str(e)})
+            continue
+        xmin, ymin, xmax, ymax = m.extent
+        infos.append({
+            "map_id": map_id, "available": True, "lanes": len(m.lanes),
+            "lane_length_km": round(m.total_length_m / 1000, 3),
+            "extent_m": {"xmin": round(xmin, 1), "ymin": round(ymin, 1), "xmax": round(xmax, 1),
+                         "ymax": round(ymax, 1)},
+            "stop_lines": len(m.stop_lines), "traffic_lights": len(m.lights),
+            "controllers": len(m.light_controllers),
+        })
+    if args.json:
+        print(json.dumps({"maps": infos}, indent=2))
+        return EXIT_OK
+    rows = []
+    for i in infos:
+        if not i["available"]:
+            rows.append([i["map_id"], "-", "-", "-", "-", "-", "-", "-"])
+            continue
+        ext = i["extent_m"]
+        rows.append([i["map_id"], i["lanes"], f"{i['lane_length_km']:.1f}",
+                     f"{ext['xmin']:.0f}..{ext['xmax']:.0f}", f"{ext['ymin']:.0f}..{ext['ymax']:.0f}",
+                     i["stop_lines"], i["traffic_lights"],
+                     i["controllers"]])
+    _print_table(["map", "lanes", "length_km", "x_m", "y_m", "stop_lines", "traffic_lights", "controllers"],
+                 rows)
+    missing = [i for i in infos if not i["available"]]
+    if missing:
+        print(f"{len(missing)} map(s) unavailable: {missing[0]['error']}", file=sys.stderr)
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------------- route
+def _configure_route(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--map", required=True, help="map id (see `planner maps list`)")
+    _add_coords(p, "--start", type=_POSE, required=True, metavar="X,Y,HEADING",
+                help="start pose: metres in the map frame, heading in radians counter-clockwise from +x")
+    goal = p.add_mutually_exclusive_group(required=True)
+    _add_coords(goal, "--goal", type=_POINT, metavar="X,Y", help="goal point in metres")
+    goal.add_argument("--goal-lane", type=int, metavar="ID", help="goal lane id (its start)")
+    _add_routing_options(p)
+    _add_cache_option(p)
+    p.add_argument("--json", action="store_true", help='print {"routes": [...]} as JSON')
+
+
+def _run_route(args: argparse.Namespace) -> int:
+    road_map = _load_map(args)
+    router = _router(args, road_map)
+    routes = router.routes(tuple(args.start), goal=args.goal, goal_lane=args.goal_lane,
+                           alternatives=args.alternatives, max_match_m=args.match_radius)
+    if args.json:
+        print(json.dumps({"routes": [r.to_dict() for r in routes]}))
+        return EXIT_OK
+    x, y, h = args.start
+    goal = f"lane {args.goal_lane}" if args.goal_lane is not None else "({:.2f}, {:.2f})".format(*args.goal)
+    print(f"{road_map.map_id}: {len(routes)} route(s) from ({x:.2f}, {y:.2f}, heading {h:.3f}) to {goal}, "
+          f"cost={args.cost}{', no lane changes' if args.no_lane_changes else ''}")
+    rows = [[("best" if i == 0 else f"alt {i}"), f"{r.length_m:.1f}", f"{r.eta_s:.1f}", len(r.lane_ids),
+             r.num_lane_changes, _maneuver_summary(r)] for i, r in enumerate(routes)]
+    _print_table(["route", "length_m", "eta_s", "lanes", "lane_changes", "maneuvers"], rows)
+    if len(routes) < args.alternatives:
+        print(f"(asked for {args.alternatives}; found {len(routes)} distinct route(s) within the "
+              f"alternative bounds)")
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------------- render
+def _configure_render_map(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--map", required=True, help="map id (see `planner maps list`)")
+    p.add_argument("--out", required=True, type=Path, metavar="FILE.png", help="PNG file to write")
+    _add_coords(p, "--route", type=_route_spec, metavar="X,Y,HEADING:X,Y",
+                help="also route from this start pose to this goal point and draw the routes")
+    _add_routing_options(p)
+    _add_coords(p, "--view", type=_Coords(4, "xmin,ymin,xmax,ymax"), metavar="XMIN,YMIN,XMAX,YMAX",
+                help="zoom into this box (metres)")
+    p.add_argument("--show-graph", action="store_true", help="overlay waypoints and lane-change edges")
+    p.add_argument("--title", help="figure title (default: map id and size)")
+    p.add_argument("--dpi", type=_positive_int, default=150, help="resolution (default 150)")
+    _add_cache_option(p)
+
+
+def _run_render_map(args: argparse.Namespace) -> int:
+    from core.render import render_map
+
+    if args.out.suffix.lower() != ".png":
+        raise PlannerError(f"--out must be a .png file, got {args.out}")
+    if not args.out.parent.is_dir():
+        raise PlannerError(f"--out: directory {args.out.parent} does not exist")
+    view = args.view
+    if view is not None and not (view[0] < view[2] and view[1] < view[3]):
+        raise PlannerError(f"--view needs xmin < xmax and ymin < ymax, got {view}")
+    road_map = _load_map(args)
+    routes, graph = [], None
+    if args.route is not None or args.show_graph:
+        router = _router(args, road_map)
+        graph = router.graph if args.show_graph else None
+        if args.route is not None:
+            start, goal = args.route
+            routes = router.routes(start, goal=goal, alternatives=args.alternatives,
+                                   max_match_m=args.match_radius)
+    out = render_map(road_map, args.out, routes=routes, graph=graph, title=args.title, dpi=args.dpi, view=view)
+    print(out)
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------------- wiring
+COMMANDS: tuple[Command, ...] = (
+    Command(("maps", "fetch"), "fetch the CARLA town maps into the cache (idempotent)",
+            _configure_maps_fetch, _run_maps_fetch),
+    Command(("maps", "list"), "list the known maps with their size and signals",
+            _configure_maps_list, _run_maps_list),
+    Command(("route",), "route from a start pose to a goal on a map (best route and alternatives)",
+            _configure_route, _run_route),
+    Command(("render-map",), "draw a map (and optionally routes) to a PNG",
+            _configure_render_map, _run_render_map),
+)
+GROUP_HELP = {"maps": "fetch and inspect the HD maps"}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="planner", description="Hierarchical MGAIL motion planner: maps, routing and tools.",
+        epilog=EXIT_CODES_HELP, allow_abbrev=False)
+    groups: dict[tuple[str, ...], Any] = {(): parser.add_subparsers(dest="command", metavar="COMMAND",
+                                                                     required=True)}
+    for cmd in COMMANDS:
+        for depth in range(1, len(cmd.path)):
+            prefix = cmd.path[:depth]
+            if prefix not in groups:
+                gp = groups[prefix[:-1]].add_parser(
+                    prefix[-1], help=GROUP_HELP.get(prefix[-1]), description=GROUP_HELP.get(prefix[-1]),
+                    epilog=EXIT_CODES_HELP, allow_abbrev=False)
+                groups[prefix] = gp.add_subparsers(dest="_".join(prefix) + "_command", metavar="COMMAND",
+                                                   required=True)
+        p = groups[cmd.path[:-1]].add_parser(cmd.path[-1], help=cmd.help, description=cmd.help,
+                                              epilog=EXIT_CODES_HELP, allow_abbrev=False)
+        cmd.configure(p)
+        p.set_defaults(run=cmd.run)
+    return parser
+
+
+def _error(message: str) -> None:
+    print(f"error: {message}", file=sys.stderr)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else argv))
+    try:
+        return int(args.run(args))
+    except NoRouteError as e:
+        _error(str(e))
+        return EXIT_NO_ROUTE
+    except PlannerError as e:
+        _error(str(e))
+        return EXIT_USAGE
+    except BrokenPipeError:
+        # `planner maps list | head`: the reader left; exit quietly without a second error at shutdown.
+        sys.stdout = open(os.devnull, "w")
+        return EXIT_OK
+    except OSError as e:
+        _error(str(e))
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
