@@ -143,3 +143,38 @@ def box_corners(boxes: np.ndarray) -> np.ndarray:
     cx = x[..., None] + lx * c[..., None] - ly * s[..., None]
     cy = y[..., None] + lx * s[..., None] + ly * c[..., None]
     return np.stack([cx, cy], axis=-1)
+
+
+def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Whether oriented boxes ``a`` and ``b`` (each ``(..., 5)`` = [x, y, length, width, heading]) overlap;
+    the leading shapes broadcast (numpy rules), the result is bool with the broadcast leading shape.
+
+    Algorithm: the separating-axis theorem for two rectangles. Two convex polygons are disjoint iff their
+    projections are disjoint on one of their edge normals, and a rectangle has two distinct ones (its
+    heading axis and the axis across it), so four axes decide. On an axis ``u`` a box of half extents
+    ``(l/2, w/2)`` and axes ``(e_l, e_w)`` projects to ``centre.u +- (l/2 |e_l.u| + w/2 |e_w.u|)``.
+
+    Touching counts as overlap (closed boxes, like shapely's ``intersects``): boxes are separated only when
+    the gap on some axis is strictly positive. Degenerate boxes (zero length and/or width: segments,
+    points) are handled by the same test. A box with any NaN field overlaps nothing (every comparison
+    with NaN is False), so invalid padded agents can be passed without masking first.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if a.shape[-1:] != (5,) or b.shape[-1:] != (5,):
+        raise ValueError(f"boxes must be (..., 5) [x, y, length, width, heading], got {a.shape} and {b.shape}")
+    shape = np.broadcast_shapes(a.shape[:-1], b.shape[:-1])
+    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    ca, sa = np.cos(a[..., 4]), np.sin(a[..., 4])
+    cb, sb = np.cos(b[..., 4]), np.sin(b[..., 4])
+    # |cos| and |sin| of the relative heading: the projections of one box's axes onto the other's.
+    cos_rel = np.abs(ca * cb + sa * sb)
+    sin_rel = np.abs(sa * cb - ca * sb)
+    hla, hwa = 0.5 * a[..., 2], 0.5 * a[..., 3]
+    hlb, hwb = 0.5 * b[..., 2], 0.5 * b[..., 3]
+    # Axes of a: e_l = (ca, sa), e_w = (-sa, ca); then the axes of b.
+    ok = np.abs(dx * ca + dy * sa) <= hla + hlb * cos_rel + hwb * sin_rel
+    ok &= np.abs(-dx * sa + dy * ca) <= hwa + hlb * sin_rel + hwb * cos_rel
+    ok &= np.abs(dx * cb + dy * sb) <= hlb + hla * cos_rel + hwa * sin_rel
+    ok &= np.abs(-dx * sb + dy * cb) <= hwb + hla * sin_rel + hwa * cos_rel
+    return np.broadcast_to(ok, shape)

@@ -25,7 +25,8 @@ def test_box_corners_match_shapely_rotated_rectangle(x, y, length, width, headin
         box(x - length / 2, y - width / 2, x + length / 2, y + width / 2), heading, origin=(x, y), use_radians=True
     )
     assert ours.is_valid and ours.exterior.is_ccw
-    assert ours.symmetric_difference(ref).area < 1e-6 * length * width
+    # Hausdorff distance, not a symmetric difference: GEOS overlays of near-identical squares are fragile
+    assert ours.hausdorff_distance(ref) < 1e-9 * (1 + abs(x) + abs(y) + length + width)
 
 
 def test_box_corners_broadcast_shape():

@@ -248,6 +248,16 @@ class LaneGraph:
         return out
 
     # ------------------------------------------------------------------ queries
+    def road_route(self, lane_ids) -> tuple[tuple[int, ...], frozenset[int]]:
+        """(sections passed, in order; the road-route: every lane of those sections) for a lane sequence."""
+        sections: list[int] = []
+        for lid in lane_ids:
+            sec = self.sections[int(lid)]
+            if not sections or sections[-1] != sec:
+                sections.append(sec)
+        wanted = set(sections)
+        return tuple(sections), frozenset(l for l, sec in self.sections.items() if sec in wanted)
+
     def cost(self, model: str | CostModel = "time") -> np.ndarray:
         """Edge costs ``(E,)`` under a named or custom cost model."""
         if isinstance(model, str) and model not in COST_MODELS:

@@ -183,13 +183,7 @@ class Router:
         for lid in g.lane[path].tolist():
             if not lanes or lanes[-1] != lid:
                 lanes.append(lid)
-        sections: list[int] = []
-        for lid in lanes:
-            sec = g.sections[lid]
-            if not sections or sections[-1] != sec:
-                sections.append(sec)
-        section_set = set(sections)
-        road_lanes = frozenset(l for l, sec in g.sections.items() if sec in section_set)
+        sections, road_lanes = g.road_route(lanes)
         return Route(
             map_id=g.road_map.map_id,
             nodes=path,
