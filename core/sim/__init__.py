@@ -1,0 +1,1 @@
+"""Closed-loop simulator (numpy, policy-agnostic): log playback, scripted drivers, external policies."""
