@@ -62,6 +62,11 @@ class AgentTrajectories:
     def steps(self, start: int, stop: int) -> AgentTrajectories:
         return AgentTrajectories(**{f.name: getattr(self, f.name)[:, start:stop] for f in fields(self)})
 
+    def as_float32(self) -> AgentTrajectories:
+        """Storage precision: float32 states (mm at 10 km), bool validity."""
+        return AgentTrajectories(**{f.name: getattr(self, f.name) if f.name == "valid"
+                                    else getattr(self, f.name).astype(np.float32) for f in fields(self)})
+
     def rows(self, index) -> AgentTrajectories:
         return AgentTrajectories(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
 

@@ -2,21 +2,47 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 
 
+@dataclass(frozen=True)
+class CSRLayout:
+    """Edges sorted by (src, dst) into CSR; parallel edges form one group whose weight is the cheapest.
+
+    The layout is fixed per graph, so re-weighting (the alternatives' penalties) costs one gather and one
+    ``minimum.reduceat`` instead of a sort.
+    """
+
+    indptr: np.ndarray
+    indices: np.ndarray
+    order: np.ndarray
+    starts: np.ndarray
+
+    def weights(self, w: np.ndarray) -> np.ndarray:
+        return np.minimum.reduceat(np.asarray(w, dtype=np.float64)[self.order], self.starts)
+
+    def with_weights(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.indptr, self.indices, self.weights(w)
+
+
+def csr_layout(num_nodes: int, src: np.ndarray, dst: np.ndarray) -> CSRLayout:
+    order = np.lexsort((dst, src))
+    s, d = src[order], dst[order]
+    first = np.ones(len(s), dtype=bool)
+    first[1:] = (s[1:] != s[:-1]) | (d[1:] != d[:-1])
+    starts = np.flatnonzero(first)
+    indptr = np.zeros(num_nodes + 1, dtype=np.int64)
+    np.add.at(indptr, s[starts] + 1, 1)
+    return CSRLayout(np.cumsum(indptr), d[starts].astype(np.int64), order, starts)
+
+
 def csr(num_nodes: int, src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(indptr, indices, weights) with parallel edges collapsed to the cheapest."""
-    order = np.lexsort((w, dst, src))
-    src, dst, w = src[order], dst[order], w[order]
-    keep = np.ones(len(src), dtype=bool)
-    keep[1:] = (src[1:] != src[:-1]) | (dst[1:] != dst[:-1])
-    src, dst, w = src[keep], dst[keep], w[keep]
-    indptr = np.zeros(num_nodes + 1, dtype=np.int64)
-    np.add.at(indptr, src + 1, 1)
-    return np.cumsum(indptr), dst.astype(np.int64), w.astype(np.float64)
+    return csr_layout(num_nodes, src, dst).with_weights(w)
 
 
 def _scipy_graph(num_nodes, indptr, indices, weights):

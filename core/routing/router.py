@@ -15,7 +15,7 @@ import numpy as np
 from core.errors import NoRouteError, PlannerError
 from core.maps.lane_index import LaneIndex
 from core.routing import search
-from core.routing.landmarks import csr, select_landmarks
+from core.routing.landmarks import csr_layout, select_landmarks
 from core.routing.lane_graph import LANE_CHANGE_KINDS, CostModel, EdgeKind, LaneGraph
 
 
@@ -86,8 +86,10 @@ class Router:
         self._edge_time = graph.travel_time_s()[keep]
         self._edge_len = e.length_m[keep]
         n = graph.num_nodes
-        self.fwd = csr(n, self._edge_src, self._edge_dst, self._edge_w)
-        self.rev = csr(n, self._edge_dst, self._edge_src, self._edge_w)
+        self._fwd_layout = csr_layout(n, self._edge_src, self._edge_dst)
+        self._rev_layout = csr_layout(n, self._edge_dst, self._edge_src)
+        self.fwd = self._fwd_layout.with_weights(self._edge_w)
+        self.rev = self._rev_layout.with_weights(self._edge_w)
         self.landmarks, self.d_from, self.d_to = select_landmarks(n, *self.fwd, count=num_landmarks, seed=seed)
         # Admissible Euclidean scale: metres -> cost units never overestimating any edge.
         chord = np.linalg.norm(graph.xy[self._edge_dst] - graph.xy[self._edge_src], axis=1)
@@ -102,8 +104,8 @@ class Router:
         dijkstra | astar (Euclidean) | alt (unidirectional) | bidirectional_alt."""
         fwd, rev = self.fwd, self.rev
         if weights is not None:
-            fwd = csr(self.graph.num_nodes, self._edge_src, self._edge_dst, weights)
-            rev = csr(self.graph.num_nodes, self._edge_dst, self._edge_src, weights)
+            fwd = self._fwd_layout.with_weights(weights)
+            rev = self._rev_layout.with_weights(weights)
         xy, df, dt = self.graph.xy, self.d_from, self.d_to
         if method == "bidirectional_alt":
             return search.bidirectional_alt(*fwd, *rev, s, t, df, dt)
@@ -120,10 +122,16 @@ class Router:
 
     def routes(self, start: tuple[float, float, float], goal: tuple[float, float] | None = None,
                goal_lane: int | None = None, alternatives: int = 1, bounds: AlternativeBounds | None = None,
-               max_match_m: float = 5.0) -> list[Route]:
-        """The best route first, then up to ``alternatives - 1`` admissible alternatives."""
+               max_match_m: float = 5.0, goal_node: int | None = None) -> list[Route]:
+        """The best route first, then up to ``alternatives - 1`` admissible alternatives. The goal is a
+        point, a lane (its first waypoint) or, for callers that already have one, a waypoint id."""
         s = self.graph.match_pose(float(start[0]), float(start[1]), float(start[2]), max_distance_m=max_match_m)
-        targets = self._targets(goal, goal_lane, max_match_m)
+        if goal_node is not None:
+            if not 0 <= goal_node < self.graph.num_nodes:
+                raise PlannerError(f"goal waypoint {goal_node} is not in the graph")
+            targets = [int(goal_node)]
+        else:
+            targets = self._targets(goal, goal_lane, max_match_m)
         best = self._best_to_targets(s, targets, None)
         if best is None:
             raise NoRouteError(self._no_route_reason(s, targets))

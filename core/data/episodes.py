@@ -1,0 +1,110 @@
+"""Expert demonstrations: run a scripted-traffic episode on a map and cut it into 10 s segments.
+
+Every scripted agent drives the router's lowest-cost route to its own destination, so each one is an
+expert; a segment takes one of them as the AV ("expert = scripted driver on CARLA towns"). The AV's
+logged route is the rest of its route from the segment's current step; the alternatives are every other
+route the router gives from there to the same goal (for the Route Generalization test set).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from core.errors import PlannerError
+from core.geometry import project_to_polyline
+from core.maps import load_map
+from core.routing import LaneGraph, Route, Router
+from core.scene import CURRENT_STEP, SEGMENT_STEPS, AgentTrajectories, RouteRef, Segment
+from core.sim.scenario import ScenarioConfig, spawn_scenario
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    num_agents: int = 24
+    num_steps: int = 300                  # 20 s
+    window_stride: int = 75               # a new segment every 5 s
+    egos_per_window: int = 8              # AVs drawn per window (others stay traffic)
+    alternatives: int = 3                 # routes asked of the router per segment (best included)
+
+
+@functools.lru_cache(maxsize=8)
+def router_for_map(map_id: str) -> Router:
+    """One lane graph + router per map per process (landmark preprocessing is the slow part)."""
+    return Router(LaneGraph(load_map(map_id)), cost="time")
+
+
+def run_episode(map_id: str, seed: int, config: EpisodeConfig) -> list[Segment]:
+    router = router_for_map(map_id)
+    rng = np.random.default_rng(seed)
+    scenario = spawn_scenario(router, rng, ScenarioConfig(num_agents=config.num_agents), seed=seed)
+    sim = scenario.sim
+    sim.run(config.num_steps)
+    traj = sim.trajectories()
+    lights = sim.light_states()
+    run_id = f"{map_id}-s{seed}"
+    segments = []
+    for t0 in range(0, traj.num_steps - SEGMENT_STEPS + 1, config.window_stride):
+        window = traj.steps(t0, t0 + SEGMENT_STEPS)
+        fully = window.valid.all(axis=1)
+        egos = rng.permutation(np.flatnonzero(fully))[: config.egos_per_window]
+        for ego in sorted(egos.tolist()):
+            seg = _segment(router, scenario.routes[ego], window, lights[:, t0:t0 + SEGMENT_STEPS], ego,
+                           sim.lights.light_ids, run_id, seed, t0, fully, config)
+            if seg is not None:
+                segments.append(seg)
+    return segments
+
+
+def _segment(router: Router, route: Route, window: AgentTrajectories, light_states, ego: int, light_ids,
+             run_id: str, seed: int, t0: int, fully, config: EpisodeConfig) -> Segment | None:
+    x, y, h = (float(getattr(window, f)[ego, CURRENT_STEP]) for f in ("x", "y", "heading"))
+    logged = remaining_route(router.graph, route, np.array([x, y]))
+    if logged is None:
+        return None
+    alternatives: list[RouteRef] = []
+    try:
+        found = router.routes((x, y, h), goal_node=int(route.nodes[-1]), alternatives=config.alternatives)
+    except PlannerError:
+        found = []
+    logged_sections, _ = router.graph.road_route(logged.lane_ids)
+    for r in found:
+        if r.sections != logged_sections:
+            alternatives.append(RouteRef(np.asarray(r.lane_ids, dtype=np.int64), r.polyline.astype(np.float32)))
+    n = window.num_agents
+    return Segment(
+        segment_id=f"{run_id}-t{t0:04d}-a{ego:02d}",
+        map_id=router.graph.road_map.map_id,
+        run_id=run_id,
+        seed=seed,
+        start_step=t0,
+        agents=window.as_float32(),
+        agent_ids=np.arange(n, dtype=np.int64),
+        agent_type=np.zeros(n, dtype=np.int8),
+        fully_observed=fully.copy(),
+        ego_index=ego,
+        light_ids=np.asarray(light_ids, dtype=np.int64),
+        light_states=light_states.astype(np.int8),
+        logged_route=logged,
+        alternative_routes=tuple(alternatives),
+        meta={"episode": asdict(config)},
+    )
+
+
+def remaining_route(graph: LaneGraph, route: Route, xy: np.ndarray) -> RouteRef | None:
+    """The part of ``route`` ahead of position ``xy`` (from the waypoint just behind it)."""
+    s, d = project_to_polyline(xy[None], route.polyline)
+    if abs(d[0]) > 6.0:
+        return None
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route.polyline, axis=0), axis=1))])
+    first = max(0, int(np.searchsorted(arc, s[0], side="right")) - 1)
+    nodes = route.nodes[first:]
+    if len(nodes) < 2:
+        return None
+    lanes: list[int] = []
+    for lid in graph.lane[nodes].tolist():
+        if not lanes or lanes[-1] != lid:
+            lanes.append(lid)
+    return RouteRef(np.asarray(lanes, dtype=np.int64), graph.xy[nodes].astype(np.float32))
