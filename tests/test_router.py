@@ -23,15 +23,18 @@ def reference_graph(router: Router) -> nx.DiGraph:
 
 
 def path_cost(router: Router, path) -> float:
-    lookup = router._pair_to_edge()
-    return float(sum(router._edge_w[lookup[(int(a), int(b))]] for a, b in itertools.pairwise(path)))
+    """Independent of the router's own edge lookup: cheapest parallel edge per step, from networkx."""
+    return float(sum(REF_CACHE[id(router)][a][b]["weight"] for a, b in itertools.pairwise(path)))
+
+
+REF_CACHE: dict[int, nx.DiGraph] = {}
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("map_id", ALL_MAPS)
 def test_route_cost_equals_networkx_dijkstra(map_id):
     router = router_for(map_id)
-    ref = reference_graph(router)
+    ref = REF_CACHE[id(router)] = reference_graph(router)
     rng = np.random.default_rng(42)
     pairs = rng.integers(0, router.graph.num_nodes, size=(200, 2))
     unreachable = 0

@@ -16,7 +16,7 @@ import numpy as np
 from core.errors import PlannerError
 from core.geometry import project_to_polyline
 from core.maps import load_map
-from core.routing import LaneGraph, Route, Router
+from core.routing import AlternativeBounds, LaneGraph, Route, Router
 from core.scene import CURRENT_STEP, SEGMENT_STEPS, AgentTrajectories, RouteRef, Segment
 from core.sim.scenario import ScenarioConfig, spawn_scenario
 
@@ -28,6 +28,7 @@ class EpisodeConfig:
     window_stride: int = 75               # a new segment every 5 s
     egos_per_window: int = 8              # AVs drawn per window (others stay traffic)
     alternatives: int = 3                 # routes asked of the router per segment (best included)
+    alternative_rounds: int = 6           # penalty-method rounds (the router's default is 12)
 
 
 @functools.lru_cache(maxsize=8)
@@ -66,7 +67,8 @@ def _segment(router: Router, route: Route, window: AgentTrajectories, light_stat
         return None
     alternatives: list[RouteRef] = []
     try:
-        found = router.routes((x, y, h), goal_node=int(route.nodes[-1]), alternatives=config.alternatives)
+        found = router.routes((x, y, h), goal_node=int(route.nodes[-1]), alternatives=config.alternatives,
+                              bounds=AlternativeBounds(max_iterations=config.alternative_rounds))
     except PlannerError:
         found = []
     logged_sections, _ = router.graph.road_route(logged.lane_ids)

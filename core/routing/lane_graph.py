@@ -126,6 +126,7 @@ class LaneGraph:
         self.neighbours = self._find_neighbours()
         self.edges = self._build_edges()
         self.sections = self._road_sections()
+        self.node_section = np.array([self.sections[int(l)] for l in self.lane], dtype=np.int64)
 
     # ------------------------------------------------------------------ construction
     def _step_m(self, lane_id: int) -> float:

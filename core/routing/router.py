@@ -169,19 +169,22 @@ class Router:
         return f"no route{extra} on {g.road_map.map_id}: " + "; ".join(reasons)
 
     def _edge_index(self, path: np.ndarray) -> np.ndarray:
-        # Search collapses parallel edges to the cheapest, so look edges up by (src, dst).
-        lookup = self._pair_to_edge()
-        return np.array([lookup[(int(a), int(b))] for a, b in itertools.pairwise(path)], dtype=np.int64)
+        """Edge ids along a node path. The search collapses parallel edges to the cheapest, so look edges
+        up by (src, dst) among the cheapest of each pair."""
+        keys, edge_of = self._pair_keys()
+        want = path[:-1].astype(np.int64) * self.graph.num_nodes + path[1:]
+        pos = np.searchsorted(keys, want)
+        if np.any(pos >= len(keys)) or np.any(keys[np.minimum(pos, len(keys) - 1)] != want):
+            raise PlannerError("path uses an edge that is not in the graph")
+        return edge_of[pos]
 
-    def _pair_to_edge(self) -> dict[tuple[int, int], int]:
+    def _pair_keys(self) -> tuple[np.ndarray, np.ndarray]:
         if not hasattr(self, "_pairs"):
-            pairs: dict[tuple[int, int], int] = {}
-            for i, (a, b, w) in enumerate(zip(self._edge_src.tolist(), self._edge_dst.tolist(),
-                                              self._edge_w.tolist(), strict=True)):
-                j = pairs.get((a, b))
-                if j is None or w < self._edge_w[j]:
-                    pairs[(a, b)] = i
-            self._pairs = pairs
+            key = self._edge_src * self.graph.num_nodes + self._edge_dst
+            order = np.lexsort((self._edge_w, key))                  # by pair, cheapest first
+            first = np.ones(len(order), dtype=bool)
+            first[1:] = key[order][1:] != key[order][:-1]
+            self._pairs = (key[order][first], order[first])
         return self._pairs
 
     def _make_route(self, cost: float, path: np.ndarray, settled: int) -> Route:
@@ -211,7 +214,7 @@ class Router:
         """Penalty method: inflate the cost of every edge on road sections already used, search again,
         accept a candidate if, under the *original* costs, it meets ``bounds``."""
         g = self.graph
-        edge_section = np.array([g.sections[int(l)] for l in g.lane[self._edge_src]])
+        edge_section = g.node_section[self._edge_src]
         weights = self._edge_w.copy()
         accepted = [best]
         last = best
@@ -259,5 +262,5 @@ def shared_fraction(graph: LaneGraph, a: Route, b: Route) -> float:
     if len(a.nodes) < 2 or a.length_m <= 0:
         return 1.0
     seg = np.linalg.norm(np.diff(a.polyline, axis=0), axis=1)
-    secs = np.array([graph.sections[int(l)] for l in graph.lane[a.nodes[:-1]]])
+    secs = graph.node_section[a.nodes[:-1]]
     return float(seg[np.isin(secs, list(b.sections))].sum() / max(seg.sum(), 1e-9))

@@ -28,6 +28,7 @@ class AgentPath:
     lane: np.ndarray
     stops: np.ndarray
     stop_light: np.ndarray
+    heading_unwrapped: np.ndarray   # (M,) for interpolation across +-pi
 
     @property
     def length_m(self) -> float:
@@ -40,10 +41,6 @@ class AgentPath:
         y = np.interp(s, self.s, self.xy[:, 1])
         h = np.interp(s, self.s, self.heading_unwrapped)
         return np.stack([x, y], axis=-1), wrap_angle(h)
-
-    @property
-    def heading_unwrapped(self) -> np.ndarray:
-        return self.__dict__.setdefault("_uh", np.unwrap(self.heading))
 
 
 def path_from_nodes(graph: LaneGraph, nodes: np.ndarray, end_xy: np.ndarray | None = None) -> AgentPath:
@@ -95,6 +92,6 @@ def path_from_nodes(graph: LaneGraph, nodes: np.ndarray, end_xy: np.ndarray | No
                 stop_light.append(light)
     order = np.argsort(stops)
     return AgentPath(
-        xy=dense, s=s, heading=heading, curvature=curvature, lane=lane_dense,
+        xy=dense, s=s, heading=heading, curvature=curvature, lane=lane_dense, heading_unwrapped=uh,
         stops=np.asarray(stops, dtype=np.float64)[order], stop_light=np.asarray(stop_light, dtype=np.int64)[order],
     )
