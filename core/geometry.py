@@ -155,15 +155,19 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ``(l/2, w/2)`` and axes ``(e_l, e_w)`` projects to ``centre.u +- (l/2 |e_l.u| + w/2 |e_w.u|)``.
 
     Touching counts as overlap (closed boxes, like shapely's ``intersects``): boxes are separated only when
-    the gap on some axis is strictly positive. Degenerate boxes (zero length and/or width: segments,
+    the gap on some axis is strictly positive (in floating point, pairs within ~1e-12 m of touching may
+    fall either way). Degenerate boxes (zero length and/or width: segments,
     points) are handled by the same test. A box with any NaN field overlaps nothing (every comparison
-    with NaN is False), so invalid padded agents can be passed without masking first.
+    with NaN is False), so invalid padded agents can be passed without masking first. Lengths and widths
+    must be non-negative (ValueError otherwise).
     """
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     if a.shape[-1:] != (5,) or b.shape[-1:] != (5,):
         raise ValueError(f"boxes must be (..., 5) [x, y, length, width, heading], got {a.shape} and {b.shape}")
-    shape = np.broadcast_shapes(a.shape[:-1], b.shape[:-1])
+    np.broadcast_shapes(a.shape[:-1], b.shape[:-1])      # a clear error for shapes that do not broadcast
+    if np.any(a[..., 2:4] < 0) or np.any(b[..., 2:4] < 0):
+        raise ValueError("box lengths and widths must be non-negative")
     dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
     ca, sa = np.cos(a[..., 4]), np.sin(a[..., 4])
     cb, sb = np.cos(b[..., 4]), np.sin(b[..., 4])
@@ -177,4 +181,4 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ok &= np.abs(-dx * sa + dy * ca) <= hwa + hlb * sin_rel + hwb * cos_rel
     ok &= np.abs(dx * cb + dy * sb) <= hlb + hla * cos_rel + hwa * sin_rel
     ok &= np.abs(-dx * sb + dy * cb) <= hwb + hla * sin_rel + hwa * cos_rel
-    return np.broadcast_to(ok, shape)
+    return ok

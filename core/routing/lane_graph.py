@@ -12,7 +12,8 @@ Edges (``EdgeKind``):
   parallel same-direction neighbour B. Lanelet2 finds no neighbours on the CARLA files (no shared bounds),
   so neighbours are inferred geometrically: both lanes outside intersections, headings within
   ``lane_change_max_heading_rad``, lateral offset within ``lane_change_lateral_m``, and a parallel overlap
-  of at least ``lane_change_min_overlap_m``.
+  of at least ``lane_change_min_overlap_m``; a lane change never ends within ``lane_change_clearance_m``
+  of a junction.
 
 Edge costs come from one pluggable function of the edge table (``COST_MODELS``), so travel-time
 estimates learnt from driving logs can replace the geometric model without touching the search.
@@ -58,6 +59,7 @@ class GraphConfig:
     lane_change_max_heading_rad: float = float(np.deg2rad(12.0))
     lane_change_min_overlap_m: float = 15.0
     lane_change_penalty_s: float = 3.0          # added to a lane change's traversal time
+    lane_change_clearance_m: float = 15.0       # a lane change ends at least this far before a junction
     max_lateral_accel_mps2: float = 2.5         # speed through curves: v <= sqrt(a_lat / curvature)
     min_speed_mps: float = 2.0
 
@@ -202,6 +204,9 @@ class LaneGraph:
                 dh = wrap_angle(self.heading[v] - self.heading[last])
                 add(last, v, ek, f, step + gap, min(lane.speed_limit_mps, succ.speed_limit_mps), dh)
         if cfg.lane_changes:
+            # lanes that end at a junction (or nowhere): no lane change may finish just before their end
+            before_junction = {lid for lid, l in lanes.items()
+                               if not l.successors or any(lanes[s].is_intersection for s in l.successors)}
             for (_a, b), e in self.neighbours.items():
                 ek = EdgeKind.LANE_CHANGE_LEFT if e["side"] > 0 else EdgeKind.LANE_CHANGE_RIGHT
                 b_first, b_k = self.lane_first[b], self.lane_count[b]
@@ -210,7 +215,8 @@ class LaneGraph:
                     # Target: B's waypoint lane_change_length_m ahead of u's projection onto B.
                     j = int(np.argmin(np.linalg.norm(self.xy[b_first:b_first + b_k] - self.xy[u], axis=1)))
                     j += max(1, round(cfg.lane_change_length_m / b_step))
-                    if j >= b_k:
+                    if j >= b_k or (j * b_step > lanes[b].length_m - cfg.lane_change_clearance_m
+                                    and b in before_junction):
                         continue
                     v = b_first + j
                     L = float(np.linalg.norm(self.xy[v] - self.xy[u]))

@@ -7,7 +7,6 @@ penalty method and accepted under ``AlternativeBounds``.
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass, field
 
 import numpy as np

@@ -59,10 +59,13 @@ def path_from_nodes(graph: LaneGraph, nodes: np.ndarray, end_xy: np.ndarray | No
     dense = resample_polyline(pts, n)
     s_dense = np.linspace(0.0, arc[-1], n)
     lane_dense = lanes[np.clip(np.searchsorted(arc, s_dense, side="right") - 1, 0, len(lanes) - 1)]
-    # Moving average (ends held fixed) rounds off the lane-change diagonals' kinks.
+    # Moving average rounds off the lane-change diagonals' kinks. Point-reflected padding keeps both ends
+    # where they are and leaves straight stretches exactly straight.
     k = max(1, int(SMOOTH_WINDOW_M / PATH_STEP_M) // 2)
     if n > 2 * k + 1:
-        padded = np.vstack([np.repeat(dense[:1], k, 0), dense, np.repeat(dense[-1:], k, 0)])
+        head = 2 * dense[0] - dense[k:0:-1]
+        tail = 2 * dense[-1] - dense[-2:-k - 2:-1]
+        padded = np.vstack([head, dense, tail])
         kernel = np.ones(2 * k + 1) / (2 * k + 1)
         # In an 8 m radius turn this cuts the corner by under 0.2 m; on a lane change it removes the kink.
         dense = np.stack([np.convolve(padded[:, d], kernel, mode="valid") for d in range(2)], axis=1)

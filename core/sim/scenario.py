@@ -58,17 +58,29 @@ def spawn_scenario(router: Router, rng: np.random.Generator, config: ScenarioCon
     n = len(chosen)
     params = DriverParams.sample(n, rng)
     sizes = VEHICLE_SIZES[rng.integers(0, len(VEHICLE_SIZES), n)]
-    paths: list[AgentPath | None] = [path_from_nodes(g, r.nodes) for r in routes]
-    limits: list[np.ndarray | None] = [
-        np.array([lanes[int(l)].speed_limit_mps for l in p.lane]) for p in paths if p is not None
-    ]
-    xy = np.array([p.xy[0] for p in paths if p is not None])
-    heading = np.array([p.heading[0] for p in paths if p is not None])
-    speed = np.array([params.speed_factor[k] * limits[k][0] for k in range(n)]) * rng.uniform(0.4, 0.9, n)
-    state = AgentState(x=xy[:, 0].copy(), y=xy[:, 1].copy(), heading=heading, speed=speed,
-                       length=sizes[:, 0].copy(), width=sizes[:, 1].copy(), valid=np.ones(n, dtype=bool))
-    sim = Simulator(state, np.full(n, SCRIPTED), paths, params, LightSchedule.random(g.road_map, rng), limits)
+    start_fraction = rng.uniform(0.4, 0.9, n)
+    sim = simulator_for_routes(router, routes, params, LightSchedule.random(g.road_map, rng), sizes, start_fraction)
     return Scenario(sim=sim, routes=routes, goals=np.array(goals), seed=seed)
+
+
+def simulator_for_routes(router: Router, routes: list[Route], params: DriverParams, lights: LightSchedule,
+                         sizes: np.ndarray, start_speed_fraction: np.ndarray) -> Simulator:
+    """Scripted agents, one per route, starting at each route's first waypoint at a fraction of their
+    desired speed. sizes: (A, 2) length, width [m]."""
+    g = router.graph
+    lanes = g.road_map.lanes
+    n = len(routes)
+    built = [path_from_nodes(g, r.nodes) for r in routes]
+    limit_arrays = [np.array([lanes[int(l)].speed_limit_mps for l in p.lane]) for p in built]
+    xy = np.array([p.xy[0] for p in built]).reshape(n, 2)
+    heading = np.array([p.heading[0] for p in built])
+    speed = np.array([params.speed_factor[k] * limit_arrays[k][0] for k in range(n)]) * start_speed_fraction
+    paths: list[AgentPath | None] = list(built)
+    limits: list[np.ndarray | None] = list(limit_arrays)
+    state = AgentState(x=xy[:, 0].copy(), y=xy[:, 1].copy(), heading=heading, speed=speed,
+                       length=sizes[:, 0].astype(float), width=sizes[:, 1].astype(float),
+                       valid=np.ones(n, dtype=bool))
+    return Simulator(state, np.full(n, SCRIPTED), paths, params, lights, limits)
 
 
 def _random_route(router: Router, start: int, rng: np.random.Generator, config: ScenarioConfig) -> Route | None:
