@@ -347,6 +347,35 @@ def _run_gen_data(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _configure_eval(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy", required=True, help="'playback' (the logged expert) or a trained run")
+    p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (planner gen-data)")
+    p.add_argument("--test-set", required=True,
+                   choices=("unbiased", "route_generalization", "interactive", "unseen_town"))
+    p.add_argument("--route", choices=("logged", "novel"), default="logged", help="goal route (default logged)")
+    p.add_argument("--limit", type=_positive_int, metavar="N", help="at most N segments (seeded random draw)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the draw (default 0)")
+    p.add_argument("--out", type=Path, metavar="reports/NAME", help="write NAME.json and NAME.md")
+
+
+def _run_eval(args: argparse.Namespace) -> int:
+    import shlex
+
+    from core.data.storage import DatasetReader
+    from core.evaluation import TABLE_HEADER, evaluate, table_row, write_report
+
+    report = evaluate(DatasetReader(args.data), args.policy, args.test_set, route=args.route, limit=args.limit,
+                      seed=args.seed)
+    print(f"{args.policy} on {args.test_set} ({args.route} route), {report['n_segments']} segments, "
+          f"{report['seconds']:.1f} s")
+    print(TABLE_HEADER)
+    print(table_row(report))
+    if args.out:
+        for path in write_report(report, args.out, shlex.join(["planner", *sys.argv[1:]])):
+            print(path)
+    return EXIT_OK
+
+
 # ---------------------------------------------------------------------------------------------- wiring
 COMMANDS: tuple[Command, ...] = (
     Command(("maps", "fetch"), "fetch the CARLA town maps into the cache (idempotent)",
@@ -359,6 +388,8 @@ COMMANDS: tuple[Command, ...] = (
             _configure_render_map, _run_render_map),
     Command(("gen-data",), "generate expert demonstration segments (resumable, parallel)",
             _configure_gen_data, _run_gen_data),
+    Command(("eval",), "score a policy in closed loop on a test set with the paper's metrics",
+            _configure_eval, _run_eval),
 )
 GROUP_HELP = {"maps": "fetch and inspect the HD maps"}
 

@@ -1,0 +1,111 @@
+"""Closed-loop evaluation of a policy on a test set: roll out, score with the paper's metrics, pool.
+
+A policy is a callable ``policy(segment, route) -> rollout`` returning the segment with the AV's future
+(and, for interactive agents, others' futures) replaced by simulated states. ``playback`` returns the log
+itself: the expert's own score, the paper's first table row. Learned policies (later issues) plug in
+through the same signature.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from core.data.storage import DatasetReader
+from core.data.test_sets import TestCase, goal_route, select
+from core.errors import PlannerError
+from core.maps import load_map
+from core.maps.lane_index import LaneIndex
+from core.metrics import aggregate, evaluate_segment
+from core.routing import LaneGraph
+from core.scene import RouteRef, Segment
+
+Policy = Callable[[Segment, RouteRef], Segment]
+TABLE_METRICS = ("success", "route_failure", "collision", "offroad", "route_progress_ratio")
+REPORT_NAMES = {"route_progress_ratio": "progress_ratio"}      # the report's key for each metric
+
+
+def playback(segment: Segment, route: RouteRef) -> Segment:
+    """The logged expert, unchanged."""
+    return segment
+
+
+POLICIES: dict[str, Policy] = {"playback": playback}
+
+
+@functools.lru_cache(maxsize=8)
+def _map_context(map_id: str) -> tuple[LaneGraph, LaneIndex]:
+    road_map = load_map(map_id)
+    return LaneGraph(road_map), LaneIndex(road_map)
+
+
+def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str = "logged",
+             limit: int | None = None, seed: int = 0, policy: Policy | None = None) -> dict:
+    """Score ``policy`` (or the named built-in) on ``test_set``; returns the report dict."""
+    if policy is None:
+        if policy_name not in POLICIES:
+            raise PlannerError(f"unknown policy {policy_name!r}; built in: {', '.join(POLICIES)} "
+                               "(a trained run directory needs the training extra)")
+        policy = POLICIES[policy_name]
+    t0 = time.perf_counter()
+    cases: list[TestCase] = select(reader, test_set, limit=limit, seed=seed)
+    if route == "novel" and test_set != "route_generalization":
+        cases = [c for c in cases if reader[c.index].alternative_routes]
+    if not cases:
+        raise PlannerError(f"test set {test_set!r} is empty in {reader.root}")
+    rows, per_map = [], {}
+    for case in cases:
+        seg = reader[case.index]
+        goal = goal_route(seg, route)
+        graph, index = _map_context(seg.map_id)
+        result = evaluate_segment(policy(seg, goal), seg, graph, index, route=goal)
+        rows.append(result)
+        per_map[seg.map_id] = per_map.get(seg.map_id, 0) + 1
+    pooled = aggregate(rows)
+    return {
+        "policy": policy_name,
+        "test_set": test_set,
+        "route": route,
+        "n_segments": len(rows),
+        "metrics": {REPORT_NAMES.get(k, k): {"mean": _num(v["mean"]), "ci95": _num(v["ci95"]), "n": v["n"]}
+                    for k, v in pooled.items()},
+        "segments_per_map": dict(sorted(per_map.items())),
+        "dataset": {"root": str(reader.root), "dataset_id": reader.dataset_id},
+        "seconds": round(time.perf_counter() - t0, 2),
+        "expert": "scripted driver on CARLA towns",
+    }
+
+
+def _num(x) -> float | None:
+    return None if x is None or (isinstance(x, float) and math.isnan(x)) else round(float(x), 4)
+
+
+def table_row(report: dict) -> str:
+    cells = []
+    for k in TABLE_METRICS:
+        m = report["metrics"][REPORT_NAMES.get(k, k)]
+        cells.append("n/a" if m["mean"] is None else f"{m['mean']:.2f} ± {(m['ci95'] or 0.0):.2f}")
+    return f"| {report['policy']} | " + " | ".join(cells) + " |"
+
+
+TABLE_HEADER = ("| method | success % | route failure % | collision % | off-road % | route progress ratio % |\n"
+                "|---|---:|---:|---:|---:|---:|")
+
+
+def write_report(report: dict, out: Path, command: str) -> tuple[Path, Path]:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    report = {**report, "command": command}
+    json_path, md_path = out.with_suffix(".json"), out.with_suffix(".md")
+    json_path.write_text(json.dumps(report, indent=2) + "\n")
+    md = (f"# {report['policy']} on the {report['test_set']} test set, {report['route']} route\n\n"
+          f"Command: `{command}`  \nDataset: `{report['dataset']['dataset_id']}` ({report['n_segments']} segments; "
+          f"expert = {report['expert']}); mean ± 95 % CI (normal approximation).\n\n"
+          f"{TABLE_HEADER}\n{table_row(report)}\n\n"
+          f"ADE {report['metrics'].get('ade', {}).get('mean')} m, FDE {report['metrics'].get('fde', {}).get('mean')} m; "
+          f"segments per map: {report['segments_per_map']}.\n")
+    md_path.write_text(md)
+    return json_path, md_path
