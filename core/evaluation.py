@@ -57,7 +57,8 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
         cases = [c for c in cases if reader[c.index].alternative_routes]
     if not cases:
         raise PlannerError(f"test set {test_set!r} is empty in {reader.root}")
-    rows, per_map = [], {}
+    rows = []
+    per_map: dict[str, int] = {}
     for case in cases:
         seg = reader[case.index]
         goal = goal_route(seg, route)
@@ -105,7 +106,8 @@ def write_report(report: dict, out: Path, command: str) -> tuple[Path, Path]:
           f"Command: `{command}`  \nDataset: `{report['dataset']['dataset_id']}` ({report['n_segments']} segments; "
           f"expert = {report['expert']}); mean ± 95 % CI (normal approximation).\n\n"
           f"{TABLE_HEADER}\n{table_row(report)}\n\n"
-          f"ADE {report['metrics'].get('ade', {}).get('mean')} m, FDE {report['metrics'].get('fde', {}).get('mean')} m; "
+          f"ADE {report['metrics'].get('ade', {}).get('mean')} m, "
+          f"FDE {report['metrics'].get('fde', {}).get('mean')} m; "
           f"segments per map: {report['segments_per_map']}.\n")
     md_path.write_text(md)
     return json_path, md_path
