@@ -355,6 +355,7 @@ def _configure_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--route", choices=("logged", "novel"), default="logged", help="goal route (default logged)")
     p.add_argument("--limit", type=_positive_int, metavar="N", help="at most N segments (seeded random draw)")
     p.add_argument("--seed", type=int, default=0, help="seed of the draw (default 0)")
+    p.add_argument("--workers", type=_positive_int, default=1, metavar="N", help="scoring processes (default 1)")
     p.add_argument("--out", type=Path, metavar="reports/NAME", help="write NAME.json and NAME.md")
 
 
@@ -365,7 +366,7 @@ def _run_eval(args: argparse.Namespace) -> int:
     from core.evaluation import TABLE_HEADER, evaluate, table_row, write_report
 
     report = evaluate(DatasetReader(args.data), args.policy, args.test_set, route=args.route, limit=args.limit,
-                      seed=args.seed)
+                      seed=args.seed, workers=args.workers)
     print(f"{args.policy} on {args.test_set} ({args.route} route), {report['n_segments']} segments, "
           f"{report['seconds']:.1f} s")
     print(TABLE_HEADER)

@@ -43,9 +43,27 @@ def _map_context(map_id: str) -> tuple[LaneGraph, LaneIndex]:
     return LaneGraph(road_map), LaneIndex(road_map)
 
 
+def _score(reader: DatasetReader, policy: Policy, route: str, cases: list[TestCase]) -> tuple[list, dict[str, int]]:
+    rows = []
+    per_map: dict[str, int] = {}
+    for case in cases:
+        seg = reader[case.index]
+        goal = goal_route(seg, route)
+        graph, index = _map_context(seg.map_id)
+        rows.append(evaluate_segment(policy(seg, goal), seg, graph, index, route=goal))
+        per_map[seg.map_id] = per_map.get(seg.map_id, 0) + 1
+    return rows, per_map
+
+
+def _score_chunk(root: str, policy_name: str, route: str, cases: list[TestCase]) -> tuple[list, dict[str, int]]:
+    """Worker-process entry: built-in policies only (they are importable by name)."""
+    return _score(DatasetReader(root), POLICIES[policy_name], route, cases)
+
+
 def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str = "logged",
-             limit: int | None = None, seed: int = 0, policy: Policy | None = None) -> dict:
-    """Score ``policy`` (or the named built-in) on ``test_set``; returns the report dict."""
+             limit: int | None = None, seed: int = 0, policy: Policy | None = None, workers: int = 1) -> dict:
+    """Score ``policy`` (or the named built-in) on ``test_set``; returns the report dict. ``workers`` > 1
+    scores built-in policies in that many processes (order-independent: the pooled numbers are the same)."""
     if policy is None:
         if policy_name not in POLICIES:
             raise PlannerError(f"unknown policy {policy_name!r}; built in: {', '.join(POLICIES)} "
@@ -57,15 +75,20 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
         cases = [c for c in cases if reader[c.index].alternative_routes]
     if not cases:
         raise PlannerError(f"test set {test_set!r} is empty in {reader.root}")
-    rows = []
-    per_map: dict[str, int] = {}
-    for case in cases:
-        seg = reader[case.index]
-        goal = goal_route(seg, route)
-        graph, index = _map_context(seg.map_id)
-        result = evaluate_segment(policy(seg, goal), seg, graph, index, route=goal)
-        rows.append(result)
-        per_map[seg.map_id] = per_map.get(seg.map_id, 0) + 1
+    if workers > 1 and policy_name in POLICIES:
+        from concurrent.futures import ProcessPoolExecutor
+
+        chunks = [cases[k::workers] for k in range(workers)]
+        with ProcessPoolExecutor(workers) as pool:
+            parts = list(pool.map(_score_chunk, [str(reader.root)] * workers, [policy_name] * workers,
+                                  [route] * workers, chunks))
+        rows = [r for part in parts for r in part[0]]
+        per_map: dict[str, int] = {}
+        for part in parts:
+            for k, v in part[1].items():
+                per_map[k] = per_map.get(k, 0) + v
+    else:
+        rows, per_map = _score(reader, policy, route, cases)
     pooled = aggregate(rows)
     return {
         "policy": policy_name,

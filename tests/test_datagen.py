@@ -106,3 +106,14 @@ def test_cli_gen_data_small_with_ray_then_eval_playback(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "cli.main", "eval", "--policy", "nonsense", "--data", str(out),
                           "--test-set", "unbiased"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "unknown policy" in bad.stderr
+
+
+def test_eval_in_parallel_pools_the_same_numbers(tmp_path):
+    from core.evaluation import evaluate
+
+    cfg = dataclasses.replace(TINY, runs_per_town={"synthetic_grid": 10})
+    generate(cfg, tmp_path, workers=1)
+    reader = DatasetReader(tmp_path)
+    one = evaluate(reader, "playback", "unbiased", workers=1)
+    two = evaluate(reader, "playback", "unbiased", workers=2)
+    assert one["metrics"] == two["metrics"] and one["n_segments"] == two["n_segments"] > 0
