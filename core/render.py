@@ -17,11 +17,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from core.geometry import interpolate_polyline
+from core.scene import CURRENT_STEP, DT_S
 
 if TYPE_CHECKING:
     from core.maps.types import RoadMap
+    from core.metrics.closed_loop import SegmentChecks
     from core.routing.lane_graph import LaneGraph
     from core.routing.router import Route
+    from core.scene import Segment
 
 # Colours are part of the contract with tests/test_render.py (it looks for the best route's colour).
 LANE_FACE = "#d2d2d2"
@@ -183,3 +186,317 @@ def _stop_line_legend(road_map: RoadMap) -> list:
     present = {s.kind for s in road_map.stop_lines}
     return [Line2D([], [], color=c, linewidth=2, label=STOP_LINE_LABELS[k])
             for k, c in STOP_LINE_COLORS.items() if k in present]
+
+
+# ---------------------------------------------------------------------------------------------- segments
+# Colours of the segment figure (tests/test_render_segment.py looks for the AV's colour).
+AV_COLOR = "#ff6f00"
+AV_EDGE = "#7a2e00"
+AGENT_TYPE_COLORS = {0: "#5b84b1", 1: "#8e6c2f", 2: "#7b3294"}       # AGENT_VEHICLE, _CYCLIST, _PEDESTRIAN
+AGENT_TYPE_LABELS = {0: "vehicle", 1: "cyclist", 2: "pedestrian"}
+AGENT_EDGE = "#1f2f40"
+LIGHT_STATE_COLORS = {0: "#9e9e9e", 1: "#e31a1c", 2: "#ffc400", 3: "#1fa83a"}  # LIGHT_UNKNOWN, _RED, ...
+LIGHT_STATE_LABELS = {0: "light unknown", 1: "light red", 2: "light yellow", 3: "light green"}
+FAILURE_COLOR = "#d00000"
+FAILURE_KINDS = (("collision", "collision_steps"), ("off-road", "offroad_steps"),
+                 ("route failure", "route_failure_steps"))
+SEGMENT_VIEW_M = 60.0                # half the side of the auto view window
+SEGMENT_VIEW_MARGIN_M = 15.0         # around the AV's whole trajectory when it is longer than the window
+SEGMENT_FIGSIZE_IN = (8.0, 9.0)
+SEGMENT_AXES_RECT = (0.08, 0.15, 0.9, 0.77)      # figure fraction; the legend lives below, the title above
+
+
+def render_segment(
+    segment: Segment,
+    out_path: str | Path,
+    step: int | None = None,
+    rollout: Segment | None = None,
+    checks: SegmentChecks | None = None,
+    view_m: float = SEGMENT_VIEW_M,
+    view: tuple[float, float, float, float] | None = None,
+    dpi: int = 120,
+    road_map: RoadMap | None = None,
+) -> Path:
+    """Draw one segment at ``step`` (default ``CURRENT_STEP``) to a PNG; returns the path written.
+
+    Static layers: the lanes in view (``draw_map``), every agent's past (steps ``0..CURRENT_STEP``, faded)
+    and logged future (dashed), the rollout's futures where they differ from the log (solid), the AV's
+    logged route and the alternatives (legend), and the first failure of each kind (red X, listed in the
+    title). Dynamic layers (what ``render_segment_gif`` updates per frame): every valid agent's box at
+    ``step`` with a heading tick and its id (the AV in ``AV_COLOR``, labelled "AV"), the traffic lights'
+    states at ``step`` on their stop lines, the step/time text.
+
+    rollout: ``segment`` with simulated futures (see ``core.metrics.closed_loop.segment_checks``); its
+    states are the ones drawn, the segment's are the log. checks: per-step failures; computed from
+    ``rollout`` against ``segment`` when not given (none without a rollout; pass ``rollout=segment`` to
+    check the log itself). view: ``(xmin, ymin, xmax, ymax)`` m; default a square of half side ``view_m``
+    (at least the AV's whole trajectory plus a margin) centred on the AV's trajectory.
+    road_map: the segment's map (default ``load_map(segment.map_id)``).
+    """
+    fig = _SegmentFigure(segment, rollout=rollout, checks=checks, view_m=view_m, view=view, road_map=road_map)
+    fig.set_step(CURRENT_STEP if step is None else step)
+    out_path = Path(out_path)
+    fig.figure.savefig(out_path, dpi=dpi, format="png")
+    return out_path
+
+
+def render_segment_gif(
+    segment: Segment,
+    out_path: str | Path,
+    every: int = 3,
+    rollout: Segment | None = None,
+    checks: SegmentChecks | None = None,
+    view_m: float = SEGMENT_VIEW_M,
+    view: tuple[float, float, float, float] | None = None,
+    dpi: int = 72,
+    fps: int | None = None,
+    road_map: RoadMap | None = None,
+) -> Path:
+    """An animated GIF of steps ``0, every, 2 every, ..`` of the segment (same layers as ``render_segment``).
+
+    The figure and its static layers are built once; per frame only the boxes, heading ticks, id labels,
+    light markers and time text change (``matplotlib.animation.PillowWriter``). fps: default about real
+    time (``round(1 / (every * DT_S))``, at least 1). Returns the path written.
+    """
+    from matplotlib.animation import PillowWriter
+
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
+    fig = _SegmentFigure(segment, rollout=rollout, checks=checks, view_m=view_m, view=view, road_map=road_map)
+    out_path = Path(out_path)
+    writer = PillowWriter(fps=fps if fps is not None else max(1, round(1.0 / (every * DT_S))))
+    with writer.saving(fig.figure, str(out_path), dpi):
+        for k in range(0, segment.agents.num_steps, every):
+            fig.set_step(k)
+            writer.grab_frame()
+    return out_path
+
+
+def first_failures(checks: SegmentChecks, num_steps: int) -> list[tuple[str, int, np.ndarray]]:
+    """``(kind, segment step, AV position (2,))`` of the first failing step of each kind in ``checks``
+    (its arrays start at ``num_steps - len(checks.ego_boxes)``)."""
+    start = num_steps - len(checks.ego_boxes)
+    out = []
+    for kind, attr in FAILURE_KINDS:
+        failing = np.flatnonzero(getattr(checks, attr))
+        if len(failing):
+            k = int(failing[0])
+            out.append((kind, start + k, np.asarray(checks.ego_boxes[k, :2], dtype=np.float64)))
+    return out
+
+
+def segment_view(segment: Segment, view_m: float = SEGMENT_VIEW_M,
+                 rollout: Segment | None = None) -> tuple[float, float, float, float]:
+    """The auto view: a square of half side ``view_m`` centred on the AV's trajectory (log and rollout),
+    grown to hold all of it plus ``SEGMENT_VIEW_MARGIN_M``."""
+    pts = [seg.agents.xy[seg.ego_index][seg.agents.valid[seg.ego_index]]
+           for seg in (segment, rollout) if seg is not None]
+    xy = np.concatenate(pts)
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    c = (lo + hi) / 2
+    half = max(view_m, float(np.max(hi - lo)) / 2 + SEGMENT_VIEW_MARGIN_M)
+    return float(c[0] - half), float(c[1] - half), float(c[0] + half), float(c[1] + half)
+
+
+def _valid_runs(xy: np.ndarray, valid: np.ndarray) -> list[np.ndarray]:
+    """The stretches of consecutive valid steps of one agent with at least two points."""
+    idx = np.flatnonzero(valid)
+    if len(idx) < 2:
+        return []
+    breaks = np.flatnonzero(np.diff(idx) > 1) + 1
+    return [xy[r] for r in np.split(idx, breaks) if len(r) >= 2]
+
+
+def _map_in_view(road_map: RoadMap, view: tuple[float, float, float, float], margin_m: float = 10.0) -> RoadMap:
+    """The lanes (and stop lines) whose bounds reach into ``view``: a town has hundreds, a view a few dozen."""
+    from dataclasses import replace
+
+    xmin, ymin, xmax, ymax = view[0] - margin_m, view[1] - margin_m, view[2] + margin_m, view[3] + margin_m
+    lanes = {}
+    for lid, lane in road_map.lanes.items():
+        pts = lane.polygon
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        if lo[0] <= xmax and hi[0] >= xmin and lo[1] <= ymax and hi[1] >= ymin:
+            lanes[lid] = lane
+    stops = tuple(s for s in road_map.stop_lines if xmin <= s.x <= xmax and ymin <= s.y <= ymax)
+    return replace(road_map, lanes=lanes, stop_lines=stops)
+
+
+class _SegmentFigure:
+    """One figure for one segment: static layers built once, ``set_step`` moves the dynamic artists."""
+
+    def __init__(self, segment: Segment, rollout: Segment | None, checks: SegmentChecks | None,
+                 view_m: float, view: tuple[float, float, float, float] | None, road_map: RoadMap | None):
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.collections import LineCollection, PolyCollection
+        from matplotlib.figure import Figure
+
+        from core.maps import load_map
+
+        segment.validate()
+        if rollout is not None and rollout.agents.x.shape != segment.agents.x.shape:
+            raise ValueError(f"rollout {rollout.agents.x.shape} and segment {segment.agents.x.shape} differ in shape")
+        if road_map is None:
+            road_map = load_map(segment.map_id)
+        if road_map.map_id != segment.map_id:
+            raise ValueError(f"road map {road_map.map_id!r} is not the segment's map {segment.map_id!r}")
+        if checks is None and rollout is not None:
+            from core.evaluation import _map_context
+            from core.metrics.closed_loop import segment_checks
+
+            graph, index = _map_context(segment.map_id)
+            checks = segment_checks(rollout, segment, graph, index)
+        if view is None:
+            view = segment_view(segment, view_m, rollout)
+        if not (view[0] < view[2] and view[1] < view[3]):
+            raise ValueError(f"view needs xmin < xmax and ymin < ymax, got {view}")
+        self.segment = segment
+        self.scene = rollout if rollout is not None else segment            # the states drawn
+        agents = self.scene.agents
+        ego = self.scene.ego_index
+        self.num_steps = agents.num_steps
+
+        self.figure = fig = Figure(figsize=SEGMENT_FIGSIZE_IN, facecolor="white")
+        FigureCanvasAgg(fig)
+        ax = fig.add_axes(SEGMENT_AXES_RECT)
+        ax.set_facecolor(BACKGROUND)
+        ax.set_xlim(view[0], view[2])
+        ax.set_ylim(view[1], view[3])
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_xlabel("x [m]", fontsize=8)
+        ax.set_ylabel("y [m]", fontsize=8)
+        ax.tick_params(labelsize=7)
+        local_map = _map_in_view(road_map, view)
+        draw_map(ax, local_map)
+
+        # Routes: the logged one on top of the alternatives.
+        routes = [("logged route", segment.logged_route, BEST_ROUTE_COLOR)]
+        routes += [(f"alternative {i + 1}", r, ALTERNATIVE_COLORS[i % len(ALTERNATIVE_COLORS)])
+                   for i, r in enumerate(segment.alternative_routes)]
+        for i, (label, r, color) in reversed(list(enumerate(routes))):
+            ax.plot(r.polyline[:, 0], r.polyline[:, 1], color=color, linewidth=2.6 if i == 0 else 1.8,
+                    alpha=0.55, solid_capstyle="round", zorder=2.0 - 0.01 * i, label=label)
+
+        # Trajectories: one LineCollection per style for all agents.
+        colors = [AV_COLOR if a == ego else AGENT_TYPE_COLORS.get(int(t), AGENT_TYPE_COLORS[0])
+                  for a, t in enumerate(self.scene.agent_type)]
+        self.colors = colors
+        log = segment.agents
+        xy_log, xy_scene = log.xy, agents.xy
+        hist = slice(0, CURRENT_STEP + 1)
+        fut = slice(CURRENT_STEP, self.num_steps)
+        layers: list[tuple[np.ndarray, np.ndarray, dict[str, Any]]] = [
+            (xy_scene[:, hist], agents.valid[:, hist], {"alpha": 0.35, "linestyles": "solid", "zorder": 2.2}),
+            (xy_log[:, fut], log.valid[:, fut], {"alpha": 0.75, "linestyles": (0, (3, 2)), "zorder": 2.3}),
+        ]
+        if rollout is not None:
+            changed = np.any((np.abs(xy_scene - xy_log).max(axis=-1) > 1e-3) | (agents.valid != log.valid), axis=1)
+            mask = agents.valid[:, fut] & changed[:, None]
+            layers.append((xy_scene[:, fut], mask, {"alpha": 0.9, "linestyles": "solid", "zorder": 2.4}))
+        for xy, valid, style in layers:
+            segs, cols, widths = [], [], []
+            for a in range(agents.num_agents):
+                runs = _valid_runs(xy[a], valid[a])
+                segs += runs
+                cols += [colors[a]] * len(runs)
+                widths += [(2.0 if a == ego else 1.0)] * len(runs)
+            if segs:
+                ax.add_collection(LineCollection(segs, colors=cols, linewidths=widths, capstyle="round", **style))
+
+        # Dynamic: boxes, heading ticks, labels, lights, time.
+        self.boxes = PolyCollection([], linewidths=0.6, zorder=5)
+        self.ticks = LineCollection([], colors="#111111", linewidths=0.9, zorder=5.1)
+        ax.add_collection(self.boxes)
+        ax.add_collection(self.ticks)
+        self.labels = [ax.text(0.0, 0.0, "AV" if a == ego else str(int(i)), fontsize=6 if a == ego else 5,
+                               fontweight="bold" if a == ego else "normal", ha="center", va="bottom",
+                               color="#000000", zorder=6, clip_on=True, visible=False)
+                       for a, i in enumerate(self.scene.agent_ids)]
+        lights = road_map.lights
+        shown = [k for k, lid in enumerate(segment.light_ids) if int(lid) in lights]
+        self.light_rows = np.array(shown, dtype=np.int64)
+        stops = [lights[int(segment.light_ids[k])] for k in shown]
+        light_segs = []
+        for sl in stops:
+            across = np.array([-np.sin(sl.heading), np.cos(sl.heading)]) * sl.width_m / 2
+            c = np.array([sl.x, sl.y])
+            light_segs.append(np.stack([c - across, c + across]))
+        self.light_lines = LineCollection(light_segs, linewidths=3.0, capstyle="butt", zorder=4.0)
+        ax.add_collection(self.light_lines)
+        centres = np.array([[s.x, s.y] for s in stops]).reshape(-1, 2)
+        self.light_dots = ax.scatter(centres[:, 0], centres[:, 1], s=22, edgecolors="#222222", linewidths=0.6,
+                                     zorder=4.1)
+        self.time_text = ax.text(0.01, 0.99, "", transform=ax.transAxes, ha="left", va="top", fontsize=8,
+                                 zorder=7, bbox={"boxstyle": "round,pad=0.3", "facecolor": "white", "alpha": 0.85,
+                                                 "edgecolor": "#999999"})
+
+        # Failures: the first step of each kind, at the AV's position then.
+        self.failures = first_failures(checks, self.num_steps) if checks is not None else []
+        for kind, k, p in self.failures:
+            ax.plot(p[0], p[1], marker="X", markersize=13, markerfacecolor=FAILURE_COLOR, markeredgecolor="white",
+                    markeredgewidth=1.0, linestyle="none", zorder=8)
+            ax.annotate(f"{kind} @ {k}", (p[0], p[1]), xytext=(7, -9), textcoords="offset points", fontsize=7,
+                        color=FAILURE_COLOR, fontweight="bold", zorder=8, annotation_clip=True)
+
+        title = f"{segment.segment_id}  ({segment.map_id}, {agents.num_agents} agents)"
+        if checks is not None:
+            listed = "; ".join(f"{kind} @ step {k} ({(k - CURRENT_STEP) * DT_S:+.2f} s)"
+                               for kind, k, _ in self.failures)
+            title += "\n" + (f"failures: {listed}" if listed else "checks: no collision, off-road or route failure")
+        ax.set_title(title, fontsize=9, color=FAILURE_COLOR if self.failures else "#000000")
+        fig.legend(handles=self._legend_handles(ax, rollout is not None), loc="lower center", ncol=4, fontsize=7,
+                   frameon=False, bbox_to_anchor=(0.5, 0.0))
+
+    def _legend_handles(self, ax: Any, with_rollout: bool) -> list:
+        from matplotlib.lines import Line2D
+        from matplotlib.patches import Patch
+
+        handles = list(ax.get_legend_handles_labels()[0])
+        handles.append(Patch(facecolor=AV_COLOR, edgecolor=AV_EDGE, label="AV"))
+        types = {int(t) for a, t in enumerate(self.scene.agent_type) if a != self.scene.ego_index}
+        handles += [Patch(facecolor=AGENT_TYPE_COLORS[t], edgecolor=AGENT_EDGE, label=AGENT_TYPE_LABELS[t])
+                    for t in sorted(types) if t in AGENT_TYPE_COLORS]
+        handles.append(Line2D([], [], color="#555555", alpha=0.45, linewidth=1.5, label="past"))
+        handles.append(Line2D([], [], color="#555555", linestyle=(0, (3, 2)), linewidth=1.2, label="logged future"))
+        if with_rollout:
+            handles.append(Line2D([], [], color="#555555", linewidth=1.5, label="rollout future"))
+        states = {int(s) for s in np.unique(self.segment.light_states[self.light_rows])}
+        handles += [Line2D([], [], color=LIGHT_STATE_COLORS[s], marker="o", markeredgecolor="#222222", linewidth=3,
+                           label=LIGHT_STATE_LABELS[s]) for s in sorted(states) if s in LIGHT_STATE_COLORS]
+        if self.failures:
+            handles.append(Line2D([], [], marker="X", markersize=9, markerfacecolor=FAILURE_COLOR,
+                                  markeredgecolor="white", linestyle="none", label="first failure"))
+        return handles
+
+    def set_step(self, step: int) -> None:
+        """Move the boxes, ticks, labels, light colours and time text to ``step``."""
+        from core.geometry import box_corners
+
+        if not 0 <= step < self.num_steps:
+            raise ValueError(f"step must be in [0, {self.num_steps - 1}], got {step}")
+        agents = self.scene.agents
+        ego = self.scene.ego_index
+        valid = np.flatnonzero(agents.valid[:, step])
+        # The AV last, so it is drawn on top of anything it overlaps.
+        valid = np.concatenate([valid[valid != ego], valid[valid == ego]])
+        boxes = agents.boxes()[valid, step].astype(np.float64)                    # (V, 5)
+        self.boxes.set_verts(list(box_corners(boxes)))
+        self.boxes.set_facecolor([self.colors[a] for a in valid])
+        self.boxes.set_edgecolor([AV_EDGE if a == ego else AGENT_EDGE for a in valid])
+        length, h = boxes[:, 2], boxes[:, 4]
+        u = np.stack([np.cos(h), np.sin(h)], axis=1)
+        centre = boxes[:, :2]
+        self.ticks.set_segments(list(np.stack([centre, centre + u * (length / 2)[:, None]], axis=1)))
+        shown = set(valid.tolist())
+        for a, label in enumerate(self.labels):
+            label.set_visible(a in shown)
+            if a in shown:
+                label.set_position((float(agents.x[a, step]),
+                                    float(agents.y[a, step] + 0.5 * max(agents.length[a, step], agents.width[a, step])
+                                          + 0.4)))
+        if len(self.light_rows):
+            states = self.segment.light_states[self.light_rows, step]
+            cols = [LIGHT_STATE_COLORS.get(int(s), LIGHT_STATE_COLORS[0]) for s in states]
+            self.light_lines.set_colors(cols)
+            self.light_dots.set_facecolor(cols)
+        self.time_text.set_text(f"step {step}/{self.num_steps - 1}   t = {(step - CURRENT_STEP) * DT_S:+.2f} s")

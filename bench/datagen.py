@@ -1,0 +1,545 @@
+"""Benchmark expert-demonstration generation (``planner gen-data``) on this machine.
+
+    python bench/datagen.py --out bench/results/datagen.json [--episodes N] [--workers 2]
+
+(a) Single process, per town: episodes of the ``full`` config's ``EpisodeConfig`` (the agent count drawn per
+    episode from the config's density exactly as ``generate_unit`` does, seeds from ``CONFIGS["full"].units()``).
+    The body of ``run_episode`` is run piece by piece with ``time.perf_counter`` around each call: scenario
+    spawn (agents' routes + paths), ``Simulator.run``, trajectory/light extraction, per-segment work split into
+    the router's alternatives (``Router.routes``, timed through a wrapper on the router instance) and the rest
+    (``remaining_route``, ``road_route``, ``Segment`` packing), then ``write_shard`` into a temporary dir.
+    Each town's router (map load, lane graph, landmarks) is built and warmed up (one short episode, numba
+    kernels loaded) first; that is reported separately and is not in the per-episode numbers. The first
+    episode is also re-run through ``run_episode`` and must give the same segment ids.
+(b) Simulator cost per step vs number of agents on Town03: ``Simulator.step`` timed per call.
+(c) End to end: ``generate()`` with a small config (``--episodes-e2e`` episodes across 4 towns, the full
+    config's episode settings) into a temporary dir, once with 1 worker (inline) and once with ``--workers``
+    (Ray), each in a fresh subprocess so both start cold (routers built, Ray started inside the timing, as in
+    ``planner gen-data``). Speed-up = 1-worker wall / N-worker wall (same segments).
+(d) Disk bytes per 10k segments, from the shards (c) wrote (manifest ``bytes_on_disk`` and ``du``-style sizes).
+Plus the full dataset run (``data/full/manifest.json``, ``data/full.log``) when it exists.
+
+Writes the JSON to ``--out`` and the markdown next to it (same stem, ``.md``); prints the markdown.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as dt
+import importlib.metadata
+import json
+import os
+import platform
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+DEFAULT_TOWNS = ("carla_Town01", "carla_Town02", "carla_Town03", "carla_Town04", "carla_Town06", "carla_Town07",
+                 "carla_Town10HD")
+AGENT_COUNTS = (8, 16, 24, 32)
+E2E_TOWNS = ("carla_Town01", "carla_Town03", "carla_Town04", "carla_Town10HD")
+
+
+def machine_info() -> dict:
+    def version(pkg: str) -> str | None:
+        try:
+            return importlib.metadata.version(pkg)
+        except importlib.metadata.PackageNotFoundError:
+            return None
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                                cwd=REPO).stdout.strip()
+        dirty = bool(subprocess.run(["git", "status", "--porcelain"], capture_output=True, text=True,
+                                    cwd=REPO).stdout.strip())
+    except (OSError, subprocess.CalledProcessError):
+        commit, dirty = None, None
+    return {
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "processor": platform.processor() or None,
+        "cpu_count": os.cpu_count(),
+        "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "loadavg_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "numba": version("numba"),
+        "ray": version("ray"),
+        "git_commit": commit,
+        "git_dirty": dirty,
+    }
+
+
+# ------------------------------------------------------------------------------------------ (a) per town
+
+
+class _TimedRoutes:
+    """Wraps ``router.routes`` on one router instance, summing the time spent in it."""
+
+    def __init__(self, fn):
+        self.fn = fn
+        self.seconds = 0.0
+        self.calls = 0
+
+    def __call__(self, *args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return self.fn(*args, **kwargs)
+        finally:
+            self.seconds += time.perf_counter() - t0
+            self.calls += 1
+
+
+def timed_episode(map_id: str, seed: int, cfg, shards_dir: Path, unit_id: str) -> tuple[dict, list]:
+    """``run_episode`` + ``write_shard``, step by step (same calls, same order), with a timer around each."""
+    from core.data.episodes import _segment, router_for_map
+    from core.data.storage import shard_name_for_unit, write_shard
+    from core.scene import SEGMENT_STEPS
+    from core.sim.scenario import ScenarioConfig, spawn_scenario
+
+    router = router_for_map(map_id)
+    wrapper = _TimedRoutes(router.routes)
+    router.routes = wrapper                                   # instance attribute shadows the method
+    try:
+        t_start = time.perf_counter()
+        rng = np.random.default_rng(seed)
+        scenario = spawn_scenario(router, rng, ScenarioConfig(num_agents=cfg.num_agents), seed=seed)
+        t_spawn = time.perf_counter()
+        sim = scenario.sim
+        sim.run(cfg.num_steps)
+        t_sim = time.perf_counter()
+        traj = sim.trajectories()
+        lights = sim.light_states()
+        t_extract = time.perf_counter()
+        run_id = f"{map_id}-s{seed}"
+        segments = []
+        candidates = 0
+        for t0 in range(0, traj.num_steps - SEGMENT_STEPS + 1, cfg.window_stride):
+            window = traj.steps(t0, t0 + SEGMENT_STEPS)
+            fully = window.valid.all(axis=1)
+            egos = rng.permutation(np.flatnonzero(fully))[: cfg.egos_per_window]
+            for ego in sorted(egos.tolist()):
+                candidates += 1
+                seg = _segment(router, scenario.routes[ego], window, lights[:, t0:t0 + SEGMENT_STEPS], ego,
+                               sim.lights.light_ids, run_id, seed, t0, fully, cfg)
+                if seg is not None:
+                    segments.append(seg)
+        t_segments = time.perf_counter()
+        info = write_shard(shards_dir, segments, shard_name_for_unit(unit_id), "train", unit_id=unit_id)
+        t_write = time.perf_counter()
+    finally:
+        del router.routes
+    alternatives_s = wrapper.seconds
+    row = {
+        "map_id": map_id, "seed": seed, "num_agents_requested": cfg.num_agents,
+        "num_agents": int(sim.num_agents), "segments": len(segments), "ego_candidates": candidates,
+        "router_routes_calls": wrapper.calls, "shard_bytes": int(info.bytes),
+        "seconds": {
+            "spawn": t_spawn - t_start,
+            "simulate": t_sim - t_spawn,
+            "trajectories": t_extract - t_sim,
+            "alternatives": alternatives_s,
+            "segment_other": (t_segments - t_extract) - alternatives_s,
+            "write_shard": t_write - t_segments,
+            "total": t_write - t_start,
+        },
+        "sim_ms_per_step": 1e3 * (t_sim - t_spawn) / cfg.num_steps,
+    }
+    return row, segments
+
+
+def bench_towns(towns: list[str], episodes: int, tmp: Path) -> dict:
+    from core.data.episodes import EpisodeConfig, router_for_map, run_episode
+    from core.data.generate import CONFIGS
+    from core.scene import SEGMENT_STEPS
+
+    full = CONFIGS["full"]
+    units = full.units()
+    out = []
+    checked = False
+    for map_id in towns:
+        town_units = [u for u in units if u[1] == map_id]
+        if not town_units:
+            town_units = [(f"{map_id}-run{k:05d}", map_id, 1000 + k, "train") for k in range(episodes)]
+        t0 = time.perf_counter()
+        router_for_map(map_id)
+        t_build = time.perf_counter() - t0
+        t0 = time.perf_counter()                      # warm-up: one short episode (numba, first-touch)
+        run_episode(map_id, 12345, dataclasses.replace(full.episode, num_agents=8, num_steps=SEGMENT_STEPS,
+                                                       egos_per_window=2))
+        t_warm = time.perf_counter() - t0
+        rows = []
+        for unit_id, _, seed, _ in town_units[:episodes]:
+            num_agents = int(np.random.default_rng(seed).integers(full.density[0], full.density[1] + 1))
+            cfg = EpisodeConfig(**{**dataclasses.asdict(full.episode), "num_agents": num_agents})
+            row, segs = timed_episode(map_id, seed, cfg, tmp / "a_shards", unit_id)
+            if not checked:                           # the instrumented copy must match run_episode
+                ref = run_episode(map_id, seed, cfg)
+                row["matches_run_episode"] = [s.segment_id for s in ref] == [s.segment_id for s in segs]
+                if not row["matches_run_episode"]:
+                    raise RuntimeError(f"instrumented episode differs from run_episode on {map_id} seed {seed}")
+                checked = True
+            rows.append(row)
+            print(f"  {map_id} seed {seed}: {row['num_agents']} agents, {row['segments']} segments, "
+                  f"{row['seconds']['total']:.2f} s", file=sys.stderr, flush=True)
+        out.append({"map_id": map_id, "router_build_s": t_build, "warmup_episode_s": t_warm,
+                    "episodes": rows, "summary": _summarize(rows)})
+    return {"towns": out, "all": _summarize([r for t in out for r in t["episodes"]])}
+
+
+def _summarize(rows: list[dict]) -> dict:
+    n = len(rows)
+    tot = {k: float(sum(r["seconds"][k] for r in rows)) for k in rows[0]["seconds"]}
+    segs = sum(r["segments"] for r in rows)
+    return {
+        "episodes": n,
+        "mean_agents": sum(r["num_agents"] for r in rows) / n,
+        "s_per_episode": tot["total"] / n,
+        "segments_per_episode": segs / n,
+        "segments_per_s": segs / tot["total"],
+        "segments_per_s_without_write": segs / (tot["total"] - tot["write_shard"]),
+        "sim_ms_per_step": float(np.mean([r["sim_ms_per_step"] for r in rows])),
+        "seconds_total": tot,
+        "fraction": {k: v / tot["total"] for k, v in tot.items() if k != "total"},
+        "shard_bytes_per_segment": sum(r["shard_bytes"] for r in rows) / max(segs, 1),
+    }
+
+
+# ------------------------------------------------------------------------------------------ (b) scaling
+
+
+def bench_scaling(map_id: str, counts: tuple[int, ...], steps: int, seeds: int) -> dict:
+    from core.data.episodes import router_for_map
+    from core.sim.scenario import ScenarioConfig, spawn_scenario
+
+    router = router_for_map(map_id)
+    rows = []
+    for n in counts:
+        times, agents = [], []
+        for k in range(seeds):
+            seed = 7000 + 31 * n + k
+            sc = spawn_scenario(router, np.random.default_rng(seed), ScenarioConfig(num_agents=n), seed=seed)
+            sim = sc.sim
+            agents.append(sim.num_agents)
+            sim.step()                                 # first step off the clock
+            for _ in range(steps):
+                t0 = time.perf_counter()
+                sim.step()
+                times.append(time.perf_counter() - t0)
+        ms = np.array(times) * 1e3
+        mean_agents = float(np.mean(agents))
+        rows.append({"agents_requested": n, "agents": mean_agents, "steps_timed": len(ms),
+                     "mean_ms": float(ms.mean()), "p50_ms": float(np.median(ms)),
+                     "p90_ms": float(np.percentile(ms, 90)), "us_per_agent_step": 1e3 * float(ms.mean()) / mean_agents})
+    a = np.log([r["agents"] for r in rows])
+    t = np.log([r["mean_ms"] for r in rows])
+    slope = float(np.polyfit(a, t, 1)[0]) if len(rows) > 1 else None
+    return {"map_id": map_id, "steps_per_seed": steps, "seeds": seeds, "rows": rows,
+            "loglog_slope_ms_vs_agents": slope}
+
+
+# ------------------------------------------------------------------------------------------ (c)/(d) end to end
+
+
+def e2e_config(episodes: int):
+    from core.data.generate import CONFIGS, GenConfig
+
+    full = CONFIGS["full"]
+    per = [episodes // len(E2E_TOWNS) + (1 if i < episodes % len(E2E_TOWNS) else 0) for i in range(len(E2E_TOWNS))]
+    return GenConfig("bench", {m: k for m, k in zip(E2E_TOWNS, per, strict=True) if k}, full.episode,
+                     full.density, seed=0)
+
+
+def _child_generate(out: Path, workers: int, episodes: int) -> None:
+    """Runs in a fresh process: generate() and print timing JSON on the last line."""
+    from core.data.generate import generate
+
+    config = e2e_config(episodes)
+    t0 = time.perf_counter()
+    manifest = generate(config, out, workers=workers)
+    wall = time.perf_counter() - t0
+    print(json.dumps({"generate_wall_s": wall, "num_segments": manifest["num_segments"],
+                      "bytes_on_disk": manifest["bytes_on_disk"], "units": len(manifest["shards"]),
+                      "dataset_id": manifest["dataset_id"]}))
+
+
+def _child_ray_overhead(workers: int) -> None:
+    import ray
+
+    t0 = time.perf_counter()
+    ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    t1 = time.perf_counter()
+    ray.get([ray.remote(num_cpus=1)(lambda: 0).remote() for _ in range(workers)])
+    t2 = time.perf_counter()
+    ray.shutdown()
+    t3 = time.perf_counter()
+    print(json.dumps({"init_s": t1 - t0, "first_tasks_s": t2 - t1, "shutdown_s": t3 - t2}))
+
+
+def _run_child(args: list[str]) -> tuple[dict, float]:
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, str(Path(__file__).resolve()), *args], capture_output=True, text=True,
+                       cwd=REPO, env=os.environ.copy())
+    wall = time.perf_counter() - t0
+    if p.returncode != 0:
+        raise RuntimeError(f"child {args} failed ({p.returncode}):\n{p.stderr[-4000:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1]), wall
+
+
+def _dir_bytes(root: Path) -> tuple[int, int]:
+    """(sum of file sizes, allocated bytes) under root."""
+    size = alloc = 0
+    for dirpath, _, files in os.walk(root):
+        for f in files:
+            st = os.stat(os.path.join(dirpath, f))
+            size += st.st_size
+            alloc += st.st_blocks * 512
+    return size, alloc
+
+
+def bench_e2e(episodes: int, workers: int, tmp: Path) -> dict:
+    runs = {}
+    for w in (1, workers):
+        out = tmp / f"e2e_w{w}"
+        res, proc_wall = _run_child(["--_child-generate", str(out), "--workers", str(w),
+                                     "--episodes-e2e", str(episodes)])
+        size, alloc = _dir_bytes(out / "shards")
+        res.update(workers=w, process_wall_s=proc_wall, segments_per_s=res["num_segments"] / res["generate_wall_s"],
+                   episodes_per_s=res["units"] / res["generate_wall_s"], shard_file_bytes=size,
+                   shard_allocated_bytes=alloc)
+        runs[w] = res
+        print(f"  generate() workers={w}: {res['num_segments']} segments in {res['generate_wall_s']:.1f} s",
+              file=sys.stderr, flush=True)
+    base, par = runs[1], runs[workers]
+    ray_overhead, _ = _run_child(["--_child-ray-overhead", "--workers", str(workers)])
+    cfg = e2e_config(episodes)
+    return {
+        "config": {"runs_per_town": cfg.runs_per_town, "episode": dataclasses.asdict(cfg.episode),
+                   "density": list(cfg.density), "seed": cfg.seed},
+        "runs": [base, par],
+        "speedup": base["generate_wall_s"] / par["generate_wall_s"],
+        # rough: the parallel run less a bare Ray start + shutdown measured on its own
+        "speedup_excluding_ray_startup_estimate": base["generate_wall_s"] / max(
+            par["generate_wall_s"] - ray_overhead["init_s"] - ray_overhead["shutdown_s"], 1e-9),
+        "same_dataset": base["dataset_id"] == par["dataset_id"] and base["num_segments"] == par["num_segments"],
+        "ray_overhead_s": ray_overhead,
+        "disk": {
+            "manifest_bytes_per_10k_segments": 1e4 * base["bytes_on_disk"] / base["num_segments"],
+            "file_bytes_per_10k_segments": 1e4 * base["shard_file_bytes"] / base["num_segments"],
+            "allocated_bytes_per_10k_segments": 1e4 * base["shard_allocated_bytes"] / base["num_segments"],
+        },
+    }
+
+
+# ------------------------------------------------------------------------------------------ full dataset run
+
+
+def full_run(root: Path, log: Path) -> dict:
+    out: dict = {"manifest_path": str(root / "manifest.json"), "log_path": str(log)}
+    mpath = root / "manifest.json"
+    if mpath.exists():
+        m = json.loads(mpath.read_text())
+        out.update(available=True, dataset_id=m.get("dataset_id"), created=m.get("created"),
+                   num_segments=m.get("num_segments"), split_counts=m.get("counts", {}).get("split"),
+                   map_counts=m.get("counts", {}).get("map"), units=len(m.get("shards", [])),
+                   bytes_on_disk=m.get("bytes_on_disk"),
+                   bytes_per_10k_segments=1e4 * m["bytes_on_disk"] / m["num_segments"] if m.get("num_segments")
+                   else None)
+    else:
+        out["available"] = False
+    if log.exists():
+        text = log.read_text(errors="replace")
+        bars = re.findall(r"(\d+)/(\d+) \[(?:(\d+):)?(\d+):(\d+)<[^,]*,\s*([\d.]+)episode/s"
+                          r"(?:, segments=(\d+))?\]", text)
+        if bars:
+            done, total, h, mi, s, rate, segs = bars[-1]
+            out["log_tqdm_last"] = {"done": int(done), "total": int(total),
+                                    "elapsed_s": int(h or 0) * 3600 + int(mi) * 60 + int(s),
+                                    "episodes_per_s": float(rate), "segments": int(segs) if segs else None}
+        summary = re.search(r"(\d+) segments \(.*\), ([\d.]+) GB, (\d+) s", text)
+        if summary:
+            out["log_summary"] = {"segments": int(summary.group(1)), "gb": float(summary.group(2)),
+                                  "wall_s": int(summary.group(3)), "line": summary.group(0)}
+        wall = out.get("log_summary", {}).get("wall_s") or out.get("log_tqdm_last", {}).get("elapsed_s")
+        if wall and out.get("num_segments"):
+            out["wall_s"] = wall
+            out["segments_per_s"] = out["num_segments"] / wall
+            out["episodes_per_s"] = out["units"] / wall
+    return out
+
+
+# ------------------------------------------------------------------------------------------ report
+
+
+def markdown(r: dict) -> str:
+    m = r["machine"]
+    lines = [
+        f"Command: `{r['command']}`  ",
+        f"Date: {r['date']}; machine: {m['platform']}, {m['cpu_count']} CPUs, Python {m['python']}, numpy "
+        f"{m['numpy']}, numba {m['numba']}, ray {m['ray']}; commit {m['git_commit']}"
+        f"{' (dirty)' if m['git_dirty'] else ''}; load average at start {m['loadavg_at_start']}.  ",
+        f"Total benchmark wall time {r['total_wall_s']:.0f} s.",
+        "",
+        f"## (a) Single process, `full` episode config ({r['config']['episodes_per_town']} episodes per town)",
+        "",
+        "Agents per episode drawn from the config's density as `generate_unit` does. Phase columns are the share "
+        "of episode time; router build and warm-up are per process, once per town, and not in the per-episode "
+        "numbers.",
+        "",
+        "| town | router build s | warm-up s | agents | s/episode | segments/episode | segments/s | sim ms/step "
+        "| spawn | simulate | alternatives | other segment | write_shard |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for t in r["single_process"]["towns"] + [{"map_id": "**all**", **r["single_process"]["all_row"]}]:
+        s = t["summary"]
+        f = s["fraction"]
+        build = f"{t['router_build_s']:.2f}" if "router_build_s" in t else ""
+        warm = f"{t['warmup_episode_s']:.2f}" if "warmup_episode_s" in t else ""
+        lines.append(
+            f"| {t['map_id']} | {build} | {warm} | {s['mean_agents']:.1f} | {s['s_per_episode']:.2f} | "
+            f"{s['segments_per_episode']:.1f} | {s['segments_per_s']:.1f} | {s['sim_ms_per_step']:.2f} | "
+            f"{f['spawn']:.0%} | {f['simulate']:.0%} | {f['alternatives']:.0%} | "
+            f"{f['segment_other'] + f['trajectories']:.0%} | {f['write_shard']:.0%} |")
+    sc = r["sim_scaling"]
+    lines += [
+        "",
+        f"## (b) Simulator step cost vs agents ({sc['map_id']}, {sc['seeds']} scenarios x {sc['steps_per_seed']} "
+        "steps each)",
+        "",
+        "| agents requested | agents spawned | mean ms/step | p50 ms/step | p90 ms/step | us per agent-step |",
+        "|---:|---:|---:|---:|---:|---:|",
+    ]
+    for row in sc["rows"]:
+        lines.append(f"| {row['agents_requested']} | {row['agents']:.1f} | {row['mean_ms']:.2f} | {row['p50_ms']:.2f} "
+                     f"| {row['p90_ms']:.2f} | {row['us_per_agent_step']:.0f} |")
+    lines.append(f"\nLog-log slope of ms/step vs agents: {sc['loglog_slope_ms_vs_agents']:.2f} (1 = linear).")
+    e = r["end_to_end"]
+    towns_e2e = ", ".join(f"{k.removeprefix('carla_')} {v}" for k, v in e["config"]["runs_per_town"].items())
+    lines += [
+        "",
+        f"## (c) End to end `generate()`, {sum(e['config']['runs_per_town'].values())} episodes "
+        f"({towns_e2e})",
+        "",
+        "Each run in a fresh process: routers built and (for Ray) the cluster started inside the timing.",
+        "",
+        "| workers | segments | generate() wall s | process wall s | episodes/s | segments/s | speed-up |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for run in e["runs"]:
+        sp = e["runs"][0]["generate_wall_s"] / run["generate_wall_s"]
+        lines.append(f"| {run['workers']} | {run['num_segments']} | {run['generate_wall_s']:.1f} | "
+                     f"{run['process_wall_s']:.1f} | {run['episodes_per_s']:.2f} | {run['segments_per_s']:.1f} | "
+                     f"{sp:.2f}x |")
+    ro = e["ray_overhead_s"]
+    lines += [
+        "",
+        f"Same dataset from both runs: {e['same_dataset']}. Bare Ray start-up on its own: init "
+        f"{ro['init_s']:.1f} s, first tasks {ro['first_tasks_s']:.1f} s, shutdown {ro['shutdown_s']:.1f} s; "
+        f"speed-up with that taken off the parallel run (estimate): "
+        f"{e['speedup_excluding_ray_startup_estimate']:.2f}x.",
+        "",
+        "## (d) Disk",
+        "",
+        f"Per 10k segments (from (c)'s shards): {e['disk']['manifest_bytes_per_10k_segments'] / 1e9:.3f} GB "
+        f"(manifest `bytes_on_disk`), {e['disk']['file_bytes_per_10k_segments'] / 1e9:.3f} GB (all files in the "
+        f"shard dirs), {e['disk']['allocated_bytes_per_10k_segments'] / 1e9:.3f} GB allocated.",
+        "",
+        "## Full dataset run",
+        "",
+    ]
+    f = r["full_dataset_run"]
+    if not f.get("available"):
+        lines.append(f"Not available: no `{f['manifest_path']}` (the full run had not finished or was not run).")
+    else:
+        wall = f.get("wall_s")
+        rate = f"{f['segments_per_s']:.1f}" if "segments_per_s" in f else "n/a"
+        eps = f"{f['episodes_per_s']:.2f}" if "episodes_per_s" in f else "n/a"
+        lines += [
+            "| dataset | units | segments | train / val / test / unseen_town | bytes on disk | GB per 10k segments "
+            "| wall s | episodes/s | segments/s |",
+            "|---|---:|---:|---|---:|---:|---:|---:|---:|",
+            f"| {f['dataset_id']} | {f['units']} | {f['num_segments']} | "
+            f"{' / '.join(str(f['split_counts'].get(k, 0)) for k in ('train', 'val', 'test', 'unseen_town'))} | "
+            f"{f['bytes_on_disk']} | {f['bytes_per_10k_segments'] / 1e9:.3f} | "
+            f"{wall if wall is not None else 'n/a'} | {eps} | {rate} |",
+            "",
+            f"Wall time from `{f['log_path']}`: "
+            + (f"summary line `{f['log_summary']['line']}`" if "log_summary" in f else
+               f"last tqdm update {f['log_tqdm_last']}" if "log_tqdm_last" in f else "not parseable"),
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=Path("bench/results/datagen.json"))
+    ap.add_argument("--episodes", type=int, default=3, help="timed episodes per town in (a)")
+    ap.add_argument("--workers", type=int, default=2, help="Ray workers for the parallel run in (c)")
+    ap.add_argument("--towns", nargs="+", default=list(DEFAULT_TOWNS))
+    ap.add_argument("--episodes-e2e", type=int, default=12, help="episodes in (c)")
+    ap.add_argument("--scaling-steps", type=int, default=150, help="timed steps per scenario in (b)")
+    ap.add_argument("--scaling-seeds", type=int, default=2, help="scenarios per agent count in (b)")
+    ap.add_argument("--full-root", type=Path, default=REPO / "data/full")
+    ap.add_argument("--full-log", type=Path, default=REPO / "data/full.log")
+    ap.add_argument("--_child-generate", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--_child-ray-overhead", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+
+    if args._child_generate is not None:
+        _child_generate(args._child_generate, args.workers, args.episodes_e2e)
+        return 0
+    if args._child_ray_overhead:
+        _child_ray_overhead(args.workers)
+        return 0
+
+    started = time.perf_counter()
+    info = machine_info()
+    tmp = Path(tempfile.mkdtemp(prefix="bench_datagen_"))
+    try:
+        print("(a) single process per town", file=sys.stderr, flush=True)
+        single = bench_towns(args.towns, args.episodes, tmp)
+        single["all_row"] = {"summary": single["all"]}
+        print("(b) simulator scaling", file=sys.stderr, flush=True)
+        scaling = bench_scaling("carla_Town03", AGENT_COUNTS, args.scaling_steps, args.scaling_seeds)
+        print("(c) end to end generate()", file=sys.stderr, flush=True)
+        e2e = bench_e2e(args.episodes_e2e, args.workers, tmp)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    report = {
+        "command": " ".join(shlex.quote(a) for a in [sys.executable.rsplit("/", 1)[-1], *sys.argv]),
+        "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "machine": info,
+        "config": {
+            "episodes_per_town": args.episodes, "towns": args.towns, "workers": args.workers,
+            "episodes_e2e": args.episodes_e2e, "agent_counts": list(AGENT_COUNTS),
+            "timer": "time.perf_counter around each call",
+            "map_cache": os.environ.get("PLANNER_MAP_CACHE"),
+        },
+        "single_process": single,
+        "sim_scaling": scaling,
+        "end_to_end": e2e,
+        "full_dataset_run": full_run(args.full_root, args.full_log),
+        "total_wall_s": time.perf_counter() - started,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=2, default=str) + "\n")
+    md = markdown(report)
+    args.out.with_suffix(".md").write_text(md)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,230 @@
+"""Model inputs: the five feature groups of the paper, packed into fixed-size, padded, masked arrays.
+
+This module is the only place that decides which agents, roadgraph points, lights and route points enter
+the model; training and serving both call it. Everything is expressed in a *scene frame*: the AV's pose at
+the packing step (origin at the AV, x along its heading). The model itself moves features into the AV's
+current frame at every rollout step, so training and serving cannot disagree on that transformation.
+
+Groups (F = feature width):
+* ego (H, 7): AV history, oldest first, current last: [x, y, cos h, sin h, speed, length, width].
+* agents (N, H, 7): the N nearest other road users at the packing step, same features.
+* roadgraph (R, 7): [x, y, dx, dy, is_centerline, is_boundary, is_stop_line], the R points nearest the
+  AV within the radius; (dx, dy) the unit direction of travel (along the boundary for boundaries).
+* lights (L, 8): [x, y, dx, dy, unknown, red, yellow, green] for the L nearest controlled stop lines.
+* route (P, 4): [x, y, dx, dy], P points every ``route_step_m`` along the goal route from the AV onwards.
+Every group has a boolean mask of its leading shape: True where real, False where padding.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.geometry import interpolate_polyline, polyline_arclength, project_to_polyline
+from core.maps.types import RoadMap
+from core.scene import CURRENT_STEP, LIGHT_UNKNOWN, Segment
+
+STATE_FEATURES = 7
+ROADGRAPH_FEATURES = 7
+LIGHT_FEATURES = 8
+ROUTE_FEATURES = 4
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    history: int = 11                  # steps of history including the current one (0.67 s at 15 Hz)
+    max_agents: int = 16
+    agent_radius_m: float = 60.0
+    roadgraph_points: int = 384
+    roadgraph_radius_m: float = 80.0
+    roadgraph_step_m: float = 2.5
+    max_lights: int = 12
+    light_radius_m: float = 80.0
+    route_points: int = 40
+    route_step_m: float = 4.0          # 160 m of route ahead: more than a 9 s horizon at 15 m/s
+
+
+@dataclass(frozen=True)
+class PackedFeatures:
+    """One scene's model inputs (float32 features, bool masks); ``frame`` = (x, y, heading) of the scene
+    frame in map coordinates, ``agent_rows`` the segment rows of the packed agents (-1: padding)."""
+
+    ego: np.ndarray
+    ego_mask: np.ndarray
+    agents: np.ndarray
+    agents_mask: np.ndarray
+    agent_rows: np.ndarray
+    roadgraph: np.ndarray
+    roadgraph_mask: np.ndarray
+    lights: np.ndarray
+    lights_mask: np.ndarray
+    route: np.ndarray
+    route_mask: np.ndarray
+    frame: np.ndarray
+
+
+def to_frame(xy: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """Map coordinates (..., 2) -> scene frame of ``frame`` = (x0, y0, h0)."""
+    c, s = np.cos(frame[2]), np.sin(frame[2])
+    d = np.asarray(xy, dtype=np.float64) - frame[:2]
+    return np.stack([d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c], axis=-1)
+
+
+def from_frame(xy: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """Scene frame (..., 2) -> map coordinates."""
+    c, s = np.cos(frame[2]), np.sin(frame[2])
+    p = np.asarray(xy, dtype=np.float64)
+    return np.stack([frame[0] + p[..., 0] * c - p[..., 1] * s, frame[1] + p[..., 0] * s + p[..., 1] * c], axis=-1)
+
+
+def _states(x, y, h, v, length, width, frame) -> np.ndarray:
+    xy = to_frame(np.stack([x, y], axis=-1), frame)
+    dh = h - frame[2]
+    return np.stack([xy[..., 0], xy[..., 1], np.cos(dh), np.sin(dh), v, length, width], axis=-1)
+
+
+class StaticContext:
+    """Per-map roadgraph samples (computed once per map): positions, directions and types."""
+
+    def __init__(self, road_map: RoadMap, step_m: float):
+        pts, dirs, kinds = [], [], []
+        for lane in road_map.lanes.values():
+            for kind, line in ((0, lane.centerline), (1, lane.left_bound), (1, lane.right_bound)):
+                arc = polyline_arclength(line)
+                n = max(2, int(np.ceil(arc[-1] / step_m - 1e-6)) + 1)   # exact multiples: no extra point
+                xy, h = interpolate_polyline(line, np.linspace(0.0, arc[-1], n))
+                pts.append(xy)
+                dirs.append(np.stack([np.cos(h), np.sin(h)], axis=-1))
+                kinds.append(np.full(n, kind))
+        for sl in road_map.stop_lines:
+            pts.append(np.array([[sl.x, sl.y]]))
+            dirs.append(np.array([[np.cos(sl.heading), np.sin(sl.heading)]]))
+            kinds.append(np.array([2]))
+        self.xy = np.concatenate(pts)
+        self.dir = np.concatenate(dirs)
+        self.kind = np.concatenate(kinds)
+        lights = [s for s in road_map.stop_lines if s.kind == "traffic_light"]
+        self.light_ids = np.array([s.id for s in lights], dtype=np.int64)
+        self.light_xy = np.array([[s.x, s.y] for s in lights]).reshape(-1, 2)
+        self.light_dir = np.array([[np.cos(s.heading), np.sin(s.heading)] for s in lights]).reshape(-1, 2)
+
+
+_STATIC: dict[tuple[str, float], StaticContext] = {}
+
+
+def static_context(road_map: RoadMap, step_m: float) -> StaticContext:
+    key = (road_map.map_id, step_m)
+    if key not in _STATIC:
+        _STATIC[key] = StaticContext(road_map, step_m)
+    return _STATIC[key]
+
+
+def pack(road_map: RoadMap, ego_hist: np.ndarray, others_hist: np.ndarray, others_valid: np.ndarray,
+         others_rows: np.ndarray, light_ids: np.ndarray, light_states: np.ndarray, route_polyline: np.ndarray,
+         config: FeatureConfig) -> PackedFeatures:
+    """Pack one scene from plain arrays (the service's entry).
+
+    ego_hist: (H', 7) map-frame [x, y, heading, speed, length, width, valid] rows, oldest first, current
+    last (H' may be shorter than ``config.history``: front-padded). others_hist: (A, H', 6) [x, y, heading,
+    speed, length, width] with others_valid (A, H'); others_rows (A,) ids reported back in ``agent_rows``.
+    light_ids (L',) and light_states (L',) LIGHT_* codes at the current step; route_polyline (P', 2).
+    """
+    H = config.history
+    cur = ego_hist[-1]
+    frame = np.array([cur[0], cur[1], cur[2]], dtype=np.float64)
+
+    ego = np.zeros((H, STATE_FEATURES), np.float32)
+    ego_mask = np.zeros(H, bool)
+    eh = ego_hist[-H:]
+    k = len(eh)
+    ego[H - k:] = _states(eh[:, 0], eh[:, 1], eh[:, 2], eh[:, 3], eh[:, 4], eh[:, 5], frame)
+    ego_mask[H - k:] = eh[:, 6] > 0.5
+
+    agents = np.zeros((config.max_agents, H, STATE_FEATURES), np.float32)
+    agents_mask = np.zeros((config.max_agents, H), bool)
+    agent_rows = np.full(config.max_agents, -1, np.int64)
+    if len(others_hist):
+        oh, ov = others_hist[:, -H:], others_valid[:, -H:]
+        d = np.where(ov[:, -1], np.hypot(oh[:, -1, 0] - cur[0], oh[:, -1, 1] - cur[1]), np.inf)
+        near = np.argsort(d, kind="stable")
+        near = near[np.isfinite(d[near]) & (d[near] <= config.agent_radius_m)][: config.max_agents]
+        k = oh.shape[1]
+        for slot, a in enumerate(near):
+            agents[slot, H - k:] = _states(*(oh[a, :, f] for f in range(6)), frame)
+            agents_mask[slot, H - k:] = ov[a]
+            agent_rows[slot] = others_rows[a]
+        agents[~agents_mask] = 0.0
+
+    ctx = static_context(road_map, config.roadgraph_step_m)
+    roadgraph = np.zeros((config.roadgraph_points, ROADGRAPH_FEATURES), np.float32)
+    rg_mask = np.zeros(config.roadgraph_points, bool)
+    d = np.hypot(ctx.xy[:, 0] - cur[0], ctx.xy[:, 1] - cur[1])
+    cand = np.flatnonzero(d <= config.roadgraph_radius_m)
+    cand = cand[_nearest_first(d[cand], to_frame(ctx.xy[cand], frame))][: config.roadgraph_points]
+    if len(cand):
+        n = len(cand)
+        roadgraph[:n, :2] = to_frame(ctx.xy[cand], frame)
+        roadgraph[:n, 2:4] = _rotate(ctx.dir[cand], -frame[2])
+        roadgraph[np.arange(n), 4 + ctx.kind[cand]] = 1.0
+        rg_mask[:n] = True
+
+    lights = np.zeros((config.max_lights, LIGHT_FEATURES), np.float32)
+    lights_mask = np.zeros(config.max_lights, bool)
+    state_of = {int(i): int(s) for i, s in zip(light_ids, light_states, strict=True)}
+    if len(ctx.light_ids):
+        d = np.hypot(ctx.light_xy[:, 0] - cur[0], ctx.light_xy[:, 1] - cur[1])
+        cand = np.flatnonzero(d <= config.light_radius_m)
+        cand = cand[_nearest_first(d[cand], to_frame(ctx.light_xy[cand], frame))][: config.max_lights]
+        n = len(cand)
+        lights[:n, :2] = to_frame(ctx.light_xy[cand], frame)
+        lights[:n, 2:4] = _rotate(ctx.light_dir[cand], -frame[2])
+        states = np.array([state_of.get(int(i), LIGHT_UNKNOWN) for i in ctx.light_ids[cand]], dtype=np.int64)
+        lights[np.arange(n), 4 + states] = 1.0
+        lights_mask[:n] = True
+
+    route = np.zeros((config.route_points, ROUTE_FEATURES), np.float32)
+    route_mask = np.zeros(config.route_points, bool)
+    poly = np.asarray(route_polyline, dtype=np.float64)
+    if len(poly) >= 2:
+        arc = polyline_arclength(poly)
+        s0, _ = project_to_polyline(cur[None, :2], poly)
+        s = s0[0] + np.arange(config.route_points) * config.route_step_m
+        keep = s <= arc[-1]
+        xy, h = interpolate_polyline(poly, s[keep])
+        n = int(keep.sum())
+        route[:n, :2] = to_frame(xy, frame)
+        route[:n, 2:4] = _rotate(np.stack([np.cos(h), np.sin(h)], axis=-1), -frame[2])
+        route_mask[:n] = True
+
+    return PackedFeatures(ego, ego_mask, agents, agents_mask, agent_rows, roadgraph, rg_mask, lights, lights_mask,
+                          route, route_mask, frame)
+
+
+def pack_segment(segment: Segment, road_map: RoadMap, config: FeatureConfig, step: int = CURRENT_STEP,
+                 route_polyline: np.ndarray | None = None) -> PackedFeatures:
+    """Pack a dataset segment at ``step`` (training, evaluation)."""
+    t = segment.agents
+    lo = max(0, step - config.history + 1)
+    e = segment.ego_index
+    ego_hist = np.stack([t.x[e, lo:step + 1], t.y[e, lo:step + 1], t.heading[e, lo:step + 1],
+                         t.speed[e, lo:step + 1], t.length[e, lo:step + 1], t.width[e, lo:step + 1],
+                         t.valid[e, lo:step + 1].astype(np.float64)], axis=-1)
+    rows = np.flatnonzero(np.arange(t.num_agents) != e)
+    others = np.stack([getattr(t, f)[rows, lo:step + 1] for f in ("x", "y", "heading", "speed", "length", "width")],
+                      axis=-1)
+    route = segment.logged_route.polyline if route_polyline is None else route_polyline
+    return pack(road_map, ego_hist.astype(np.float64), others.astype(np.float64), t.valid[rows, lo:step + 1],
+                segment.agent_ids[rows], segment.light_ids, segment.light_states[:, step], route, config)
+
+
+def _nearest_first(d: np.ndarray, local_xy: np.ndarray) -> np.ndarray:
+    """Order by distance, ties (mirror-symmetric map points) broken by scene-frame position, all rounded
+    to a millimetre: the choice must not depend on where the scene sits on the map."""
+    r = lambda a: np.round(a, 3)  # noqa: E731
+    return np.lexsort((r(local_xy[:, 1]), r(local_xy[:, 0]), r(d)))
+
+
+def _rotate(v: np.ndarray, angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.stack([v[..., 0] * c - v[..., 1] * s, v[..., 0] * s + v[..., 1] * c], axis=-1)
