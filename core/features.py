@@ -151,7 +151,8 @@ def pack(road_map: RoadMap, ego_hist: np.ndarray, others_hist: np.ndarray, other
         near = near[np.isfinite(d[near]) & (d[near] <= config.agent_radius_m)][: config.max_agents]
         k = oh.shape[1]
         for slot, a in enumerate(near):
-            agents[slot, H - k:] = _states(*(oh[a, :, f] for f in range(6)), frame)
+            agents[slot, H - k:] = _states(oh[a, :, 0], oh[a, :, 1], oh[a, :, 2], oh[a, :, 3], oh[a, :, 4],
+                                           oh[a, :, 5], frame)
             agents_mask[slot, H - k:] = ov[a]
             agent_rows[slot] = others_rows[a]
         agents[~agents_mask] = 0.0
