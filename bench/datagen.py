@@ -361,13 +361,14 @@ def full_run(root: Path, log: Path) -> dict:
         out["available"] = False
     if log.exists():
         text = log.read_text(errors="replace")
-        bars = re.findall(r"(\d+)/(\d+) \[(?:(\d+):)?(\d+):(\d+)<[^,]*,\s*([\d.]+)episode/s"
+        bars = re.findall(r"(\d+)/(\d+) \[(?:(\d+):)?(\d+):(\d+)<[^,]*,\s*([\d.]+)(episode/s|s/episode)"
                           r"(?:, segments=(\d+))?\]", text)
         if bars:
-            done, total, h, mi, s, rate, segs = bars[-1]
+            done, total, h, mi, s, rate, unit, segs = bars[-1]
             out["log_tqdm_last"] = {"done": int(done), "total": int(total),
                                     "elapsed_s": int(h or 0) * 3600 + int(mi) * 60 + int(s),
-                                    "episodes_per_s": float(rate), "segments": int(segs) if segs else None}
+                                    "episodes_per_s": float(rate) if unit == "episode/s" else 1 / float(rate),
+                                    "segments": int(segs) if segs else None}
         summary = re.search(r"(\d+) segments \(.*\), ([\d.]+) GB, (\d+) s", text)
         if summary:
             out["log_summary"] = {"segments": int(summary.group(1)), "gb": float(summary.group(2)),

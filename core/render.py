@@ -1,4 +1,4 @@
-"""Static map and route figures (PNG) with matplotlib's Agg renderer.
+"""Static map and route figures (PNG), and segment figures (PNG, animated GIF), with matplotlib's Agg renderer.
 
 Everything is drawn with a handful of collections (one PolyCollection for the lane areas, one
 LineCollection per line style, one PolyCollection for all direction arrows), never one artist per lane,
@@ -202,14 +202,14 @@ FAILURE_KINDS = (("collision", "collision_steps"), ("off-road", "offroad_steps")
                  ("route failure", "route_failure_steps"))
 SEGMENT_VIEW_M = 60.0                # half the side of the auto view window
 SEGMENT_VIEW_MARGIN_M = 15.0         # around the AV's whole trajectory when it is longer than the window
-SEGMENT_FIGSIZE_IN = (8.0, 9.0)
-SEGMENT_AXES_RECT = (0.08, 0.15, 0.9, 0.77)      # figure fraction; the legend lives below, the title above
+SEGMENT_FIGSIZE_IN = (8.0, 8.8)
+SEGMENT_AXES_RECT = (0.08, 0.13, 0.9, 0.79)      # figure fraction; the legend lives below, the title above
 
 
 def render_segment(
     segment: Segment,
     out_path: str | Path,
-    step: int | None = None,
+    step: int = CURRENT_STEP,
     rollout: Segment | None = None,
     checks: SegmentChecks | None = None,
     view_m: float = SEGMENT_VIEW_M,
@@ -217,7 +217,7 @@ def render_segment(
     dpi: int = 120,
     road_map: RoadMap | None = None,
 ) -> Path:
-    """Draw one segment at ``step`` (default ``CURRENT_STEP``) to a PNG; returns the path written.
+    """Draw one segment at ``step`` (0..T-1, default ``CURRENT_STEP``) to a PNG; returns the path written.
 
     Static layers: the lanes in view (``draw_map``), every agent's past (steps ``0..CURRENT_STEP``, faded)
     and logged future (dashed), the rollout's futures where they differ from the log (solid), the AV's
@@ -234,7 +234,7 @@ def render_segment(
     road_map: the segment's map (default ``load_map(segment.map_id)``).
     """
     fig = _SegmentFigure(segment, rollout=rollout, checks=checks, view_m=view_m, view=view, road_map=road_map)
-    fig.set_step(CURRENT_STEP if step is None else step)
+    fig.set_step(step)
     out_path = Path(out_path)
     fig.figure.savefig(out_path, dpi=dpi, format="png")
     return out_path
@@ -254,22 +254,58 @@ def render_segment_gif(
 ) -> Path:
     """An animated GIF of steps ``0, every, 2 every, ..`` of the segment (same layers as ``render_segment``).
 
-    The figure and its static layers are built once; per frame only the boxes, heading ticks, id labels,
-    light markers and time text change (``matplotlib.animation.PillowWriter``). fps: default about real
-    time (``round(1 / (every * DT_S))``, at least 1). Returns the path written.
+    The figure and its static layers are built once and rendered once: the first frame caches the
+    rendered background without the dynamic artists, and every frame restores it and draws only the boxes,
+    heading ticks, id labels, light markers, time text (and the failure marks, to keep them on top) with
+    ``matplotlib.animation.PillowWriter`` writing the GIF. fps: default about real time
+    (``round(1 / (every * DT_S))``, at least 1). Returns the path written.
     """
-    from matplotlib.animation import PillowWriter
-
     if every < 1:
         raise ValueError(f"every must be >= 1, got {every}")
     fig = _SegmentFigure(segment, rollout=rollout, checks=checks, view_m=view_m, view=view, road_map=road_map)
+    fig.figure.set_dpi(dpi)          # the blitted canvas renders at the figure's own dpi
     out_path = Path(out_path)
-    writer = PillowWriter(fps=fps if fps is not None else max(1, round(1.0 / (every * DT_S))))
+    writer = _blit_writer(fig, fps if fps is not None else max(1, round(1.0 / (every * DT_S))))
     with writer.saving(fig.figure, str(out_path), dpi):
         for k in range(0, segment.agents.num_steps, every):
             fig.set_step(k)
             writer.grab_frame()
     return out_path
+
+
+def _blit_writer(scene: _SegmentFigure, fps: int) -> Any:
+    """A ``PillowWriter`` whose frames are the cached static background plus ``scene``'s dynamic artists
+    (instead of a full ``savefig`` per frame)."""
+    from matplotlib.animation import PillowWriter
+    from PIL import Image
+
+    class BlitPillowWriter(PillowWriter):
+        _frames: list[Any]
+
+        def setup(self, fig: Any, outfile: Any, dpi: float | None = None) -> None:
+            super().setup(fig, outfile, dpi=dpi)
+            self._background: Any = None
+
+        def grab_frame(self, **savefig_kwargs: Any) -> None:
+            canvas = scene.canvas
+            if self._background is None:
+                for a in scene.overlay:
+                    a.set_visible(False)
+                canvas.draw()
+                self._background = canvas.copy_from_bbox(self.fig.bbox)
+                for a in scene.overlay:
+                    a.set_visible(True)
+                scene.set_step(scene.step)               # label visibility back to the current step's
+            else:
+                canvas.restore_region(self._background)
+            for a in scene.overlay:
+                if a.get_visible():
+                    self.fig.draw_artist(a)
+            w, h = canvas.get_width_height()
+            self._frames.append(Image.frombuffer("RGBA", (w, h), canvas.buffer_rgba(), "raw", "RGBA", 0, 1)
+                                .convert("RGB"))
+
+    return BlitPillowWriter(fps=fps)
 
 
 def first_failures(checks: SegmentChecks, num_steps: int) -> list[tuple[str, int, np.ndarray]]:
@@ -357,7 +393,7 @@ class _SegmentFigure:
         self.num_steps = agents.num_steps
 
         self.figure = fig = Figure(figsize=SEGMENT_FIGSIZE_IN, facecolor="white")
-        FigureCanvasAgg(fig)
+        self.canvas = FigureCanvasAgg(fig)
         ax = fig.add_axes(SEGMENT_AXES_RECT)
         ax.set_facecolor(BACKGROUND)
         ax.set_xlim(view[0], view[2])
@@ -373,9 +409,10 @@ class _SegmentFigure:
         routes = [("logged route", segment.logged_route, BEST_ROUTE_COLOR)]
         routes += [(f"alternative {i + 1}", r, ALTERNATIVE_COLORS[i % len(ALTERNATIVE_COLORS)])
                    for i, r in enumerate(segment.alternative_routes)]
-        for i, (label, r, color) in reversed(list(enumerate(routes))):
+        self.route_handles = [
             ax.plot(r.polyline[:, 0], r.polyline[:, 1], color=color, linewidth=2.6 if i == 0 else 1.8,
-                    alpha=0.55, solid_capstyle="round", zorder=2.0 - 0.01 * i, label=label)
+                    alpha=0.55, solid_capstyle="round", zorder=2.0 - 0.01 * i, label=label)[0]
+            for i, (label, r, color) in enumerate(routes)]
 
         # Trajectories: one LineCollection per style for all agents.
         colors = [AV_COLOR if a == ego else AGENT_TYPE_COLORS.get(int(t), AGENT_TYPE_COLORS[0])
@@ -408,7 +445,7 @@ class _SegmentFigure:
         self.ticks = LineCollection([], colors="#111111", linewidths=0.9, zorder=5.1)
         ax.add_collection(self.boxes)
         ax.add_collection(self.ticks)
-        self.labels = [ax.text(0.0, 0.0, "AV" if a == ego else str(int(i)), fontsize=6 if a == ego else 5,
+        self.labels = [ax.text(0.0, 0.0, "AV" if a == ego else str(int(i)), fontsize=7 if a == ego else 6,
                                fontweight="bold" if a == ego else "normal", ha="center", va="bottom",
                                color="#000000", zorder=6, clip_on=True, visible=False)
                        for a, i in enumerate(self.scene.agent_ids)]
@@ -432,11 +469,17 @@ class _SegmentFigure:
 
         # Failures: the first step of each kind, at the AV's position then.
         self.failures = first_failures(checks, self.num_steps) if checks is not None else []
+        failure_artists: list[Any] = []
         for kind, k, p in self.failures:
-            ax.plot(p[0], p[1], marker="X", markersize=13, markerfacecolor=FAILURE_COLOR, markeredgecolor="white",
-                    markeredgewidth=1.0, linestyle="none", zorder=8)
-            ax.annotate(f"{kind} @ {k}", (p[0], p[1]), xytext=(7, -9), textcoords="offset points", fontsize=7,
-                        color=FAILURE_COLOR, fontweight="bold", zorder=8, annotation_clip=True)
+            failure_artists += ax.plot(p[0], p[1], marker="X", markersize=13, markerfacecolor=FAILURE_COLOR,
+                                       markeredgecolor="white", markeredgewidth=1.0, linestyle="none", zorder=8)
+            failure_artists.append(ax.annotate(f"{kind} @ {k}", (p[0], p[1]), xytext=(7, -9),
+                                               textcoords="offset points", fontsize=7, color=FAILURE_COLOR,
+                                               fontweight="bold", zorder=8, annotation_clip=True))
+        # What changes per frame, in drawing order (the failure marks stay on top of the boxes).
+        self.overlay: list[Any] = [self.light_lines, self.light_dots, self.boxes, self.ticks, *self.labels,
+                                   *failure_artists, self.time_text]
+        self.step = CURRENT_STEP
 
         title = f"{segment.segment_id}  ({segment.map_id}, {agents.num_agents} agents)"
         if checks is not None:
@@ -444,14 +487,14 @@ class _SegmentFigure:
                                for kind, k, _ in self.failures)
             title += "\n" + (f"failures: {listed}" if listed else "checks: no collision, off-road or route failure")
         ax.set_title(title, fontsize=9, color=FAILURE_COLOR if self.failures else "#000000")
-        fig.legend(handles=self._legend_handles(ax, rollout is not None), loc="lower center", ncol=4, fontsize=7,
+        fig.legend(handles=self._legend_handles(rollout is not None), loc="lower center", ncol=4, fontsize=7,
                    frameon=False, bbox_to_anchor=(0.5, 0.0))
 
-    def _legend_handles(self, ax: Any, with_rollout: bool) -> list:
+    def _legend_handles(self, with_rollout: bool) -> list:
         from matplotlib.lines import Line2D
         from matplotlib.patches import Patch
 
-        handles = list(ax.get_legend_handles_labels()[0])
+        handles: list[Any] = list(self.route_handles)
         handles.append(Patch(facecolor=AV_COLOR, edgecolor=AV_EDGE, label="AV"))
         types = {int(t) for a, t in enumerate(self.scene.agent_type) if a != self.scene.ego_index}
         handles += [Patch(facecolor=AGENT_TYPE_COLORS[t], edgecolor=AGENT_EDGE, label=AGENT_TYPE_LABELS[t])
@@ -474,6 +517,7 @@ class _SegmentFigure:
 
         if not 0 <= step < self.num_steps:
             raise ValueError(f"step must be in [0, {self.num_steps - 1}], got {step}")
+        self.step = step
         agents = self.scene.agents
         ego = self.scene.ego_index
         valid = np.flatnonzero(agents.valid[:, step])

@@ -1,0 +1,652 @@
+"""Policy and discriminator: group encoders, latent cross-attention, GRU (policy), GMM head.
+
+Structure (paper, "Observation Encoding"): five feature groups (AV, other agents, roadgraph, traffic
+lights, route) are each encoded by dense layers (32, 32) + LayerNorm into a common embedding width E = 32;
+a learned latent array attends to the groups in turn through a stack of cross-attention blocks (residual
+attention, then a residual dense layer); the policy integrates the latents over time with a GRU and
+predicts a K = 8 Gaussian mixture over delta actions (``training.gmm``); the discriminator maps the
+latents of one state to one logit.
+
+Latents: "latent sizes 128 (policy) and 64 (discriminator)" is read as the *width* of each latent vector
+(``latent_dim``); their *count* (``num_latents``) is a separate knob, small by default (2 for the policy,
+2 for the discriminator) because the serving budget (32 samples x 90 steps in ~40 ms on 2 CPU cores)
+pays for every latent at every step. Heads: 4 x 8 for the policy, 1 x 32 for the discriminator.
+
+Frames. Inputs arrive in the *scene frame* (``core.features``: the AV's pose at the packing step). The
+policy must act in the AV's *current* frame, which moves every rollout step. Each token is embedded as
+
+    x_j = LN(MLP(f_j)) + G phi_j
+
+f_j: the token's pose-free features (roadgraph type, light state, an agent's speed and size, a route
+point's index); phi_j: its pose in the AV's current frame, phi = [u_x, u_y, u_x^2, u_x u_y, u_y^2, e_1, e_2]
+with u the position (scaled by ``pos_scale_m``) and e_i unit directions (an agent also has its velocity
+vector) rotated into the AV frame; G: a linear layer (part of the group's dense layers and their L2
+penalty). Geometry enters linearly but to second order, so one attention head can still express
+"points near c, elongated along the AV's heading" (its logits are quadratic in the relative position);
+the nonlinearity on geometry happens in the latents' dense layers after attention.
+
+Because phi is linear in the scene-frame monomials psi = [1, q_x, q_y, q_x^2, q_x q_y, q_y^2, d] with a
+matrix M(AV pose) (``frame_matrix``), every attention logit and value splits exactly into a pose-free
+part and a part where M acts on the *query* side:
+
+    Q . W_k x_j = Q . (W_k h_j) + (M^T (W_k G)^T Q) . psi_j
+    sum_j a_j W_v x_j = sum_j a_j (W_v h_j) + (W_v G) M (sum_j a_j psi_j)
+
+Two encoder forms with the same parameters therefore give the same outputs (to rounding):
+* naive (``naive=True``): at every step, move every token into the AV's current frame and re-encode all
+  groups (MLPs, geometry, keys and values of every block) for every sample;
+* efficient (the one to ship): roadgraph, route and light positions are encoded once per scene in the
+  scene frame, with their keys/values precomputed *per cross-attention block* (``encode_static``);
+  other agents' states and light states are shared by all samples of a scene (agents follow their
+  logs), so they are encoded once per scene and step for all samples (``encode_dynamic``); per sample
+  and step only the latents' queries, the 8- to 10-dimensional M-terms and the dense layers run.
+Both are exactly invariant to a rigid motion of the whole scene frame (tested), which the efficient form
+would not be if static features went through an MLP on scene-frame coordinates.
+
+The AV's own group is its pose-free current state (previous delta action as velocities, size); in its
+own frame its pose is always the origin. It is added to every latent (a query-side term). Its history
+reaches the policy through the GRU, which is warmed up over the packed history (teacher forcing).
+
+Delta dynamics (paper, "Delta Actions Model"): s' = s + a, with (dx, dy) rotated from the AV frame into
+the scene frame and heading += dheading (``delta_step``); ``delta_actions`` is its exact inverse.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from core.scene import DT_S
+from training.gmm import ACTION_DIM, GaussianMixture, squash_log_scales
+
+GROUPS = ("roadgraph", "route", "lights", "agents")
+STATIC_GROUPS = ("roadgraph", "route")
+_NEG = -1e9  # masked logit: finite so that masked_fill + softmax stay NaN-free in any dtype
+
+
+# ----------------------------------------------------------------------------------------------------
+# Inputs
+
+
+@dataclass
+class StaticInputs:
+    """Per scene, scene frame (``core.features.PackedFeatures`` as tensors, batch first).
+
+    roadgraph (B, R, 7) + mask (B, R); route (B, P, 4) + mask (B, P); lights (B, L, 8) + mask (B, L): only
+    the light geometry [x, y, dx, dy] is static, its states come per step (``StepInputs``)."""
+
+    roadgraph: torch.Tensor
+    roadgraph_mask: torch.Tensor
+    route: torch.Tensor
+    route_mask: torch.Tensor
+    lights: torch.Tensor
+    lights_mask: torch.Tensor
+
+
+@dataclass
+class StepInputs:
+    """Per scene and step, shared by all samples, scene frame. T steps (T may be 1).
+
+    agents (B, T, N, 7) [x, y, cos h, sin h, speed, length, width] + agents_mask (B, T, N);
+    light_states (B, T, L, 4) one-hot [unknown, red, yellow, green] of the packed lights."""
+
+    agents: torch.Tensor
+    agents_mask: torch.Tensor
+    light_states: torch.Tensor
+
+    def steps(self, start: int, stop: int) -> StepInputs:
+        return StepInputs(self.agents[:, start:stop], self.agents_mask[:, start:stop],
+                          self.light_states[:, start:stop])
+
+
+@dataclass
+class AVTrack:
+    """The AV over T steps in the scene frame. pose (B, T, 3) [x, y, heading]; motion (B, T, 3): the delta
+    action that led into each pose, in the AV frame of the step before ([speed * dt, 0, 0] where there is
+    no previous pose); valid (B, T); size (B, 2) [length, width] in metres."""
+
+    pose: torch.Tensor
+    motion: torch.Tensor
+    valid: torch.Tensor
+    size: torch.Tensor
+
+    def steps(self, start: int, stop: int) -> AVTrack:
+        return AVTrack(self.pose[:, start:stop], self.motion[:, start:stop], self.valid[:, start:stop], self.size)
+
+
+def delta_step(pose: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """s' = s + a: pose (..., 3) scene frame, action (..., 3) [dx, dy] in the AV frame, dheading."""
+    c, s = torch.cos(pose[..., 2]), torch.sin(pose[..., 2])
+    return torch.stack([pose[..., 0] + c * action[..., 0] - s * action[..., 1],
+                        pose[..., 1] + s * action[..., 0] + c * action[..., 1],
+                        pose[..., 2] + action[..., 2]], dim=-1)
+
+
+def delta_actions(pose: torch.Tensor) -> torch.Tensor:
+    """Inverse of ``delta_step`` along a track: (..., T, 3) -> (..., T-1, 3); dheading wrapped to (-pi, pi]."""
+    d = pose[..., 1:, :2] - pose[..., :-1, :2]
+    h = pose[..., :-1, 2]
+    c, s = torch.cos(h), torch.sin(h)
+    dh = pose[..., 1:, 2] - h
+    return torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1],
+                        torch.atan2(torch.sin(dh), torch.cos(dh))], dim=-1)
+
+
+def av_track_from_packed(ego: torch.Tensor, ego_mask: torch.Tensor) -> AVTrack:
+    """The packed AV history (B, H, 7) [x, y, cos h, sin h, speed, length, width] + mask (B, H) as a track
+    (what serving has). The first valid step's motion is [speed * dt, 0, 0]."""
+    pose = torch.stack([ego[..., 0], ego[..., 1], torch.atan2(ego[..., 3], ego[..., 2])], dim=-1)
+    first = torch.stack([ego[..., 4] * DT_S, torch.zeros_like(ego[..., 4]), torch.zeros_like(ego[..., 4])], -1)
+    prev = torch.cat([first[:, :1], delta_actions(pose)], dim=1)
+    prev_valid = torch.cat([torch.zeros_like(ego_mask[:, :1]), ego_mask[:, :-1]], dim=1)
+    motion = torch.where((prev_valid & ego_mask).unsqueeze(-1), prev, first)
+    return AVTrack(pose, motion, ego_mask, ego[:, -1, 5:7])
+
+
+# ----------------------------------------------------------------------------------------------------
+# Geometry: psi (scene-frame monomials) and M(pose) with phi(AV frame) = M psi
+
+
+def psi_features(xy: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+    """xy (..., n, 2) scaled positions, dirs (..., n, nd, 2) -> (..., n, 6 + 2 nd)."""
+    x, y = xy[..., 0], xy[..., 1]
+    mono = torch.stack([torch.ones_like(x), x, y, x * x, x * y, y * y], dim=-1)
+    return torch.cat([mono, dirs.flatten(-2)], dim=-1)
+
+
+def phi_features(xy: torch.Tensor, dirs: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    """The same tokens in the AV frame of ``pose`` (..., 3) (position already scaled), computed directly
+    (the naive form): xy (..., n, 2), dirs (..., n, nd, 2) -> (..., n, 5 + 2 nd)."""
+    c, s = torch.cos(pose[..., 2])[..., None], torch.sin(pose[..., 2])[..., None]
+    wx, wy = xy[..., 0] - pose[..., 0:1], xy[..., 1] - pose[..., 1:2]
+    ux, uy = c * wx + s * wy, -s * wx + c * wy
+    cd, sd = c[..., None], s[..., None]
+    ex = cd * dirs[..., 0] + sd * dirs[..., 1]
+    ey = -sd * dirs[..., 0] + cd * dirs[..., 1]
+    e = torch.stack([ex, ey], dim=-1).flatten(-2)
+    return torch.cat([torch.stack([ux, uy, ux * ux, ux * uy, uy * uy], dim=-1), e], dim=-1)
+
+
+def frame_matrix(pose: torch.Tensor, num_dirs: int = 2) -> torch.Tensor:
+    """M (..., 5 + 2 nd, 6 + 2 nd) with phi(AV frame of pose) = M psi(scene frame); pose (..., 3) scaled.
+
+    M = rotation (by -heading) of [w, w w^T, d] after translation (w = q - p) of the monomials."""
+    px, py, h = pose[..., 0], pose[..., 1], pose[..., 2]
+    c, s = torch.cos(h), torch.sin(h)
+    o, z = torch.ones_like(px), torch.zeros_like(px)
+    translate = torch.stack([                                   # rows: w_x, w_y, w_xx, w_xy, w_yy
+        torch.stack([-px, o, z, z, z, z], -1),
+        torch.stack([-py, z, o, z, z, z], -1),
+        torch.stack([px * px, -2 * px, z, o, z, z], -1),
+        torch.stack([px * py, -py, -px, z, o, z], -1),
+        torch.stack([py * py, z, -2 * py, z, z, o], -1)], -2)  # (..., 5, 6)
+    rotate = torch.stack([
+        torch.stack([c, s, z, z, z], -1),
+        torch.stack([-s, c, z, z, z], -1),
+        torch.stack([z, z, c * c, 2 * c * s, s * s], -1),
+        torch.stack([z, z, -c * s, c * c - s * s, c * s], -1),
+        torch.stack([z, z, s * s, -2 * c * s, c * c], -1)], -2)  # (..., 5, 5)
+    pos = rotate @ translate                                     # (..., 5, 6)
+    rot2 = torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], -2)  # (..., 2, 2)
+    nd = num_dirs
+    batch = pos.shape[:-2]
+    out = pos.new_zeros((*batch, 5 + 2 * nd, 6 + 2 * nd))
+    out[..., :5, :6] = pos
+    for i in range(nd):
+        out[..., 5 + 2 * i:7 + 2 * i, 6 + 2 * i:8 + 2 * i] = rot2
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# Modules
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    embed_dim: int = 32                 # common group embedding width E (paper: dense layers (32, 32))
+    group_hidden: int = 32
+    latent_dim: int = 128               # latent width D (paper: 128 policy / 64 discriminator)
+    num_latents: int = 2
+    heads: int = 4
+    head_dim: int = 8
+    group_order: tuple[str, ...] = ("roadgraph", "route", "lights", "agents")
+    num_repeats: int = 1                # the group stack is applied this many times
+    use_route: bool = True              # False: the without-route variants (route group dropped)
+    ego_motion: str = "full"            # "full": [vx, vy, yaw rate]; "speed": [vx] (the discriminator)
+    pos_scale_m: float = 20.0
+    speed_scale_mps: float = 10.0
+    size_scale_m: float = 5.0
+
+    def blocks(self) -> tuple[str, ...]:
+        order = tuple(g for g in self.group_order if self.use_route or g != "route")
+        return order * self.num_repeats
+
+
+_GROUP_SPEC = {  # group -> (pose-free feature count, direction count)
+    "roadgraph": (3, 1),
+    "route": (1, 1),
+    "lights": (4, 1),
+    "agents": (3, 2),
+}
+
+
+class GroupEncoder(nn.Module):
+    """Dense (hidden, E) + LayerNorm on the pose-free features, plus a linear layer G on the AV-frame
+    geometry phi (kept linear so attention can be factorised; see the module docstring)."""
+
+    def __init__(self, in_features: int, num_dirs: int, cfg: EncoderConfig):
+        super().__init__()
+        self.num_dirs = num_dirs
+        self.dense1 = nn.Linear(in_features, cfg.group_hidden)
+        self.dense2 = nn.Linear(cfg.group_hidden, cfg.embed_dim)
+        self.norm = nn.LayerNorm(cfg.embed_dim)
+        self.geometry = nn.Linear(5 + 2 * num_dirs, cfg.embed_dim, bias=False)
+
+    def content(self, f: torch.Tensor) -> torch.Tensor:
+        return self.norm(self.dense2(F.relu(self.dense1(f))))
+
+    def l2(self) -> torch.Tensor:
+        return sum(w.square().sum() for w in (self.dense1.weight, self.dense2.weight, self.geometry.weight))
+
+
+class CrossAttentionBlock(nn.Module):
+    """Latents (..., L, D) attend to one group's tokens (residual), then a residual dense layer. A learned
+    null token (key and value, no geometry) keeps attention defined when every token is padding."""
+
+    def __init__(self, cfg: EncoderConfig):
+        super().__init__()
+        inner = cfg.heads * cfg.head_dim
+        self.heads, self.head_dim = cfg.heads, cfg.head_dim
+        self.q_norm = nn.LayerNorm(cfg.latent_dim)
+        self.wq = nn.Linear(cfg.latent_dim, inner)
+        self.wk = nn.Linear(cfg.embed_dim, inner)
+        self.wv = nn.Linear(cfg.embed_dim, inner)
+        self.null_k = nn.Parameter(torch.randn(cfg.heads, 1, cfg.head_dim) * 0.02)
+        self.null_v = nn.Parameter(torch.zeros(cfg.heads, 1, cfg.head_dim))
+        self.wo = nn.Linear(inner, cfg.latent_dim)
+        self.ff_norm = nn.LayerNorm(cfg.latent_dim)
+        self.ff = nn.Linear(cfg.latent_dim, cfg.latent_dim)
+
+    def split_tokens(self, t: torch.Tensor) -> torch.Tensor:
+        """(..., n, H*dh) -> (..., H, n, dh)"""
+        return t.unflatten(-1, (self.heads, self.head_dim)).transpose(-2, -3)
+
+    def token_kv(self, content: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Pose-free keys and values (..., H, n, dh) of token contents (..., n, E)."""
+        return self.split_tokens(self.wk(content)), self.split_tokens(self.wv(content))
+
+    def _queries(self, z: torch.Tensor) -> torch.Tensor:
+        return self.split_tokens(self.wq(self.q_norm(z)))                         # (..., H, L, dh)
+
+    def _finish(self, z: torch.Tensor, logits: torch.Tensor, q: torch.Tensor, mask: torch.Tensor, values_fn
+                ) -> torch.Tensor:
+        scale = 1.0 / math.sqrt(self.head_dim)
+        null = (q * self.null_k).sum(-1, keepdim=True) * scale                     # (..., H, L, 1)
+        logits = (logits * scale).masked_fill(~mask, _NEG)
+        attn = torch.softmax(torch.cat([null, logits], dim=-1), dim=-1)
+        out = values_fn(attn[..., 1:]) + attn[..., :1] * self.null_v               # (..., H, L, dh)
+        z = z + self.wo(out.transpose(-2, -3).flatten(-2))
+        return z + F.gelu(self.ff(self.ff_norm(z)))
+
+    def attend_naive(self, z: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """z (B, S, T, L, D); tokens (B, S, T, n, E) already in the AV frame; mask (B, *, *, n)."""
+        q = self._queries(z)
+        k, v = self.token_kv(tokens)
+        return self._finish(z, q @ k.transpose(-1, -2), q, mask[..., None, None, :], lambda a: a @ v)
+
+    def attend_factored(self, z: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, psi: torch.Tensor,
+                        mask: torch.Tensor, frame: torch.Tensor, geometry: torch.Tensor) -> torch.Tensor:
+        """z (B, S, T, L, D); keys/values (B, *, *, H, n, dh) pose-free; psi (B, *, *, n, P) scene-frame
+        monomials; mask (B, *, *, n); frame M (B, S, T, F, P); geometry: the group's G weight (E, F)."""
+        q = self._queries(z)                                                        # (B, S, T, H, L, dh)
+        gk = (self.wk.weight @ geometry).view(self.heads, self.head_dim, -1)        # (H, dh, F)
+        gv = (self.wv.weight @ geometry).view(self.heads, self.head_dim, -1)
+        m = frame.unsqueeze(-3)                                                     # (B, S, T, 1, F, P)
+        coef = torch.einsum("...hld,hdf->...hlf", q, gk) @ m                        # (B, S, T, H, L, P)
+        psi_t = psi.unsqueeze(-3).transpose(-1, -2)                                 # (B, *, *, 1, P, n)
+        logits = q @ keys.transpose(-1, -2) + coef @ psi_t
+
+        def values_fn(a: torch.Tensor) -> torch.Tensor:
+            phi_mean = (a @ psi.unsqueeze(-3)) @ m.transpose(-1, -2)               # (B, S, T, H, L, F)
+            return a @ values + torch.einsum("...hlf,hdf->...hld", phi_mean, gv)
+
+        return self._finish(z, logits, q, mask[..., None, None, :], values_fn)
+
+
+@dataclass
+class GroupCache:
+    """One group's encoded tokens. Efficient form: ``kv[i]`` = pose-free (keys, values) for block i,
+    ``psi`` its scene-frame monomials; naive form: ``raw`` = (pose-free features, xy, dirs) only.
+    Leading dims (B, S', T') broadcast against the samples' (B, S, T)."""
+
+    mask: torch.Tensor
+    psi: torch.Tensor | None = None
+    kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)
+    raw: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+
+
+@dataclass
+class StaticCache:
+    """``encode_static``'s result: roadgraph and route (and the light geometry) of B scenes."""
+
+    groups: dict[str, GroupCache]
+    light_xy: torch.Tensor                 # (B, 1, 1, L, 2) scaled
+    light_dirs: torch.Tensor               # (B, 1, 1, L, 1, 2)
+    light_psi: torch.Tensor                # (B, 1, 1, L, P)
+    lights_mask: torch.Tensor              # (B, 1, 1, L)
+    naive: bool
+
+
+@dataclass
+class DynamicCache:
+    """``encode_dynamic``'s result: agents and lights of B scenes over T' steps, (B, 1, T', ...)."""
+
+    groups: dict[str, GroupCache]
+
+    def steps(self, start: int, stop: int) -> DynamicCache:
+        def cut(t):
+            return None if t is None else t[:, :, start:stop]
+        out = {}
+        for name, g in self.groups.items():
+            out[name] = GroupCache(
+                mask=cut(g.mask), psi=g.psi if g.psi is None or g.psi.shape[2] == 1 else cut(g.psi),
+                kv={i: (cut(k), cut(v)) for i, (k, v) in g.kv.items()},
+                raw=None if g.raw is None else tuple(cut(r) if r.shape[2] != 1 else r for r in g.raw))
+        return DynamicCache(out)
+
+
+class SceneEncoder(nn.Module):
+    """Group encoders + latent cross-attention stack, in either form (see the module docstring)."""
+
+    def __init__(self, cfg: EncoderConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.block_groups = cfg.blocks()
+        self.groups = nn.ModuleDict({g: GroupEncoder(*_GROUP_SPEC[g], cfg) for g in GROUPS
+                                     if g in self.block_groups})
+        ego_in = (3 if cfg.ego_motion == "full" else 1) + 2
+        self.ego = GroupEncoder(ego_in, 0, cfg)      # pose-free: its geometry layer is unused
+        self.ego_to_latent = nn.Linear(cfg.embed_dim, cfg.latent_dim)
+        self.latents = nn.Parameter(torch.randn(cfg.num_latents, cfg.latent_dim) * 0.1)
+        self.blocks = nn.ModuleList([CrossAttentionBlock(cfg) for _ in self.block_groups])
+
+    @property
+    def output_dim(self) -> int:
+        return self.cfg.num_latents * self.cfg.latent_dim
+
+    def l2_penalty(self) -> torch.Tensor:
+        return sum(g.l2() for g in self.groups.values()) + self.ego.l2()
+
+    # -- token features ------------------------------------------------------------------------------
+    def _static_raw(self, static: StaticInputs, name: str):
+        sc = self.cfg.pos_scale_m
+        if name == "roadgraph":
+            rg = static.roadgraph
+            return rg[..., 4:7], rg[..., :2] / sc, rg[..., None, 2:4], static.roadgraph_mask
+        rt = static.route
+        index = torch.arange(rt.shape[-2], dtype=rt.dtype, device=rt.device) / rt.shape[-2]
+        return index.expand(rt.shape[:-1]).unsqueeze(-1), rt[..., :2] / sc, rt[..., None, 2:4], static.route_mask
+
+    def _agents_raw(self, steps: StepInputs):
+        a, cfg = steps.agents, self.cfg
+        f = torch.stack([a[..., 4] / cfg.speed_scale_mps, a[..., 5] / cfg.size_scale_m,
+                         a[..., 6] / cfg.size_scale_m], dim=-1)
+        heading = a[..., 2:4]
+        dirs = torch.stack([heading, heading * (a[..., 4:5] / cfg.speed_scale_mps)], dim=-2)
+        return f, a[..., :2] / cfg.pos_scale_m, dirs
+
+    @staticmethod
+    def _sample_dims(t: torch.Tensor, n_tail: int) -> torch.Tensor:
+        """(B, ...) -> (B, 1, 1, ...) for per-scene tensors with ``n_tail`` trailing dims."""
+        return t.reshape(t.shape[0], 1, 1, *t.shape[t.dim() - n_tail:])
+
+    # -- caches --------------------------------------------------------------------------------------
+    def encode_static(self, static: StaticInputs, naive: bool = False) -> StaticCache:
+        groups = {}
+        for name in STATIC_GROUPS:
+            if name not in self.groups:
+                continue
+            f, xy, dirs, mask = self._static_raw(static, name)
+            f, xy, dirs, mask = (self._sample_dims(f, 2), self._sample_dims(xy, 2), self._sample_dims(dirs, 3),
+                                 self._sample_dims(mask, 1))
+            if naive:
+                groups[name] = GroupCache(mask=mask, raw=(f, xy, dirs))
+            else:
+                content = self.groups[name].content(f)
+                kv = {i: self.blocks[i].token_kv(content) for i, g in enumerate(self.block_groups) if g == name}
+                groups[name] = GroupCache(mask=mask, psi=psi_features(xy, dirs), kv=kv)
+        lxy = self._sample_dims(static.lights[..., :2] / self.cfg.pos_scale_m, 2)
+        ldirs = self._sample_dims(static.lights[..., None, 2:4], 3)
+        return StaticCache(groups, lxy, ldirs, psi_features(lxy, ldirs), self._sample_dims(static.lights_mask, 1),
+                           naive)
+
+    def encode_dynamic(self, cache: StaticCache, steps: StepInputs) -> DynamicCache:
+        """Agents and light states over T' steps, once for all samples: (B, T', ...) -> (B, 1, T', ...)."""
+        groups = {}
+        if "agents" in self.groups:
+            f, xy, dirs = (t.unsqueeze(1) for t in self._agents_raw(steps))
+            mask = steps.agents_mask.unsqueeze(1)
+            if cache.naive:
+                groups["agents"] = GroupCache(mask=mask, raw=(f, xy, dirs))
+            else:
+                content = self.groups["agents"].content(f)
+                kv = {i: self.blocks[i].token_kv(content) for i, g in enumerate(self.block_groups) if g == "agents"}
+                groups["agents"] = GroupCache(mask=mask, psi=psi_features(xy, dirs), kv=kv)
+        if "lights" in self.groups:
+            f = steps.light_states.unsqueeze(1)                                   # (B, 1, T', L, 4)
+            if cache.naive:
+                groups["lights"] = GroupCache(mask=cache.lights_mask, raw=(f, cache.light_xy, cache.light_dirs))
+            else:
+                content = self.groups["lights"].content(f)
+                kv = {i: self.blocks[i].token_kv(content) for i, g in enumerate(self.block_groups) if g == "lights"}
+                groups["lights"] = GroupCache(mask=cache.lights_mask, psi=cache.light_psi, kv=kv)
+        return DynamicCache(groups)
+
+    # -- encoding ------------------------------------------------------------------------------------
+    def ego_features(self, motion: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
+        """motion (B, S, T, 3) previous delta action, size (B, 2) -> pose-free AV features."""
+        cfg = self.cfg
+        v = motion / DT_S
+        size = (size / cfg.size_scale_m)[:, None, None, :].expand(*motion.shape[:-1], 2)
+        if cfg.ego_motion == "full":
+            kin = torch.stack([v[..., 0] / cfg.speed_scale_mps, v[..., 1] / cfg.speed_scale_mps, v[..., 2]], -1)
+        else:
+            kin = v[..., :1] / cfg.speed_scale_mps
+        return torch.cat([kin, size], dim=-1)
+
+    def forward(self, cache: StaticCache, dynamic: DynamicCache, pose: torch.Tensor, motion: torch.Tensor,
+                size: torch.Tensor) -> torch.Tensor:
+        """Latents (B, S, T, L*D) for AV poses (B, S, T, 3) (scene frame), motions (B, S, T, 3), size (B, 2).
+        ``dynamic`` has T' = T steps or 1 (broadcast)."""
+        cfg = self.cfg
+        ego = self.ego.content(self.ego_features(motion, size))
+        z = self.latents + self.ego_to_latent(ego).unsqueeze(-2)                   # (B, S, T, L, D)
+        scaled = torch.cat([pose[..., :2] / cfg.pos_scale_m, pose[..., 2:]], dim=-1)
+        groups = {**cache.groups, **dynamic.groups}
+        if cache.naive:
+            tokens = {}
+            for name in dict.fromkeys(self.block_groups):
+                f, xy, dirs = groups[name].raw
+                phi = phi_features(xy, dirs, scaled.unsqueeze(-2))                 # (B, S, T, n, F)
+                tokens[name] = self.groups[name].content(f) + self.groups[name].geometry(phi)
+            for i, name in enumerate(self.block_groups):
+                z = self.blocks[i].attend_naive(z, tokens[name], groups[name].mask)
+        else:
+            frame = frame_matrix(scaled, num_dirs=2)                               # (B, S, T, 9, 10)
+            for i, name in enumerate(self.block_groups):
+                g, enc = groups[name], self.groups[name]
+                nf = 5 + 2 * enc.num_dirs
+                k, v = g.kv[i]
+                z = self.blocks[i].attend_factored(z, k, v, g.psi, g.mask, frame[..., :nf, :nf + 1],
+                                                   enc.geometry.weight)
+        return z.flatten(-2)
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    encoder: EncoderConfig = EncoderConfig()
+    gru_hidden: int = 128
+    num_components: int = 8
+    action_scale: tuple[float, float, float] = (1.0, 0.1, 0.05)        # m, m, rad per step: output units
+    log_scale_min: tuple[float, float, float] = (math.log(1e-3), math.log(1e-3), math.log(1e-4))
+    log_scale_max: tuple[float, float, float] = (math.log(1.0), math.log(0.3), math.log(0.1))
+
+
+@dataclass
+class Rollout:
+    """Closed-loop rollout of S samples per scene over T steps (scene frame).
+
+    poses (B, S, T+1, 3): index 0 the current pose; motions (B, S, T+1, 3): the action into each pose
+    (index 0 from the history); actions (B, S, T, 3) AV-frame deltas; log_probs (B, S, T);
+    step_actions: the T per-step action tensors as used downstream (for gradient checks)."""
+
+    poses: torch.Tensor
+    motions: torch.Tensor
+    actions: torch.Tensor
+    log_probs: torch.Tensor
+    step_actions: list[torch.Tensor]
+
+
+class Policy(nn.Module):
+    """pi(a | s): encoder -> GRU -> GMM over AV-frame delta actions."""
+
+    def __init__(self, cfg: PolicyConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or PolicyConfig()
+        self.encoder = SceneEncoder(cfg.encoder)
+        self.gru = nn.GRU(self.encoder.output_dim, cfg.gru_hidden, batch_first=True)
+        self.head = nn.Linear(cfg.gru_hidden, cfg.num_components * (1 + 2 * ACTION_DIM))
+        self.register_buffer("action_scale", torch.tensor(cfg.action_scale))
+        self.register_buffer("log_scale_min", torch.tensor(cfg.log_scale_min))
+        self.register_buffer("log_scale_max", torch.tensor(cfg.log_scale_max))
+
+    def l2_penalty(self, weight: float = 0.01) -> torch.Tensor:
+        """L2 regularisation of the group dense layers (paper: weight 0.01), to add to the policy loss."""
+        return weight * self.encoder.l2_penalty()
+
+    def encode_static(self, static: StaticInputs, naive: bool = False) -> StaticCache:
+        return self.encoder.encode_static(static, naive)
+
+    def encode_dynamic(self, cache: StaticCache, steps: StepInputs) -> DynamicCache:
+        return self.encoder.encode_dynamic(cache, steps)
+
+    def initial_state(self, batch: int, samples: int, like: torch.Tensor) -> torch.Tensor:
+        return like.new_zeros((batch, samples, self.cfg.gru_hidden))
+
+    def gmm(self, hidden: torch.Tensor) -> GaussianMixture:
+        """GMM parameters from GRU outputs (..., hidden)."""
+        raw = self.head(hidden).unflatten(-1, (self.cfg.num_components, 1 + 2 * ACTION_DIM))
+        means = raw[..., 1:1 + ACTION_DIM] * self.action_scale
+        log_scales = squash_log_scales(raw[..., 1 + ACTION_DIM:], self.log_scale_min, self.log_scale_max)
+        return GaussianMixture(raw[..., 0], means, log_scales)
+
+    def _gru_step(self, x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """x (B, S, F), state (B, S, Hd) -> new state (B, S, Hd)."""
+        b, s = x.shape[:2]
+        _, h = self.gru(x.reshape(b * s, 1, -1), state.reshape(1, b * s, -1))
+        return h.reshape(b, s, -1)
+
+    def step(self, cache: StaticCache, dynamic: DynamicCache, pose: torch.Tensor, motion: torch.Tensor,
+             size: torch.Tensor, state: torch.Tensor) -> tuple[GaussianMixture, torch.Tensor]:
+        """One step for S samples: pose, motion (B, S, 3), state (B, S, Hd), ``dynamic`` one step (T' = 1).
+        Returns the GMM (B, S, K, ...) and the new GRU state."""
+        x = self.encoder(cache, dynamic, pose.unsqueeze(2), motion.unsqueeze(2), size).squeeze(2)
+        state = self._gru_step(x, state)
+        return self.gmm(state), state
+
+    def warm_up(self, cache: StaticCache, dynamic: DynamicCache, track: AVTrack) -> torch.Tensor:
+        """Teacher-forced GRU state (B, 1, Hd) after the T steps of ``track`` (invalid steps skipped);
+        ``dynamic`` covers the same T steps."""
+        x = self.encoder(cache, dynamic, track.pose.unsqueeze(1), track.motion.unsqueeze(1), track.size)[:, 0]
+        state = self.initial_state(x.shape[0], 1, x)
+        for t in range(x.shape[1]):
+            new = self._gru_step(x[:, t:t + 1], state)
+            state = torch.where(track.valid[:, t, None, None], new, state)
+        return state
+
+    def teacher_forced(self, cache: StaticCache, dynamic: DynamicCache, track: AVTrack) -> GaussianMixture:
+        """BC: the GMM (B, T, K, ...) at every step of an expert track (B, T, ...), the GRU fed the expert's
+        states (open loop). The GMM at step t predicts the action from pose t to pose t+1."""
+        x = self.encoder(cache, dynamic, track.pose.unsqueeze(1), track.motion.unsqueeze(1), track.size)[:, 0]
+        if bool(track.valid.all()):
+            out, _ = self.gru(x)
+        else:
+            state = self.initial_state(x.shape[0], 1, x)
+            outs = []
+            for t in range(x.shape[1]):
+                new = self._gru_step(x[:, t:t + 1], state)
+                state = torch.where(track.valid[:, t, None, None], new, state)
+                outs.append(state[:, 0])
+            out = torch.stack(outs, dim=1)
+        return self.gmm(out)
+
+    def rollout(self, cache: StaticCache, dynamic: DynamicCache, history: AVTrack,
+                noise: tuple[torch.Tensor, torch.Tensor], bptt_window: int | None = None, tau: float = 1.0,
+                straight_through: bool = True) -> Rollout:
+        """Closed loop: S samples x T steps with delta dynamics from the last pose of ``history`` (B, H, ...).
+
+        ``dynamic`` covers steps [0, H - 1 + T) of the sequence that starts with the history (agents follow
+        their logs); noise = (gumbel (B, S, T, K), normal (B, S, T, 3)) fixes the samples. Differentiable
+        end to end; with ``bptt_window`` W the pose, motion and GRU state are detached every W steps."""
+        gumbel, normal = noise
+        b, s, horizon = normal.shape[:3]
+        h_len = history.pose.shape[1]
+        state = self.warm_up(cache, dynamic.steps(0, h_len - 1), history.steps(0, h_len - 1))
+        state = state.expand(b, s, -1).contiguous()
+        pose = history.pose[:, -1:].expand(b, s, 3)
+        motion = history.motion[:, -1:].expand(b, s, 3)
+        poses, motions, actions, log_probs = [pose], [motion], [], []
+        for k in range(horizon):
+            if bptt_window and k > 0 and k % bptt_window == 0:
+                pose, motion, state = pose.detach(), motion.detach(), state.detach()
+            step_dyn = dynamic.steps(h_len - 1 + k, h_len + k)
+            gmm, state = self.step(cache, step_dyn, pose, motion, history.size, state)
+            action = gmm.sample(gumbel[:, :, k], normal[:, :, k], tau, straight_through)
+            log_probs.append(gmm.log_prob(action))
+            actions.append(action)
+            pose = delta_step(pose, action)
+            motion = action
+            poses.append(pose)
+            motions.append(motion)
+        return Rollout(torch.stack(poses, 2), torch.stack(motions, 2), torch.stack(actions, 2),
+                       torch.stack(log_probs, 2), actions)
+
+
+@dataclass(frozen=True)
+class DiscriminatorConfig:
+    encoder: EncoderConfig = EncoderConfig(latent_dim=64, num_latents=2, heads=1, head_dim=32, ego_motion="speed")
+    hidden: int = 64
+
+
+class Discriminator(nn.Module):
+    """D(s): the same kind of encoder on the AV's state (pose, speed, size) and context at one step, no GRU,
+    -> one logit (expert = 1)."""
+
+    def __init__(self, cfg: DiscriminatorConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or DiscriminatorConfig()
+        self.encoder = SceneEncoder(cfg.encoder)
+        self.head = nn.Sequential(nn.Linear(self.encoder.output_dim, cfg.hidden), nn.GELU(), nn.Linear(cfg.hidden, 1))
+
+    def l2_penalty(self, weight: float = 0.01) -> torch.Tensor:
+        return weight * self.encoder.l2_penalty()
+
+    def encode_static(self, static: StaticInputs, naive: bool = False) -> StaticCache:
+        return self.encoder.encode_static(static, naive)
+
+    def encode_dynamic(self, cache: StaticCache, steps: StepInputs) -> DynamicCache:
+        return self.encoder.encode_dynamic(cache, steps)
+
+    def forward(self, cache: StaticCache, dynamic: DynamicCache, pose: torch.Tensor, motion: torch.Tensor,
+                size: torch.Tensor) -> torch.Tensor:
+        """Logits (B, S, T) for states pose, motion (B, S, T, 3); ``dynamic`` has T steps (or 1)."""
+        return self.head(self.encoder(cache, dynamic, pose, motion, size)).squeeze(-1)
+
+
+def with_route(cfg: PolicyConfig | DiscriminatorConfig, use_route: bool):
+    """The same configuration with or without the route group."""
+    return replace(cfg, encoder=replace(cfg.encoder, use_route=use_route))
