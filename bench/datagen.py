@@ -123,6 +123,7 @@ def timed_episode(map_id: str, seed: int, cfg, shards_dir: Path, unit_id: str) -
         traj = sim.trajectories()
         lights = sim.light_states()
         t_extract = time.perf_counter()
+        wrapper.seconds, wrapper.calls = 0.0, 0                # spawn's own routing is in "spawn"
         run_id = f"{map_id}-s{seed}"
         segments = []
         candidates = 0
@@ -163,6 +164,7 @@ def timed_episode(map_id: str, seed: int, cfg, shards_dir: Path, unit_id: str) -
 def bench_towns(towns: list[str], episodes: int, tmp: Path) -> dict:
     from core.data.episodes import EpisodeConfig, router_for_map, run_episode
     from core.data.generate import CONFIGS
+    from core.maps import load_map
     from core.scene import SEGMENT_STEPS
 
     full = CONFIGS["full"]
@@ -173,6 +175,9 @@ def bench_towns(towns: list[str], episodes: int, tmp: Path) -> dict:
         town_units = [u for u in units if u[1] == map_id]
         if not town_units:
             town_units = [(f"{map_id}-run{k:05d}", map_id, 1000 + k, "train") for k in range(episodes)]
+        t0 = time.perf_counter()
+        load_map(map_id)                              # lru-cached: router_for_map reuses it
+        t_map = time.perf_counter() - t0
         t0 = time.perf_counter()
         router_for_map(map_id)
         t_build = time.perf_counter() - t0
@@ -194,7 +199,7 @@ def bench_towns(towns: list[str], episodes: int, tmp: Path) -> dict:
             rows.append(row)
             print(f"  {map_id} seed {seed}: {row['num_agents']} agents, {row['segments']} segments, "
                   f"{row['seconds']['total']:.2f} s", file=sys.stderr, flush=True)
-        out.append({"map_id": map_id, "router_build_s": t_build, "warmup_episode_s": t_warm,
+        out.append({"map_id": map_id, "map_load_s": t_map, "router_build_s": t_build, "warmup_episode_s": t_warm,
                     "episodes": rows, "summary": _summarize(rows)})
     return {"towns": out, "all": _summarize([r for t in out for r in t["episodes"]])}
 
@@ -267,10 +272,16 @@ def _child_generate(out: Path, workers: int, episodes: int) -> None:
     from core.data.generate import generate
 
     config = e2e_config(episodes)
+    done_at: list[float] = []
     t0 = time.perf_counter()
-    manifest = generate(config, out, workers=workers)
+
+    def progress(done: int, total: int, segments: int) -> None:
+        if done:
+            done_at.append(time.perf_counter() - t0)
+
+    manifest = generate(config, out, workers=workers, progress=progress)
     wall = time.perf_counter() - t0
-    print(json.dumps({"generate_wall_s": wall, "num_segments": manifest["num_segments"],
+    print(json.dumps({"generate_wall_s": wall, "episode_done_at_s": done_at, "num_segments": manifest["num_segments"],
                       "bytes_on_disk": manifest["bytes_on_disk"], "units": len(manifest["shards"]),
                       "dataset_id": manifest["dataset_id"]}))
 
@@ -316,6 +327,12 @@ def bench_e2e(episodes: int, workers: int, tmp: Path) -> dict:
         res, proc_wall = _run_child(["--_child-generate", str(out), "--workers", str(w),
                                      "--episodes-e2e", str(episodes)])
         size, alloc = _dir_bytes(out / "shards")
+        done = res["episode_done_at_s"]
+        res["first_episode_done_s"] = done[0]
+        res["last_episode_done_s"] = done[-1]
+        res["finalize_and_shutdown_s"] = res["generate_wall_s"] - done[-1]
+        # completions after the first, per second of the time between: the rate once workers are going
+        res["steady_episodes_per_s"] = (len(done) - 1) / (done[-1] - done[0]) if len(done) > 1 else None
         res.update(workers=w, process_wall_s=proc_wall, segments_per_s=res["num_segments"] / res["generate_wall_s"],
                    episodes_per_s=res["units"] / res["generate_wall_s"], shard_file_bytes=size,
                    shard_allocated_bytes=alloc)
@@ -346,7 +363,7 @@ def bench_e2e(episodes: int, workers: int, tmp: Path) -> dict:
 # ------------------------------------------------------------------------------------------ full dataset run
 
 
-def full_run(root: Path, log: Path) -> dict:
+def full_run(root: Path, log: Path, towns: list[dict]) -> dict:
     out: dict = {"manifest_path": str(root / "manifest.json"), "log_path": str(log)}
     mpath = root / "manifest.json"
     if mpath.exists():
@@ -378,6 +395,16 @@ def full_run(root: Path, log: Path) -> dict:
             out["wall_s"] = wall
             out["segments_per_s"] = out["num_segments"] / wall
             out["episodes_per_s"] = out["units"] / wall
+            # what one process would take for the full config at (a)'s per-town rates (+ one router per town)
+            from core.data.generate import CONFIGS
+
+            per_town = {t["map_id"]: t for t in towns}
+            runs = CONFIGS["full"].runs_per_town
+            if set(runs) <= set(per_town):
+                est = sum(n * per_town[m]["summary"]["s_per_episode"] + per_town[m]["map_load_s"]
+                          + per_town[m]["router_build_s"] for m, n in runs.items())
+                out["single_process_estimate_s"] = est
+                out["speedup_vs_single_process_estimate"] = est / wall
     return out
 
 
@@ -396,20 +423,23 @@ def markdown(r: dict) -> str:
         f"## (a) Single process, `full` episode config ({r['config']['episodes_per_town']} episodes per town)",
         "",
         "Agents per episode drawn from the config's density as `generate_unit` does. Phase columns are the share "
-        "of episode time; router build and warm-up are per process, once per town, and not in the per-episode "
-        "numbers.",
+        "of episode time (spawn: agents' routes and paths; simulate: `Simulator.run`; alternatives: `Router.routes` "
+        "per segment; other segment: trajectories, `remaining_route`, `road_route`, `Segment`). Map load (OpenDRIVE "
+        "parse), router build (lane graph + landmarks) and warm-up (one short episode) happen once per town per "
+        "process and are not in the per-episode numbers.",
         "",
-        "| town | router build s | warm-up s | agents | s/episode | segments/episode | segments/s | sim ms/step "
-        "| spawn | simulate | alternatives | other segment | write_shard |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| town | map load s | router build s | warm-up s | agents | s/episode | segments/episode | segments/s "
+        "| sim ms/step | spawn | simulate | alternatives | other segment | write_shard |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for t in r["single_process"]["towns"] + [{"map_id": "**all**", **r["single_process"]["all_row"]}]:
         s = t["summary"]
         f = s["fraction"]
+        mload = f"{t['map_load_s']:.2f}" if "map_load_s" in t else ""
         build = f"{t['router_build_s']:.2f}" if "router_build_s" in t else ""
         warm = f"{t['warmup_episode_s']:.2f}" if "warmup_episode_s" in t else ""
         lines.append(
-            f"| {t['map_id']} | {build} | {warm} | {s['mean_agents']:.1f} | {s['s_per_episode']:.2f} | "
+            f"| {t['map_id']} | {mload} | {build} | {warm} | {s['mean_agents']:.1f} | {s['s_per_episode']:.2f} | "
             f"{s['segments_per_episode']:.1f} | {s['segments_per_s']:.1f} | {s['sim_ms_per_step']:.2f} | "
             f"{f['spawn']:.0%} | {f['simulate']:.0%} | {f['alternatives']:.0%} | "
             f"{f['segment_other'] + f['trajectories']:.0%} | {f['write_shard']:.0%} |")
@@ -435,14 +465,16 @@ def markdown(r: dict) -> str:
         "",
         "Each run in a fresh process: routers built and (for Ray) the cluster started inside the timing.",
         "",
-        "| workers | segments | generate() wall s | process wall s | episodes/s | segments/s | speed-up |",
-        "|---:|---:|---:|---:|---:|---:|---:|",
+        "| workers | segments | generate() wall s | process wall s | episodes/s | segments/s | speed-up "
+        "| first episode done s | steady episodes/s (first to last done) | after last done s |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for run in e["runs"]:
         sp = e["runs"][0]["generate_wall_s"] / run["generate_wall_s"]
         lines.append(f"| {run['workers']} | {run['num_segments']} | {run['generate_wall_s']:.1f} | "
                      f"{run['process_wall_s']:.1f} | {run['episodes_per_s']:.2f} | {run['segments_per_s']:.1f} | "
-                     f"{sp:.2f}x |")
+                     f"{sp:.2f}x | {run['first_episode_done_s']:.1f} | {run['steady_episodes_per_s']:.2f} | "
+                     f"{run['finalize_and_shutdown_s']:.1f} |")
     ro = e["ray_overhead_s"]
     lines += [
         "",
@@ -467,6 +499,9 @@ def markdown(r: dict) -> str:
         wall = f.get("wall_s")
         rate = f"{f['segments_per_s']:.1f}" if "segments_per_s" in f else "n/a"
         eps = f"{f['episodes_per_s']:.2f}" if "episodes_per_s" in f else "n/a"
+        est = (f"; one process at (a)'s per-town rates would take an estimated "
+               f"{f['single_process_estimate_s']:.0f} s, so the parallel run's speed-up is about "
+               f"{f['speedup_vs_single_process_estimate']:.2f}x" if "single_process_estimate_s" in f else "")
         lines += [
             "| dataset | units | segments | train / val / test / unseen_town | bytes on disk | GB per 10k segments "
             "| wall s | episodes/s | segments/s |",
@@ -478,7 +513,7 @@ def markdown(r: dict) -> str:
             "",
             f"Wall time from `{f['log_path']}`: "
             + (f"summary line `{f['log_summary']['line']}`" if "log_summary" in f else
-               f"last tqdm update {f['log_tqdm_last']}" if "log_tqdm_last" in f else "not parseable"),
+               f"last tqdm update {f['log_tqdm_last']}" if "log_tqdm_last" in f else "not parseable") + est + ".",
         ]
     return "\n".join(lines) + "\n"
 
@@ -491,7 +526,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--towns", nargs="+", default=list(DEFAULT_TOWNS))
     ap.add_argument("--episodes-e2e", type=int, default=12, help="episodes in (c)")
     ap.add_argument("--scaling-steps", type=int, default=150, help="timed steps per scenario in (b)")
-    ap.add_argument("--scaling-seeds", type=int, default=2, help="scenarios per agent count in (b)")
+    ap.add_argument("--scaling-seeds", type=int, default=4, help="scenarios per agent count in (b)")
     ap.add_argument("--full-root", type=Path, default=REPO / "data/full")
     ap.add_argument("--full-log", type=Path, default=REPO / "data/full.log")
     ap.add_argument("--_child-generate", type=Path, help=argparse.SUPPRESS)
@@ -531,7 +566,7 @@ def main(argv: list[str] | None = None) -> int:
         "single_process": single,
         "sim_scaling": scaling,
         "end_to_end": e2e,
-        "full_dataset_run": full_run(args.full_root, args.full_log),
+        "full_dataset_run": full_run(args.full_root, args.full_log, single["towns"]),
         "total_wall_s": time.perf_counter() - started,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)

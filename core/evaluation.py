@@ -15,6 +15,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
 from core.data.storage import DatasetReader
 from core.data.test_sets import TestCase, goal_route, select
 from core.errors import PlannerError
@@ -34,7 +36,28 @@ def playback(segment: Segment, route: RouteRef) -> Segment:
     return segment
 
 
-POLICIES: dict[str, Policy] = {"playback": playback}
+def constant_velocity(segment: Segment, route: RouteRef) -> Segment:
+    """A sanity baseline, not a planner: the AV keeps its current speed and heading for the whole future.
+    It shows what the metrics catch when a policy ignores the road (turns, lights, traffic)."""
+    import dataclasses
+
+    from core.scene import CURRENT_STEP, DT_S
+
+    t = segment.agents
+    e, c = segment.ego_index, CURRENT_STEP
+    steps = np.arange(1, t.num_steps - c) * DT_S
+    x, y, h = (np.array(getattr(t, f), dtype=np.float64) for f in ("x", "y", "heading"))
+    v = float(t.speed[e, c])
+    x[e, c + 1:] = x[e, c] + v * np.cos(h[e, c]) * steps
+    y[e, c + 1:] = y[e, c] + v * np.sin(h[e, c]) * steps
+    h[e, c + 1:] = h[e, c]
+    speed = np.array(t.speed, dtype=np.float64)
+    speed[e, c + 1:] = v
+    agents = dataclasses.replace(t, x=x, y=y, heading=h, speed=speed)
+    return dataclasses.replace(segment, agents=agents)
+
+
+POLICIES: dict[str, Policy] = {"playback": playback, "constant_velocity": constant_velocity}
 
 
 @functools.lru_cache(maxsize=8)

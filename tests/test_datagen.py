@@ -117,3 +117,15 @@ def test_eval_in_parallel_pools_the_same_numbers(tmp_path):
     one = evaluate(reader, "playback", "unbiased", workers=1)
     two = evaluate(reader, "playback", "unbiased", workers=2)
     assert one["metrics"] == two["metrics"] and one["n_segments"] == two["n_segments"] > 0
+
+
+def test_reader_keeps_only_a_few_shards_mapped(tmp_path, monkeypatch):
+    import core.data.storage as storage
+
+    monkeypatch.setattr(storage, "MAX_OPEN_SHARDS", 2)
+    generate(TINY, tmp_path, workers=1)
+    reader = DatasetReader(tmp_path)
+    assert len(reader.shards) == 4 and len(reader._open) <= 2
+    ids = [reader[i].segment_id for i in range(len(reader))]          # touches every shard
+    assert len(set(ids)) == len(reader) and len(reader._open) <= 2
+    assert len(reader.splits()) == len(reader)

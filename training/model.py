@@ -159,10 +159,10 @@ def psi_features(xy: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
 
 
 def phi_features(xy: torch.Tensor, dirs: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
-    """The same tokens in the AV frame of ``pose`` (..., 3) (position already scaled), computed directly
-    (the naive form): xy (..., n, 2), dirs (..., n, nd, 2) -> (..., n, 5 + 2 nd)."""
-    c, s = torch.cos(pose[..., 2])[..., None], torch.sin(pose[..., 2])[..., None]
-    wx, wy = xy[..., 0] - pose[..., 0:1], xy[..., 1] - pose[..., 1:2]
+    """The same tokens in the AV frame of ``pose`` (..., 1, 3) (position already scaled), computed directly
+    (the naive form): xy (..., n, 2), dirs (..., n, nd, 2) -> (..., n, 5 + 2 nd); leading dims broadcast."""
+    c, s = torch.cos(pose[..., 2]), torch.sin(pose[..., 2])
+    wx, wy = xy[..., 0] - pose[..., 0], xy[..., 1] - pose[..., 1]
     ux, uy = c * wx + s * wy, -s * wx + c * wy
     cd, sd = c[..., None], s[..., None]
     ex = cd * dirs[..., 0] + sd * dirs[..., 1]
@@ -192,13 +192,15 @@ def frame_matrix(pose: torch.Tensor, num_dirs: int = 2) -> torch.Tensor:
         torch.stack([z, z, s * s, -2 * c * s, c * c], -1)], -2)  # (..., 5, 5)
     pos = rotate @ translate                                     # (..., 5, 6)
     rot2 = torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], -2)  # (..., 2, 2)
-    nd = num_dirs
     batch = pos.shape[:-2]
-    out = pos.new_zeros((*batch, 5 + 2 * nd, 6 + 2 * nd))
-    out[..., :5, :6] = pos
-    for i in range(nd):
-        out[..., 5 + 2 * i:7 + 2 * i, 6 + 2 * i:8 + 2 * i] = rot2
-    return out
+
+    def zeros(rows: int, cols: int) -> torch.Tensor:
+        return pos.new_zeros((*batch, rows, cols))
+
+    rows = [torch.cat([pos, zeros(5, 2 * num_dirs)], -1)]
+    for i in range(num_dirs):
+        rows.append(torch.cat([zeros(2, 6 + 2 * i), rot2, zeros(2, 2 * (num_dirs - 1 - i))], -1))
+    return torch.cat(rows, -2)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -238,19 +240,21 @@ class GroupEncoder(nn.Module):
     """Dense (hidden, E) + LayerNorm on the pose-free features, plus a linear layer G on the AV-frame
     geometry phi (kept linear so attention can be factorised; see the module docstring)."""
 
-    def __init__(self, in_features: int, num_dirs: int, cfg: EncoderConfig):
+    def __init__(self, in_features: int, num_dirs: int | None, cfg: EncoderConfig):
         super().__init__()
         self.num_dirs = num_dirs
         self.dense1 = nn.Linear(in_features, cfg.group_hidden)
         self.dense2 = nn.Linear(cfg.group_hidden, cfg.embed_dim)
         self.norm = nn.LayerNorm(cfg.embed_dim)
-        self.geometry = nn.Linear(5 + 2 * num_dirs, cfg.embed_dim, bias=False)
+        # num_dirs None: a pose-free group (the AV's own state), no geometry layer
+        self.geometry = None if num_dirs is None else nn.Linear(5 + 2 * num_dirs, cfg.embed_dim, bias=False)
 
     def content(self, f: torch.Tensor) -> torch.Tensor:
         return self.norm(self.dense2(F.relu(self.dense1(f))))
 
     def l2(self) -> torch.Tensor:
-        return sum(w.square().sum() for w in (self.dense1.weight, self.dense2.weight, self.geometry.weight))
+        weights = [self.dense1.weight, self.dense2.weight] + ([] if self.geometry is None else [self.geometry.weight])
+        return sum(w.square().sum() for w in weights)
 
 
 class CrossAttentionBlock(nn.Module):
@@ -343,20 +347,24 @@ class StaticCache:
 
 @dataclass
 class DynamicCache:
-    """``encode_dynamic``'s result: agents and lights of B scenes over T' steps, (B, 1, T', ...)."""
+    """``encode_dynamic``'s result: agents and lights of B scenes over ``num_steps`` steps, (B, 1, T', ...);
+    tensors that do not vary in time (the light geometry and mask) keep a time dim of 1."""
 
     groups: dict[str, GroupCache]
+    num_steps: int
 
     def steps(self, start: int, stop: int) -> DynamicCache:
+        if not 0 <= start < stop <= self.num_steps:
+            raise ValueError(f"steps [{start}, {stop}) outside the cache's {self.num_steps} steps")
+
         def cut(t):
-            return None if t is None else t[:, :, start:stop]
-        out = {}
-        for name, g in self.groups.items():
-            out[name] = GroupCache(
-                mask=cut(g.mask), psi=g.psi if g.psi is None or g.psi.shape[2] == 1 else cut(g.psi),
-                kv={i: (cut(k), cut(v)) for i, (k, v) in g.kv.items()},
-                raw=None if g.raw is None else tuple(cut(r) if r.shape[2] != 1 else r for r in g.raw))
-        return DynamicCache(out)
+            return t[:, :, start:stop] if t is not None and t.shape[2] == self.num_steps else t
+
+        out = {name: GroupCache(mask=cut(g.mask), psi=cut(g.psi),
+                                kv={i: (cut(k), cut(v)) for i, (k, v) in g.kv.items()},
+                                raw=None if g.raw is None else tuple(cut(r) for r in g.raw))
+               for name, g in self.groups.items()}
+        return DynamicCache(out, stop - start)
 
 
 class SceneEncoder(nn.Module):
@@ -369,7 +377,7 @@ class SceneEncoder(nn.Module):
         self.groups = nn.ModuleDict({g: GroupEncoder(*_GROUP_SPEC[g], cfg) for g in GROUPS
                                      if g in self.block_groups})
         ego_in = (3 if cfg.ego_motion == "full" else 1) + 2
-        self.ego = GroupEncoder(ego_in, 0, cfg)      # pose-free: its geometry layer is unused
+        self.ego = GroupEncoder(ego_in, None, cfg)
         self.ego_to_latent = nn.Linear(cfg.embed_dim, cfg.latent_dim)
         self.latents = nn.Parameter(torch.randn(cfg.num_latents, cfg.latent_dim) * 0.1)
         self.blocks = nn.ModuleList([CrossAttentionBlock(cfg) for _ in self.block_groups])
@@ -444,7 +452,7 @@ class SceneEncoder(nn.Module):
                 content = self.groups["lights"].content(f)
                 kv = {i: self.blocks[i].token_kv(content) for i, g in enumerate(self.block_groups) if g == "lights"}
                 groups["lights"] = GroupCache(mask=cache.lights_mask, psi=cache.light_psi, kv=kv)
-        return DynamicCache(groups)
+        return DynamicCache(groups, steps.agents.shape[1])
 
     # -- encoding ------------------------------------------------------------------------------------
     def ego_features(self, motion: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
@@ -595,8 +603,11 @@ class Policy(nn.Module):
         gumbel, normal = noise
         b, s, horizon = normal.shape[:3]
         h_len = history.pose.shape[1]
-        state = self.warm_up(cache, dynamic.steps(0, h_len - 1), history.steps(0, h_len - 1))
-        state = state.expand(b, s, -1).contiguous()
+        if h_len > 1:
+            state = self.warm_up(cache, dynamic.steps(0, h_len - 1), history.steps(0, h_len - 1))
+            state = state.expand(b, s, -1).contiguous()
+        else:
+            state = self.initial_state(b, s, normal)
         pose = history.pose[:, -1:].expand(b, s, 3)
         motion = history.motion[:, -1:].expand(b, s, 3)
         poses, motions, actions, log_probs = [pose], [motion], [], []

@@ -66,7 +66,7 @@ import os
 import re
 import shutil
 import subprocess
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -598,6 +598,9 @@ def load_manifest(root: str | os.PathLike) -> tuple[dict[str, Any], list[ShardIn
 # ---------------------------------------------------------------------------------------------------- reading
 
 
+MAX_OPEN_SHARDS = 32     # memory-mapped shards kept open at once (file descriptors: ~24 per shard)
+
+
 class DatasetReader:
     """Random access to the segments of a finalized dataset, through memory maps.
 
@@ -609,11 +612,17 @@ class DatasetReader:
     def __init__(self, root: str | os.PathLike):
         self.root = Path(root)
         self.manifest, self.shards = load_manifest(self.root)
-        self._arrays: list[dict[str, np.ndarray]] = []
-        for info in self.shards:
+        # Every shard is checked at open, but only the most recently used ones stay mapped: each memory map
+        # holds a file descriptor, and a full dataset has ~17k files (over a default ulimit of 1024).
+        self._open: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
+        split_parts = []
+        for k, info in enumerate(self.shards):
             shard_dir = self.root / SHARDS_DIR / info.name
             _check_sizes(shard_dir, info)
-            self._arrays.append(_open_arrays(shard_dir, info))
+            arrays = _open_arrays(shard_dir, info)
+            split_parts.append(np.array(arrays["split"]).astype(f"<U{max(map(len, SPLITS))}"))
+            self._remember(k, arrays)
+        self._split_parts = split_parts
         self._metas: list[list[dict] | None] = [None] * len(self.shards)
         self._starts = np.zeros(len(self.shards) + 1, np.int64)
         self._starts[1:] = np.cumsum([s.num_segments for s in self.shards])
@@ -638,9 +647,20 @@ class DatasetReader:
         k = int(np.searchsorted(self._starts, i, side="right")) - 1
         return k, int(i - self._starts[k])
 
+    def _remember(self, k: int, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        self._open[k] = arrays
+        self._open.move_to_end(k)
+        while len(self._open) > MAX_OPEN_SHARDS:
+            self._open.popitem(last=False)
+        return arrays
+
     def shard_arrays(self, k: int) -> Mapping[str, np.ndarray]:
         """The memory-mapped arrays of shard ``k`` (read-only ``np.memmap``), for vectorised readers."""
-        return self._arrays[k]
+        if k in self._open:
+            self._open.move_to_end(k)
+            return self._open[k]
+        info = self.shards[k]
+        return self._remember(k, _open_arrays(self.root / SHARDS_DIR / info.name, info))
 
     def _meta(self, k: int) -> list[dict]:
         if self._metas[k] is None:
@@ -654,7 +674,7 @@ class DatasetReader:
 
     def __getitem__(self, i: int) -> Segment:
         k, j = self.locate(i)
-        z = self._arrays[k]
+        z = self.shard_arrays(k)
         a = int(z["num_agents"][j])
         nl = int(z["num_lights"][j])
         state = z["agent_state"][j]
@@ -681,7 +701,7 @@ class DatasetReader:
     def splits(self) -> np.ndarray:
         """(N,) split name of every segment, in global order."""
         if self._split_of is None:
-            parts = [np.asarray(z["split"]).astype(f"<U{max(map(len, SPLITS))}") for z in self._arrays]
+            parts = self._split_parts
             self._split_of = np.concatenate(parts) if parts else np.zeros(0, "<U11")
         return self._split_of
 
