@@ -37,6 +37,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -82,6 +83,78 @@ def machine_info() -> dict:
     }
 
 
+class ForeignLoad:
+    """Samples /proc once a second: CPU time used by processes outside this benchmark's process tree.
+
+    The machine is shared; this says how much of it something else used while a phase ran (processes that
+    start and end between two samples are missed, so it is a lower bound).
+    """
+
+    TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+    def __init__(self, period_s: float = 1.0):
+        self.period_s = period_s
+        self.first: dict[int, float] = {}
+        self.last: dict[int, float] = {}
+        self.new: set[int] = set()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+
+    @staticmethod
+    def _read() -> dict[int, tuple[int, float]]:
+        out = {}
+        for d in os.listdir("/proc"):
+            if not d.isdigit():
+                continue
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            out[int(d)] = (int(fields[1]), (int(fields[11]) + int(fields[12])) / ForeignLoad.TICK)
+        return out
+
+    def _sample(self, initial: bool = False) -> None:
+        procs = self._read()
+        me = os.getpid()
+        for pid, (_, cpu) in procs.items():
+            p, ours = pid, False
+            for _ in range(64):
+                if p == me:
+                    ours = True
+                    break
+                if p not in procs or p <= 2:
+                    break
+                p = procs[p][0]
+            if ours or pid <= 2 or procs[pid][0] == 2:          # us, init/kthreadd, kernel threads
+                continue
+            if pid not in self.first:
+                self.first[pid] = cpu
+                if not initial:
+                    self.new.add(pid)
+            self.last[pid] = cpu
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.period_s):
+            self._sample()
+
+    def __enter__(self) -> ForeignLoad:
+        self.t0 = time.perf_counter()
+        self._sample(initial=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._sample()
+        self.wall_s = time.perf_counter() - self.t0
+
+    def result(self) -> dict:
+        cpu = sum(self.last[p] - (0.0 if p in self.new else self.first[p]) for p in self.last)
+        return {"foreign_cpu_s": cpu, "wall_s": self.wall_s, "foreign_cores_busy": cpu / self.wall_s}
+
+
 # ------------------------------------------------------------------------------------------ (a) per town
 
 
@@ -113,6 +186,7 @@ def timed_episode(map_id: str, seed: int, cfg, shards_dir: Path, unit_id: str) -
     wrapper = _TimedRoutes(router.routes)
     router.routes = wrapper                                   # instance attribute shadows the method
     try:
+        cpu_start = time.process_time()
         t_start = time.perf_counter()
         rng = np.random.default_rng(seed)
         scenario = spawn_scenario(router, rng, ScenarioConfig(num_agents=cfg.num_agents), seed=seed)
@@ -140,6 +214,7 @@ def timed_episode(map_id: str, seed: int, cfg, shards_dir: Path, unit_id: str) -
         t_segments = time.perf_counter()
         info = write_shard(shards_dir, segments, shard_name_for_unit(unit_id), "train", unit_id=unit_id)
         t_write = time.perf_counter()
+        cpu = time.process_time() - cpu_start
     finally:
         del router.routes
     alternatives_s = wrapper.seconds
@@ -157,6 +232,7 @@ def timed_episode(map_id: str, seed: int, cfg, shards_dir: Path, unit_id: str) -
             "total": t_write - t_start,
         },
         "sim_ms_per_step": 1e3 * (t_sim - t_spawn) / cfg.num_steps,
+        "cpu_s": cpu,             # process CPU time: well under "total" means the machine was busy elsewhere
     }
     return row, segments
 
@@ -219,6 +295,7 @@ def _summarize(rows: list[dict]) -> dict:
         "seconds_total": tot,
         "fraction": {k: v / tot["total"] for k, v in tot.items() if k != "total"},
         "shard_bytes_per_segment": sum(r["shard_bytes"] for r in rows) / max(segs, 1),
+        "cpu_over_wall": sum(r["cpu_s"] for r in rows) / tot["total"],
     }
 
 
@@ -281,7 +358,13 @@ def _child_generate(out: Path, workers: int, episodes: int) -> None:
 
     manifest = generate(config, out, workers=workers, progress=progress)
     wall = time.perf_counter() - t0
+    import hashlib
+
+    content = hashlib.sha256(json.dumps(sorted(
+        (sh["unit_id"], name, rec["sha256"]) for sh in manifest["shards"] for name, rec in sh["files"].items()
+        if name != "shard.json")).encode()).hexdigest()
     print(json.dumps({"generate_wall_s": wall, "episode_done_at_s": done_at, "num_segments": manifest["num_segments"],
+                      "content_sha256": content,
                       "bytes_on_disk": manifest["bytes_on_disk"], "units": len(manifest["shards"]),
                       "dataset_id": manifest["dataset_id"]}))
 
@@ -320,37 +403,49 @@ def _dir_bytes(root: Path) -> tuple[int, int]:
     return size, alloc
 
 
-def bench_e2e(episodes: int, workers: int, tmp: Path) -> dict:
-    runs = {}
-    for w in (1, workers):
-        out = tmp / f"e2e_w{w}"
-        res, proc_wall = _run_child(["--_child-generate", str(out), "--workers", str(w),
-                                     "--episodes-e2e", str(episodes)])
-        size, alloc = _dir_bytes(out / "shards")
-        done = res["episode_done_at_s"]
-        res["first_episode_done_s"] = done[0]
-        res["last_episode_done_s"] = done[-1]
-        res["finalize_and_shutdown_s"] = res["generate_wall_s"] - done[-1]
-        # completions after the first, per second of the time between: the rate once workers are going
-        res["steady_episodes_per_s"] = (len(done) - 1) / (done[-1] - done[0]) if len(done) > 1 else None
-        res.update(workers=w, process_wall_s=proc_wall, segments_per_s=res["num_segments"] / res["generate_wall_s"],
-                   episodes_per_s=res["units"] / res["generate_wall_s"], shard_file_bytes=size,
-                   shard_allocated_bytes=alloc)
-        runs[w] = res
-        print(f"  generate() workers={w}: {res['num_segments']} segments in {res['generate_wall_s']:.1f} s",
-              file=sys.stderr, flush=True)
-    base, par = runs[1], runs[workers]
-    ray_overhead, _ = _run_child(["--_child-ray-overhead", "--workers", str(workers)])
+def bench_e2e(episodes: int, workers: int, repeats: int, tmp: Path) -> dict:
+    runs = []
+    for rep in range(repeats):                    # alternate 1, N, 1, N: drift on a shared machine hits both
+        for w in (1, workers):
+            out = tmp / f"e2e_r{rep}_w{w}"
+            with ForeignLoad() as load:
+                res, proc_wall = _run_child(["--_child-generate", str(out), "--workers", str(w),
+                                             "--episodes-e2e", str(episodes)])
+            size, alloc = _dir_bytes(out / "shards")
+            shutil.rmtree(out, ignore_errors=True)
+            done = res["episode_done_at_s"]
+            res.update(
+                repeat=rep, workers=w, process_wall_s=proc_wall, foreign_load=load.result(),
+                segments_per_s=res["num_segments"] / res["generate_wall_s"],
+                episodes_per_s=res["units"] / res["generate_wall_s"], shard_file_bytes=size,
+                shard_allocated_bytes=alloc, first_episode_done_s=done[0], last_episode_done_s=done[-1],
+                finalize_and_shutdown_s=res["generate_wall_s"] - done[-1],
+                # completions after the first per second between first and last: the rate once workers run
+                steady_episodes_per_s=(len(done) - 1) / (done[-1] - done[0]) if len(done) > 1 else None)
+            runs.append(res)
+            print(f"  generate() workers={w}: {res['num_segments']} segments in {res['generate_wall_s']:.1f} s "
+                  f"(foreign load {load.result()['foreign_cores_busy']:.2f} cores)", file=sys.stderr, flush=True)
+    pairs = [(runs[2 * k], runs[2 * k + 1]) for k in range(repeats)]
+    for base, par in pairs:
+        par["speedup_vs_paired_1_worker"] = base["generate_wall_s"] / par["generate_wall_s"]
+        base["speedup_vs_paired_1_worker"] = 1.0
+    best1 = min(r["generate_wall_s"] for r in runs if r["workers"] == 1)
+    bestn = min(r["generate_wall_s"] for r in runs if r["workers"] == workers)
+    with ForeignLoad() as load:
+        ray_overhead, _ = _run_child(["--_child-ray-overhead", "--workers", str(workers)])
+    ray_overhead["foreign_load"] = load.result()
     cfg = e2e_config(episodes)
+    base = runs[0]
     return {
         "config": {"runs_per_town": cfg.runs_per_town, "episode": dataclasses.asdict(cfg.episode),
-                   "density": list(cfg.density), "seed": cfg.seed},
-        "runs": [base, par],
-        "speedup": base["generate_wall_s"] / par["generate_wall_s"],
-        # rough: the parallel run less a bare Ray start + shutdown measured on its own
-        "speedup_excluding_ray_startup_estimate": base["generate_wall_s"] / max(
-            par["generate_wall_s"] - ray_overhead["init_s"] - ray_overhead["shutdown_s"], 1e-9),
-        "same_dataset": base["dataset_id"] == par["dataset_id"] and base["num_segments"] == par["num_segments"],
+                   "density": list(cfg.density), "seed": cfg.seed, "repeats": repeats, "workers": workers},
+        "runs": runs,
+        "speedup_paired": [p["speedup_vs_paired_1_worker"] for _, p in pairs],
+        "speedup_best_walls": best1 / bestn,
+        # rough: the best parallel run less a bare Ray start + shutdown measured on its own
+        "speedup_excluding_ray_startup_estimate": best1 / max(
+            bestn - ray_overhead["init_s"] - ray_overhead["shutdown_s"], 1e-9),
+        "same_content": len({r["content_sha256"] for r in runs}) == 1,
         "ray_overhead_s": ray_overhead,
         "disk": {
             "manifest_bytes_per_10k_segments": 1e4 * base["bytes_on_disk"] / base["num_segments"],
@@ -369,7 +464,8 @@ def full_run(root: Path, log: Path, towns: list[dict]) -> dict:
     if mpath.exists():
         m = json.loads(mpath.read_text())
         out.update(available=True, dataset_id=m.get("dataset_id"), created=m.get("created"),
-                   num_segments=m.get("num_segments"), split_counts=m.get("counts", {}).get("split"),
+                   num_segments=m.get("num_segments"), code_version=m.get("code_version"),
+                   split_counts=m.get("counts", {}).get("split"),
                    map_counts=m.get("counts", {}).get("map"), units=len(m.get("shards", [])),
                    bytes_on_disk=m.get("bytes_on_disk"),
                    bytes_per_10k_segments=1e4 * m["bytes_on_disk"] / m["num_segments"] if m.get("num_segments")
@@ -417,7 +513,9 @@ def markdown(r: dict) -> str:
         f"Command: `{r['command']}`  ",
         f"Date: {r['date']}; machine: {m['platform']}, {m['cpu_count']} CPUs, Python {m['python']}, numpy "
         f"{m['numpy']}, numba {m['numba']}, ray {m['ray']}; commit {m['git_commit']}"
-        f"{' (dirty)' if m['git_dirty'] else ''}; load average at start {m['loadavg_at_start']}.  ",
+        f"{' (dirty)' if m['git_dirty'] else ''}; load average (1/5/15 min) at start "
+        f"{'/'.join(f'{x:.2f}' for x in m['loadavg_at_start'])}, at end "
+        f"{'/'.join(f'{x:.2f}' for x in r['loadavg_at_end'])}.  ",
         f"Total benchmark wall time {r['total_wall_s']:.0f} s.",
         "",
         f"## (a) Single process, `full` episode config ({r['config']['episodes_per_town']} episodes per town)",
@@ -426,11 +524,13 @@ def markdown(r: dict) -> str:
         "of episode time (spawn: agents' routes and paths; simulate: `Simulator.run`; alternatives: `Router.routes` "
         "per segment; other segment: trajectories, `remaining_route`, `road_route`, `Segment`). Map load (OpenDRIVE "
         "parse), router build (lane graph + landmarks) and warm-up (one short episode) happen once per town per "
-        "process and are not in the per-episode numbers.",
+        "process and are not in the per-episode numbers. CPU/wall: this process's CPU time over its wall time "
+        f"(1.00 = it had a core to itself). Foreign load during (a): "
+        f"{r['single_process']['foreign_load']['foreign_cores_busy']:.2f} cores.",
         "",
         "| town | map load s | router build s | warm-up s | agents | s/episode | segments/episode | segments/s "
-        "| sim ms/step | spawn | simulate | alternatives | other segment | write_shard |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| sim ms/step | spawn | simulate | alternatives | other segment | write_shard | CPU/wall |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for t in r["single_process"]["towns"] + [{"map_id": "**all**", **r["single_process"]["all_row"]}]:
         s = t["summary"]
@@ -442,7 +542,7 @@ def markdown(r: dict) -> str:
             f"| {t['map_id']} | {mload} | {build} | {warm} | {s['mean_agents']:.1f} | {s['s_per_episode']:.2f} | "
             f"{s['segments_per_episode']:.1f} | {s['segments_per_s']:.1f} | {s['sim_ms_per_step']:.2f} | "
             f"{f['spawn']:.0%} | {f['simulate']:.0%} | {f['alternatives']:.0%} | "
-            f"{f['segment_other'] + f['trajectories']:.0%} | {f['write_shard']:.0%} |")
+            f"{f['segment_other'] + f['trajectories']:.0%} | {f['write_shard']:.0%} | {s['cpu_over_wall']:.2f} |")
     sc = r["sim_scaling"]
     lines += [
         "",
@@ -455,7 +555,8 @@ def markdown(r: dict) -> str:
     for row in sc["rows"]:
         lines.append(f"| {row['agents_requested']} | {row['agents']:.1f} | {row['mean_ms']:.2f} | {row['p50_ms']:.2f} "
                      f"| {row['p90_ms']:.2f} | {row['us_per_agent_step']:.0f} |")
-    lines.append(f"\nLog-log slope of ms/step vs agents: {sc['loglog_slope_ms_vs_agents']:.2f} (1 = linear).")
+    lines.append(f"\nLog-log slope of ms/step vs agents: {sc['loglog_slope_ms_vs_agents']:.2f} (1 = linear). "
+                 f"Foreign load during (b): {sc['foreign_load']['foreign_cores_busy']:.2f} cores.")
     e = r["end_to_end"]
     towns_e2e = ", ".join(f"{k.removeprefix('carla_')} {v}" for k, v in e["config"]["runs_per_town"].items())
     lines += [
@@ -465,23 +566,26 @@ def markdown(r: dict) -> str:
         "",
         "Each run in a fresh process: routers built and (for Ray) the cluster started inside the timing.",
         "",
-        "| workers | segments | generate() wall s | process wall s | episodes/s | segments/s | speed-up "
-        "| first episode done s | steady episodes/s (first to last done) | after last done s |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| repeat | workers | segments | generate() wall s | process wall s | episodes/s | segments/s | speed-up vs "
+        "paired 1 worker | first episode done s | steady episodes/s (first to last done) | after last done s | "
+        "foreign load (cores) |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for run in e["runs"]:
-        sp = e["runs"][0]["generate_wall_s"] / run["generate_wall_s"]
-        lines.append(f"| {run['workers']} | {run['num_segments']} | {run['generate_wall_s']:.1f} | "
+        lines.append(f"| {run['repeat']} | {run['workers']} | {run['num_segments']} | {run['generate_wall_s']:.1f} | "
                      f"{run['process_wall_s']:.1f} | {run['episodes_per_s']:.2f} | {run['segments_per_s']:.1f} | "
-                     f"{sp:.2f}x | {run['first_episode_done_s']:.1f} | {run['steady_episodes_per_s']:.2f} | "
-                     f"{run['finalize_and_shutdown_s']:.1f} |")
+                     f"{run['speedup_vs_paired_1_worker']:.2f}x | {run['first_episode_done_s']:.1f} | "
+                     f"{run['steady_episodes_per_s']:.2f} | {run['finalize_and_shutdown_s']:.1f} | "
+                     f"{run['foreign_load']['foreign_cores_busy']:.2f} |")
     ro = e["ray_overhead_s"]
     lines += [
         "",
-        f"Same dataset from both runs: {e['same_dataset']}. Bare Ray start-up on its own: init "
-        f"{ro['init_s']:.1f} s, first tasks {ro['first_tasks_s']:.1f} s, shutdown {ro['shutdown_s']:.1f} s; "
-        f"speed-up with that taken off the parallel run (estimate): "
-        f"{e['speedup_excluding_ray_startup_estimate']:.2f}x.",
+        f"Speed-up of the best {e['config']['workers']}-worker wall over the best 1-worker wall: "
+        f"{e['speedup_best_walls']:.2f}x; with a bare Ray start-up + shutdown taken off the parallel run "
+        f"(estimate): {e['speedup_excluding_ray_startup_estimate']:.2f}x. Bare Ray on its own: init "
+        f"{ro['init_s']:.1f} s, first tasks {ro['first_tasks_s']:.2f} s, shutdown {ro['shutdown_s']:.1f} s. "
+        f"Identical shard contents in every run: {e['same_content']}. Foreign load: CPU used by processes "
+        "outside this benchmark (the machine is shared), averaged over the run.",
         "",
         "## (d) Disk",
         "",
@@ -513,7 +617,9 @@ def markdown(r: dict) -> str:
             "",
             f"Wall time from `{f['log_path']}`: "
             + (f"summary line `{f['log_summary']['line']}`" if "log_summary" in f else
-               f"last tqdm update {f['log_tqdm_last']}" if "log_tqdm_last" in f else "not parseable") + est + ".",
+               f"last tqdm update {f['log_tqdm_last']}" if "log_tqdm_last" in f else "not parseable") + est
+            + f". Generated by code {f['code_version']}; its wall time includes whatever else the shared machine ran "
+            "meanwhile (not measured).",
         ]
     return "\n".join(lines) + "\n"
 
@@ -525,6 +631,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2, help="Ray workers for the parallel run in (c)")
     ap.add_argument("--towns", nargs="+", default=list(DEFAULT_TOWNS))
     ap.add_argument("--episodes-e2e", type=int, default=12, help="episodes in (c)")
+    ap.add_argument("--e2e-repeats", type=int, default=2, help="1-worker/N-worker pairs in (c)")
     ap.add_argument("--scaling-steps", type=int, default=150, help="timed steps per scenario in (b)")
     ap.add_argument("--scaling-seeds", type=int, default=4, help="scenarios per agent count in (b)")
     ap.add_argument("--full-root", type=Path, default=REPO / "data/full")
@@ -545,12 +652,16 @@ def main(argv: list[str] | None = None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="bench_datagen_"))
     try:
         print("(a) single process per town", file=sys.stderr, flush=True)
-        single = bench_towns(args.towns, args.episodes, tmp)
+        with ForeignLoad() as load_a:
+            single = bench_towns(args.towns, args.episodes, tmp)
+        single["foreign_load"] = load_a.result()
         single["all_row"] = {"summary": single["all"]}
         print("(b) simulator scaling", file=sys.stderr, flush=True)
-        scaling = bench_scaling("carla_Town03", AGENT_COUNTS, args.scaling_steps, args.scaling_seeds)
+        with ForeignLoad() as load_b:
+            scaling = bench_scaling("carla_Town03", AGENT_COUNTS, args.scaling_steps, args.scaling_seeds)
+        scaling["foreign_load"] = load_b.result()
         print("(c) end to end generate()", file=sys.stderr, flush=True)
-        e2e = bench_e2e(args.episodes_e2e, args.workers, tmp)
+        e2e = bench_e2e(args.episodes_e2e, args.workers, args.e2e_repeats, tmp)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     report = {
@@ -568,6 +679,7 @@ def main(argv: list[str] | None = None) -> int:
         "end_to_end": e2e,
         "full_dataset_run": full_run(args.full_root, args.full_log, single["towns"]),
         "total_wall_s": time.perf_counter() - started,
+        "loadavg_at_end": list(os.getloadavg()),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2, default=str) + "\n")

@@ -65,7 +65,7 @@ from training.gmm import ACTION_DIM, GaussianMixture, squash_log_scales
 
 GROUPS = ("roadgraph", "route", "lights", "agents")
 STATIC_GROUPS = ("roadgraph", "route")
-_NEG = -1e9  # masked logit: finite so that masked_fill + softmax stay NaN-free in any dtype
+_NEG = -1e9  # logit of a padding token: finite, so softmax stays NaN-free in any dtype
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -171,36 +171,46 @@ def phi_features(xy: torch.Tensor, dirs: torch.Tensor, pose: torch.Tensor) -> to
     return torch.cat([torch.stack([ux, uy, ux * ux, ux * uy, uy * uy], dim=-1), e], dim=-1)
 
 
+def _frame_bases(num_dirs: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Constant tensors with translate = [1, px, py, px^2, px py, py^2] . A and
+    rotate = [1, c, s, c^2, c s, s^2] . C (see ``frame_matrix``)."""
+    nf, npsi = 5 + 2 * num_dirs, 6 + 2 * num_dirs
+    a = torch.zeros(6, nf, npsi, dtype=torch.float64)
+    one, px, py, pxx, pxy, pyy = range(6)
+    for i in range(nf):                                          # w_x, w_y, w_xx, w_xy, w_yy, d: identity part
+        a[one, i, i + 1] = 1.0
+    a[px, 0, 0] = a[py, 1, 0] = -1.0                             # w = q - p
+    a[pxx, 2, 0], a[px, 2, 1] = 1.0, -2.0                        # w_xx = q_xx - 2 p_x q_x + p_x^2
+    a[pxy, 3, 0], a[py, 3, 1], a[px, 3, 2] = 1.0, -1.0, -1.0     # w_xy = q_xy - p_y q_x - p_x q_y + p_x p_y
+    a[pyy, 4, 0], a[py, 4, 2] = 1.0, -2.0                        # w_yy = q_yy - 2 p_y q_y + p_y^2
+    c = torch.zeros(6, nf, nf, dtype=torch.float64)
+    _, cc, ss, c2, cs, s2 = range(6)
+    for r0 in [0] + [5 + 2 * i for i in range(num_dirs)]:       # 2-vectors rotate by -heading
+        c[cc, r0, r0] = c[cc, r0 + 1, r0 + 1] = 1.0
+        c[ss, r0, r0 + 1], c[ss, r0 + 1, r0] = 1.0, -1.0
+    c[c2, 2, 2], c[cs, 2, 3], c[s2, 2, 4] = 1.0, 2.0, 1.0        # u_xx
+    c[cs, 3, 2], c[c2, 3, 3], c[s2, 3, 3], c[cs, 3, 4] = -1.0, 1.0, -1.0, 1.0   # u_xy
+    c[s2, 4, 2], c[cs, 4, 3], c[c2, 4, 4] = 1.0, -2.0, 1.0       # u_yy
+    return a, c
+
+
+_BASES = {nd: _frame_bases(nd) for nd in (1, 2)}
+
+
 def frame_matrix(pose: torch.Tensor, num_dirs: int = 2) -> torch.Tensor:
     """M (..., 5 + 2 nd, 6 + 2 nd) with phi(AV frame of pose) = M psi(scene frame); pose (..., 3) scaled.
 
-    M = rotation (by -heading) of [w, w w^T, d] after translation (w = q - p) of the monomials."""
+    M = rotate(-heading) @ translate(-position), each a polynomial in the pose contracted with constant
+    bases: two small matmuls and one batched 9 x 9 by 9 x 10 product per pose."""
+    a, c_basis = (t.to(pose.dtype) for t in _BASES[num_dirs])
     px, py, h = pose[..., 0], pose[..., 1], pose[..., 2]
     c, s = torch.cos(h), torch.sin(h)
-    o, z = torch.ones_like(px), torch.zeros_like(px)
-    translate = torch.stack([                                   # rows: w_x, w_y, w_xx, w_xy, w_yy
-        torch.stack([-px, o, z, z, z, z], -1),
-        torch.stack([-py, z, o, z, z, z], -1),
-        torch.stack([px * px, -2 * px, z, o, z, z], -1),
-        torch.stack([px * py, -py, -px, z, o, z], -1),
-        torch.stack([py * py, z, -2 * py, z, z, o], -1)], -2)  # (..., 5, 6)
-    rotate = torch.stack([
-        torch.stack([c, s, z, z, z], -1),
-        torch.stack([-s, c, z, z, z], -1),
-        torch.stack([z, z, c * c, 2 * c * s, s * s], -1),
-        torch.stack([z, z, -c * s, c * c - s * s, c * s], -1),
-        torch.stack([z, z, s * s, -2 * c * s, c * c], -1)], -2)  # (..., 5, 5)
-    pos = rotate @ translate                                     # (..., 5, 6)
-    rot2 = torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], -2)  # (..., 2, 2)
-    batch = pos.shape[:-2]
-
-    def zeros(rows: int, cols: int) -> torch.Tensor:
-        return pos.new_zeros((*batch, rows, cols))
-
-    rows = [torch.cat([pos, zeros(5, 2 * num_dirs)], -1)]
-    for i in range(num_dirs):
-        rows.append(torch.cat([zeros(2, 6 + 2 * i), rot2, zeros(2, 2 * (num_dirs - 1 - i))], -1))
-    return torch.cat(rows, -2)
+    one = torch.ones_like(px)
+    tb = torch.stack([one, px, py, px * px, px * py, py * py], -1)
+    rb = torch.stack([one, c, s, c * c, c * s, s * s], -1)
+    translate = (tb @ a.flatten(1)).unflatten(-1, a.shape[1:])
+    rotate = (rb @ c_basis.flatten(1)).unflatten(-1, c_basis.shape[1:])
+    return rotate @ translate
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -283,16 +293,30 @@ class CrossAttentionBlock(nn.Module):
         """Pose-free keys and values (..., H, n, dh) of token contents (..., n, E)."""
         return self.split_tokens(self.wk(content)), self.split_tokens(self.wv(content))
 
-    def _queries(self, z: torch.Tensor) -> torch.Tensor:
-        return self.split_tokens(self.wq(self.q_norm(z)))                         # (..., H, L, dh)
+    def factored_kv(self, content: torch.Tensor, psi: torch.Tensor, mask: torch.Tensor
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The cached form of a group for this block: content (B, 1, T', n, E), psi (B, 1, T' or 1, n, P),
+        mask (B, 1, T' or 1, n) -> keys (B, 1, T', H, 1 + n, dh + P + 1) = [W_k h, psi, mask bias] and
+        values (B, 1, T', H, 1 + n, dh + P) = [W_v h, psi], the null token first (psi 0, bias 0).
+        With queries [Q / sqrt(dh), M-term, 1] one matmul gives every logit (content, geometry and
+        padding mask) and one matmul every value and the attention-weighted psi."""
+        k, v = self.token_kv(content)
+        lead = k.shape[:-2]                                                        # (B, 1, T', H)
+        n, p = k.shape[-2], psi.shape[-1]
+        psi_h = psi.unsqueeze(-3).expand(*lead, n, p)
+        bias = torch.zeros_like(mask, dtype=k.dtype).masked_fill(~mask, _NEG).unsqueeze(-2).unsqueeze(-1)
+        keys = torch.cat([k, psi_h, bias.expand(*lead, n, 1)], dim=-1)
+        values = torch.cat([v, psi_h], dim=-1)
+        null_k = torch.cat([self.null_k, self.null_k.new_zeros(self.heads, 1, p + 1)], -1).expand(*lead, 1, -1)
+        null_v = torch.cat([self.null_v, self.null_v.new_zeros(self.heads, 1, p)], -1).expand(*lead, 1, -1)
+        return torch.cat([null_k, keys], dim=-2), torch.cat([null_v, values], dim=-2)
 
-    def _finish(self, z: torch.Tensor, logits: torch.Tensor, q: torch.Tensor, mask: torch.Tensor, values_fn
-                ) -> torch.Tensor:
-        scale = 1.0 / math.sqrt(self.head_dim)
-        null = (q * self.null_k).sum(-1, keepdim=True) * scale                     # (..., H, L, 1)
-        logits = (logits * scale).masked_fill(~mask, _NEG)
-        attn = torch.softmax(torch.cat([null, logits], dim=-1), dim=-1)
-        out = values_fn(attn[..., 1:]) + attn[..., :1] * self.null_v               # (..., H, L, dh)
+    def _queries(self, z: torch.Tensor) -> torch.Tensor:
+        """Scaled queries (..., H, L, dh)."""
+        return self.split_tokens(self.wq(self.q_norm(z))) * (1.0 / math.sqrt(self.head_dim))
+
+    def _residual(self, z: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """out (..., H, L, dh) attention output -> residual attention, then the residual dense layer."""
         z = z + self.wo(out.transpose(-2, -3).flatten(-2))
         return z + F.gelu(self.ff(self.ff_norm(z)))
 
@@ -300,31 +324,47 @@ class CrossAttentionBlock(nn.Module):
         """z (B, S, T, L, D); tokens (B, S, T, n, E) already in the AV frame; mask (B, *, *, n)."""
         q = self._queries(z)
         k, v = self.token_kv(tokens)
-        return self._finish(z, q @ k.transpose(-1, -2), q, mask[..., None, None, :], lambda a: a @ v)
+        logits = (q @ k.transpose(-1, -2)).masked_fill(~mask[..., None, None, :], _NEG)
+        null = (q * self.null_k).sum(-1, keepdim=True)                             # (..., H, L, 1)
+        attn = torch.softmax(torch.cat([null, logits], dim=-1), dim=-1)
+        return self._residual(z, attn[..., 1:] @ v + attn[..., :1] * self.null_v)
 
-    def attend_factored(self, z: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, psi: torch.Tensor,
-                        mask: torch.Tensor, frame: torch.Tensor, geometry: torch.Tensor) -> torch.Tensor:
-        """z (B, S, T, L, D); keys/values (B, *, *, H, n, dh) pose-free; psi (B, *, *, n, P) scene-frame
-        monomials; mask (B, *, *, n); frame M (B, S, T, F, P); geometry: the group's G weight (E, F)."""
+    def attend_factored(self, z: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, frame: torch.Tensor,
+                        geometry: torch.Tensor) -> torch.Tensor:
+        """z (B, S, T, L, D); keys, values from ``factored_kv``, shared by the S samples (T' = 1 or T);
+        frame M (B, S, T, F, P); geometry: the group's G weight (E, F).
+
+        The samples (and, for T' = 1, the steps) are folded into the query rows so that the shared keys
+        and values are multiplied in place, never copied per sample."""
         q = self._queries(z)                                                        # (B, S, T, H, L, dh)
+        b, s, t, h, l, dh = q.shape
+        tk = keys.shape[2]
+
+        def fold(x: torch.Tensor) -> torch.Tensor:                                 # -> (B, T', H, rows, c)
+            if tk == 1:
+                return x.permute(0, 3, 1, 2, 4, 5).reshape(b, 1, h, s * t * l, x.shape[-1])
+            return x.permute(0, 2, 3, 1, 4, 5).reshape(b, t, h, s * l, x.shape[-1])
+
+        def unfold(x: torch.Tensor) -> torch.Tensor:                               # -> (B, S, T, H, L, c)
+            if tk == 1:
+                return x.reshape(b, h, s, t, l, x.shape[-1]).permute(0, 2, 3, 1, 4, 5)
+            return x.reshape(b, t, h, s, l, x.shape[-1]).permute(0, 3, 1, 2, 4, 5)
+
         gk = (self.wk.weight @ geometry).view(self.heads, self.head_dim, -1)        # (H, dh, F)
         gv = (self.wv.weight @ geometry).view(self.heads, self.head_dim, -1)
         m = frame.unsqueeze(-3)                                                     # (B, S, T, 1, F, P)
         coef = torch.einsum("...hld,hdf->...hlf", q, gk) @ m                        # (B, S, T, H, L, P)
-        psi_t = psi.unsqueeze(-3).transpose(-1, -2)                                 # (B, *, *, 1, P, n)
-        logits = q @ keys.transpose(-1, -2) + coef @ psi_t
-
-        def values_fn(a: torch.Tensor) -> torch.Tensor:
-            phi_mean = (a @ psi.unsqueeze(-3)) @ m.transpose(-1, -2)               # (B, S, T, H, L, F)
-            return a @ values + torch.einsum("...hlf,hdf->...hld", phi_mean, gv)
-
-        return self._finish(z, logits, q, mask[..., None, None, :], values_fn)
+        q_ext = torch.cat([q, coef, torch.ones_like(q[..., :1])], dim=-1)
+        attn = torch.softmax(fold(q_ext) @ keys[:, 0].transpose(-1, -2), dim=-1)   # (B, T', H, rows, 1 + n)
+        out = unfold(attn @ values[:, 0])                                           # (B, S, T, H, L, dh + P)
+        phi_mean = out[..., dh:] @ m.transpose(-1, -2)                              # (B, S, T, H, L, F)
+        return self._residual(z, out[..., :dh] + torch.einsum("...hlf,hdf->...hld", phi_mean, gv))
 
 
 @dataclass
 class GroupCache:
-    """One group's encoded tokens. Efficient form: ``kv[i]`` = pose-free (keys, values) for block i,
-    ``psi`` its scene-frame monomials; naive form: ``raw`` = (pose-free features, xy, dirs) only.
+    """One group's encoded tokens. Efficient form: ``kv[i]`` = block i's ``factored_kv`` (pose-free keys
+    and values with psi and the mask folded in); naive form: ``raw`` = (pose-free features, xy, dirs).
     Leading dims (B, S', T') broadcast against the samples' (B, S, T)."""
 
     mask: torch.Tensor
@@ -413,6 +453,11 @@ class SceneEncoder(nn.Module):
         return t.reshape(t.shape[0], 1, 1, *t.shape[t.dim() - n_tail:])
 
     # -- caches --------------------------------------------------------------------------------------
+    def _factored(self, name: str, content: torch.Tensor, psi: torch.Tensor, mask: torch.Tensor) -> GroupCache:
+        kv = {i: self.blocks[i].factored_kv(content, psi, mask) for i, g in enumerate(self.block_groups)
+              if g == name}
+        return GroupCache(mask=mask, psi=psi, kv=kv)
+
     def encode_static(self, static: StaticInputs, naive: bool = False) -> StaticCache:
         groups = {}
         for name in STATIC_GROUPS:
@@ -424,9 +469,7 @@ class SceneEncoder(nn.Module):
             if naive:
                 groups[name] = GroupCache(mask=mask, raw=(f, xy, dirs))
             else:
-                content = self.groups[name].content(f)
-                kv = {i: self.blocks[i].token_kv(content) for i, g in enumerate(self.block_groups) if g == name}
-                groups[name] = GroupCache(mask=mask, psi=psi_features(xy, dirs), kv=kv)
+                groups[name] = self._factored(name, self.groups[name].content(f), psi_features(xy, dirs), mask)
         lxy = self._sample_dims(static.lights[..., :2] / self.cfg.pos_scale_m, 2)
         ldirs = self._sample_dims(static.lights[..., None, 2:4], 3)
         return StaticCache(groups, lxy, ldirs, psi_features(lxy, ldirs), self._sample_dims(static.lights_mask, 1),
@@ -441,17 +484,15 @@ class SceneEncoder(nn.Module):
             if cache.naive:
                 groups["agents"] = GroupCache(mask=mask, raw=(f, xy, dirs))
             else:
-                content = self.groups["agents"].content(f)
-                kv = {i: self.blocks[i].token_kv(content) for i, g in enumerate(self.block_groups) if g == "agents"}
-                groups["agents"] = GroupCache(mask=mask, psi=psi_features(xy, dirs), kv=kv)
+                groups["agents"] = self._factored("agents", self.groups["agents"].content(f),
+                                                  psi_features(xy, dirs), mask)
         if "lights" in self.groups:
             f = steps.light_states.unsqueeze(1)                                   # (B, 1, T', L, 4)
             if cache.naive:
                 groups["lights"] = GroupCache(mask=cache.lights_mask, raw=(f, cache.light_xy, cache.light_dirs))
             else:
-                content = self.groups["lights"].content(f)
-                kv = {i: self.blocks[i].token_kv(content) for i, g in enumerate(self.block_groups) if g == "lights"}
-                groups["lights"] = GroupCache(mask=cache.lights_mask, psi=cache.light_psi, kv=kv)
+                groups["lights"] = self._factored("lights", self.groups["lights"].content(f), cache.light_psi,
+                                                  cache.lights_mask)
         return DynamicCache(groups, steps.agents.shape[1])
 
     # -- encoding ------------------------------------------------------------------------------------
@@ -486,11 +527,10 @@ class SceneEncoder(nn.Module):
         else:
             frame = frame_matrix(scaled, num_dirs=2)                               # (B, S, T, 9, 10)
             for i, name in enumerate(self.block_groups):
-                g, enc = groups[name], self.groups[name]
+                enc = self.groups[name]
                 nf = 5 + 2 * enc.num_dirs
-                k, v = g.kv[i]
-                z = self.blocks[i].attend_factored(z, k, v, g.psi, g.mask, frame[..., :nf, :nf + 1],
-                                                   enc.geometry.weight)
+                k, v = groups[name].kv[i]
+                z = self.blocks[i].attend_factored(z, k, v, frame[..., :nf, :nf + 1], enc.geometry.weight)
         return z.flatten(-2)
 
 

@@ -1,7 +1,9 @@
 """Expert demonstrations: run a scripted-traffic episode on a map and cut it into 10 s segments.
 
 Every scripted agent drives the router's lowest-cost route to its own destination, so each one is an
-expert; a segment takes one of them as the AV ("expert = scripted driver on CARLA towns"). The AV's
+expert; a segment takes one of them as the AV ("expert = scripted driver on CARLA towns"). Other road
+users are valid only while within ``observe_radius_m`` of the AV (a sensor range), so "fully observed"
+means in range for the whole 10 s. The AV's
 logged route is the rest of its route from the segment's current step; the alternatives are every other
 route the router gives from there to the same goal (for the Route Generalization test set).
 """
@@ -9,6 +11,7 @@ route the router gives from there to the same goal (for the Route Generalization
 from __future__ import annotations
 
 import functools
+import dataclasses
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -29,6 +32,8 @@ class EpisodeConfig:
     egos_per_window: int = 8              # AVs drawn per window (others stay traffic)
     alternatives: int = 3                 # routes asked of the router per segment (best included)
     alternative_rounds: int = 6           # penalty-method rounds (the router's default is 12)
+    observe_radius_m: float | None = 100.0  # others are observed (valid) only this close to the AV
+    spawn_radius_m: float | None = 120.0   # traffic spawned around one point: dense enough to interact
 
 
 @functools.lru_cache(maxsize=8)
@@ -40,7 +45,8 @@ def router_for_map(map_id: str) -> Router:
 def run_episode(map_id: str, seed: int, config: EpisodeConfig) -> list[Segment]:
     router = router_for_map(map_id)
     rng = np.random.default_rng(seed)
-    scenario = spawn_scenario(router, rng, ScenarioConfig(num_agents=config.num_agents), seed=seed)
+    scenario = spawn_scenario(router, rng, ScenarioConfig(num_agents=config.num_agents,
+                                                          spawn_radius_m=config.spawn_radius_m), seed=seed)
     sim = scenario.sim
     sim.run(config.num_steps)
     traj = sim.trajectories()
@@ -75,18 +81,26 @@ def _segment(router: Router, route: Route, window: AgentTrajectories, light_stat
     for r in found:
         if r.sections != logged_sections:
             alternatives.append(RouteRef(np.asarray(r.lane_ids, dtype=np.int64), r.polyline.astype(np.float32)))
-    n = window.num_agents
+    # What the AV perceives: others are valid only within the observation radius at each step; agents
+    # never observed in the segment are left out.
+    observed = window.valid.copy()
+    if config.observe_radius_m is not None:
+        d = np.hypot(window.x - window.x[ego], window.y - window.y[ego])
+        observed &= d <= config.observe_radius_m
+    observed[ego] = window.valid[ego]
+    rows = np.flatnonzero(observed.any(axis=1))
+    agents = dataclasses.replace(window, valid=observed).rows(rows).as_float32()
     return Segment(
         segment_id=f"{run_id}-t{t0:04d}-a{ego:02d}",
         map_id=router.graph.road_map.map_id,
         run_id=run_id,
         seed=seed,
         start_step=t0,
-        agents=window.as_float32(),
-        agent_ids=np.arange(n, dtype=np.int64),
-        agent_type=np.zeros(n, dtype=np.int8),
-        fully_observed=fully.copy(),
-        ego_index=ego,
+        agents=agents,
+        agent_ids=rows.astype(np.int64),
+        agent_type=np.zeros(len(rows), dtype=np.int8),
+        fully_observed=agents.valid.all(axis=1),
+        ego_index=int(np.searchsorted(rows, ego)),
         light_ids=np.asarray(light_ids, dtype=np.int64),
         light_states=light_states.astype(np.int8),
         logged_route=logged,

@@ -29,7 +29,7 @@ class GenConfig:
     name: str
     runs_per_town: dict[str, int]
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
-    density: tuple[int, int] = (12, 32)          # agents per episode, drawn per run
+    density: tuple[int, int] = (24, 44)          # agents per episode, drawn per run
     seed: int = 0
 
     def units(self) -> list[tuple[str, str, int, str]]:
@@ -58,11 +58,11 @@ class GenConfig:
 CONFIGS = {
     # tests and smoke runs: well under a minute on 2 cores
     "small": GenConfig("small", {"carla_Town03": 3, "carla_Town01": 1, UNSEEN_TOWN: 1},
-                       EpisodeConfig(num_steps=240, egos_per_window=6, window_stride=45)),
-    # >= 30,000 training segments: weighted towards the bigger towns
-    "full": GenConfig("full", {"carla_Town01": 85, "carla_Town02": 60, "carla_Town03": 150, "carla_Town04": 145,
-                               "carla_Town06": 130, "carla_Town07": 90, UNSEEN_TOWN: 40},
-                      EpisodeConfig(num_steps=375, egos_per_window=16, window_stride=75)),
+                       EpisodeConfig(num_steps=240, egos_per_window=6, window_stride=45), density=(24, 36)),
+    # >= 30,000 training segments in under 15 minutes on 2 cores
+    "full": GenConfig("full", {"carla_Town01": 55, "carla_Town02": 35, "carla_Town03": 95, "carla_Town04": 95,
+                               "carla_Town06": 85, "carla_Town07": 55, UNSEEN_TOWN: 30},
+                      EpisodeConfig(num_steps=375, egos_per_window=24, window_stride=75), density=(24, 44)),
 }
 
 

@@ -1,7 +1,8 @@
 """Scenarios: spawn scripted traffic with routes on a map and build a Simulator for it.
 
-Every agent gets a start on a non-junction lane (spawns kept apart), a destination 250-700 m of route
-away, the router's lowest-cost route, and driver parameters drawn per agent.
+Every agent gets a start on a non-junction lane (spawns kept apart; optionally all within a radius of one
+random point, for dense local traffic), a destination 250-700 m of route away, the router's lowest-cost
+route, and driver parameters drawn per agent.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ class ScenarioConfig:
     min_spawn_gap_m: float = 14.0
     min_route_m: float = 250.0
     max_route_m: float = 700.0
+    spawn_radius_m: float | None = None   # spawn everyone within this radius of a random point (dense traffic)
 
 
 @dataclass
@@ -40,6 +42,9 @@ def spawn_scenario(router: Router, rng: np.random.Generator, config: ScenarioCon
     g = router.graph
     lanes = g.road_map.lanes
     candidates = np.flatnonzero([not lanes[int(l)].is_intersection for l in g.lane])
+    if config.spawn_radius_m is not None:
+        centre = g.xy[rng.choice(candidates)]
+        candidates = candidates[np.linalg.norm(g.xy[candidates] - centre, axis=1) <= config.spawn_radius_m]
     rng.shuffle(candidates)
     chosen: list[int] = []
     routes: list[Route] = []

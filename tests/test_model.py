@@ -1,0 +1,431 @@
+"""Policy / discriminator / GMM / losses / data adapter (training/, torch)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import fields, replace
+
+import numpy as np
+import pytest
+import torch
+from torch.distributions import Categorical, Independent, MixtureSameFamily, Normal
+
+from core.data.episodes import EpisodeConfig, run_episode
+from core.features import FeatureConfig, pack_segment
+from core.maps import load_map
+from core.scene import CURRENT_STEP
+from training.batch import SceneBatch, collate, segment_example
+from training.gmm import GaussianMixture, draw_noise
+from training.losses import (
+    LossWeights,
+    bc_loss,
+    discriminator_logits,
+    discriminator_loss,
+    mgail_bc_losses,
+    mgail_policy_loss,
+    policy_rollout,
+)
+from training.model import (
+    AVTrack,
+    Discriminator,
+    DiscriminatorConfig,
+    EncoderConfig,
+    Policy,
+    PolicyConfig,
+    StaticInputs,
+    StepInputs,
+    av_track_from_packed,
+    delta_actions,
+    delta_step,
+    frame_matrix,
+    phi_features,
+    psi_features,
+    with_route,
+)
+
+HORIZON = 12
+TINY_ENCODER = EncoderConfig(embed_dim=16, group_hidden=16, latent_dim=24, num_latents=2, heads=2, head_dim=6)
+TINY_POLICY = PolicyConfig(encoder=TINY_ENCODER, gru_hidden=24)
+TINY_DISC = DiscriminatorConfig(encoder=replace(TINY_ENCODER, heads=1, head_dim=12, ego_motion="speed"), hidden=16)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _single_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)           # tiny ops: threading only costs on a shared 2-core machine
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def road_map():
+    return load_map("synthetic_grid")
+
+
+@pytest.fixture(scope="module")
+def segments():
+    # seed 2: one AV turning through an intersection with two agents near, one going straight
+    segs = run_episode("synthetic_grid", 2, EpisodeConfig(num_agents=12, num_steps=160, egos_per_window=2))
+    assert len(segs) == 2
+    return segs
+
+
+@pytest.fixture(scope="module")
+def batch(segments, road_map) -> SceneBatch:
+    return collate([segment_example(s, road_map, HORIZON) for s in segments])
+
+
+def tiny_models(dtype=torch.float32, seed=0):
+    torch.manual_seed(seed)
+    return Policy(TINY_POLICY).to(dtype), Discriminator(TINY_DISC).to(dtype)
+
+
+# ---------------------------------------------------------------------------------------------- GMM
+
+
+def random_gmm(shape=(5, 4), k=8, seed=0, dtype=torch.float64) -> GaussianMixture:
+    g = torch.Generator().manual_seed(seed)
+    return GaussianMixture(torch.randn(*shape, k, generator=g, dtype=dtype),
+                           torch.randn(*shape, k, 3, generator=g, dtype=dtype),
+                           0.5 * torch.randn(*shape, k, 3, generator=g, dtype=dtype))
+
+
+def test_gmm_log_prob_matches_torch_distributions():
+    gmm = random_gmm()
+    ref = MixtureSameFamily(Categorical(logits=gmm.logits),
+                            Independent(Normal(gmm.means, torch.exp(gmm.log_scales)), 1))
+    a = torch.randn(5, 4, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * 2
+    torch.testing.assert_close(gmm.log_prob(a), ref.log_prob(a), rtol=1e-12, atol=1e-12)
+    a32 = a.float()
+    gmm32 = GaussianMixture(gmm.logits.float(), gmm.means.float(), gmm.log_scales.float())
+    torch.testing.assert_close(gmm32.log_prob(a32), ref.log_prob(a).float(), rtol=1e-5, atol=1e-5)
+
+
+def test_gmm_sample_is_the_chosen_component_and_reproducible():
+    gmm = random_gmm()
+    gumbel, normal = draw_noise((5, 4), 8, torch.Generator().manual_seed(3), dtype=torch.float64)
+    a = gmm.sample(gumbel, normal)
+    k = (gmm.logits + gumbel).argmax(-1)
+    pick = lambda t: torch.gather(t, -2, k[..., None, None].expand(5, 4, 1, 3)).squeeze(-2)  # noqa: E731
+    torch.testing.assert_close(a, pick(gmm.means) + pick(torch.exp(gmm.log_scales)) * normal)
+    assert torch.equal(a, gmm.sample(gumbel, normal))
+    # Gumbel-max draws components with the mixture weights
+    g1 = GaussianMixture(gmm.logits[0, 0], gmm.means[0, 0], gmm.log_scales[0, 0])
+    gum, _ = draw_noise((20000,), 8, torch.Generator().manual_seed(4), dtype=torch.float64)
+    freq = torch.bincount((g1.logits + gum).argmax(-1), minlength=8).double() / 20000
+    torch.testing.assert_close(freq, torch.softmax(g1.logits, -1), atol=0.015, rtol=0)
+
+
+def test_gmm_sample_gradients_reach_means_scales_and_logits():
+    gmm = random_gmm(shape=(6,), seed=5)
+    params = [t.clone().requires_grad_(True) for t in (gmm.logits, gmm.means, gmm.log_scales)]
+    gumbel, normal = draw_noise((6,), 8, torch.Generator().manual_seed(6), dtype=torch.float64)
+    a = GaussianMixture(*params).sample(gumbel, normal, tau=1.0)
+    (a.square().sum() + a.sum()).backward()
+    for name, p in zip(("logits", "means", "log_scales"), params, strict=True):
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+    # without straight-through the choice is exact and carries no gradient
+    params = [t.clone().requires_grad_(True) for t in (gmm.logits, gmm.means, gmm.log_scales)]
+    GaussianMixture(*params).sample(gumbel, normal, straight_through=False).sum().backward()
+    assert params[0].grad is None or params[0].grad.abs().sum() == 0
+
+
+# ------------------------------------------------------------------------------- geometry / dynamics
+
+
+def test_frame_matrix_maps_scene_monomials_to_av_frame_features():
+    g = torch.Generator().manual_seed(0)
+    xy = torch.randn(7, 2, generator=g, dtype=torch.float64) * 3
+    dirs = torch.randn(7, 2, 2, generator=g, dtype=torch.float64)
+    pose = torch.tensor([1.3, -0.7, 2.1], dtype=torch.float64)
+    direct = phi_features(xy, dirs, pose[None])
+    via_m = psi_features(xy, dirs) @ frame_matrix(pose, num_dirs=2).T
+    torch.testing.assert_close(via_m, direct, rtol=1e-12, atol=1e-12)
+    # the AV frame: a point straight ahead of the pose lands on +x
+    ahead = pose[:2] + 2.0 * torch.stack([torch.cos(pose[2]), torch.sin(pose[2])])
+    u = phi_features(ahead[None], dirs[:1], pose[None])[0, :2]
+    torch.testing.assert_close(u, torch.tensor([2.0, 0.0], dtype=torch.float64))
+
+
+def test_delta_dynamics_reproduce_the_expert_track(batch):
+    pose = batch.expert.pose.double()
+    acts = delta_actions(pose)
+    rebuilt = [pose[:, 0]]
+    for t in range(acts.shape[1]):
+        rebuilt.append(delta_step(rebuilt[-1], acts[:, t]))
+    rebuilt = torch.stack(rebuilt, 1)
+    torch.testing.assert_close(rebuilt[..., :2], pose[..., :2], rtol=0, atol=1e-9)
+    dh = rebuilt[..., 2] - pose[..., 2]
+    torch.testing.assert_close(torch.sin(dh), torch.zeros_like(dh), rtol=0, atol=1e-9)
+    # float32 batch actions are the float64 ones, cast
+    torch.testing.assert_close(batch.expert_actions.double(), acts, rtol=0, atol=1e-6)
+    assert batch.expert_future_states.shape == (2, HORIZON + 1, 3)
+    torch.testing.assert_close(batch.expert_future_states[:, 0], torch.zeros(2, 3), rtol=0, atol=1e-5)
+
+
+def test_batch_agrees_with_the_packed_features(batch, segments, road_map):
+    h = FeatureConfig().history
+    assert batch.steps.agents.shape == (2, h + HORIZON, 16, 7) and batch.history == h
+    torch.testing.assert_close(batch.steps.agents[:, :h], batch_packed_agents(segments, road_map), rtol=0, atol=1e-4)
+    assert batch.steps.agents_mask[:, h:].any()                      # logged futures of the packed agents
+    # light states at the current step equal the packed one-hot
+    cur = batch.current
+    torch.testing.assert_close(batch.steps.light_states[:, cur] * batch.static.lights_mask[..., None],
+                               batch.static.lights[..., 4:])
+    # per-step light states of the packed lights, checked against core's own packing: pack the segment at
+    # CURRENT_STEP with step t's light states put in the current column
+    seg = segments[0]
+    ex = segment_example(seg, road_map, 135)
+    assert (np.diff(ex.light_states, axis=0) != 0).any()           # a light changes within this segment
+    for t in range(0, len(ex.light_states), 9):
+        states = seg.light_states.copy()
+        states[:, CURRENT_STEP] = seg.light_states[:, CURRENT_STEP - h + 1 + t]
+        p = pack_segment(replace(seg, light_states=states), road_map, FeatureConfig(), CURRENT_STEP)
+        assert np.array_equal(np.where(p.lights_mask, p.lights[:, 4:].argmax(1), 0), ex.light_states[t]), t
+    # the serving-side track from the packed history equals the batch's expert history
+    track = av_track_from_packed(batch.ego, batch.ego_mask)
+    torch.testing.assert_close(track.pose, batch.expert.pose[:, :h], rtol=0, atol=1e-4)
+    torch.testing.assert_close(track.motion[:, 1:], batch.expert.motion[:, 1:h], rtol=0, atol=1e-4)
+    torch.testing.assert_close(track.size, batch.expert.size)
+
+
+def batch_packed_agents(segments, road_map):
+    packed = [pack_segment(s, road_map, FeatureConfig(), CURRENT_STEP) for s in segments]
+    return torch.as_tensor(np.stack([p.agents.transpose(1, 0, 2) for p in packed]))
+
+
+# ---------------------------------------------------------------------------------- invariance etc.
+
+
+def rigid(batch: SceneBatch, angle: float, shift: tuple[float, float]) -> SceneBatch:
+    """The same scene with its scene frame moved: every position rotated by ``angle`` and shifted, every
+    direction rotated, every heading + angle. AV-frame quantities (motions, actions) are unchanged."""
+    c, s = math.cos(angle), math.sin(angle)
+    sx, sy = shift
+
+    def pts(t, i=0):
+        x, y = t[..., i], t[..., i + 1]
+        t = t.clone()
+        t[..., i], t[..., i + 1] = c * x - s * y + sx, s * x + c * y + sy
+        return t
+
+    def dirs(t, i):
+        x, y = t[..., i], t[..., i + 1]
+        t = t.clone()
+        t[..., i], t[..., i + 1] = c * x - s * y, s * x + c * y
+        return t
+
+    st = batch.static
+    static = StaticInputs(dirs(pts(st.roadgraph), 2), st.roadgraph_mask, dirs(pts(st.route), 2), st.route_mask,
+                          dirs(pts(st.lights), 2), st.lights_mask)
+    steps = replace(batch.steps, agents=dirs(pts(batch.steps.agents), 2))
+    pose = pts(batch.expert.pose)
+    pose[..., 2] = pose[..., 2] + angle
+    ego = dirs(pts(batch.ego), 2)
+    return replace(batch, static=static, steps=steps, expert=replace(batch.expert, pose=pose), ego=ego)
+
+
+def teacher_forced_gmm(policy, batch, naive):
+    s = batch.expert.pose.shape[1]
+    cache = policy.encode_static(batch.static, naive=naive)
+    dyn = policy.encode_dynamic(cache, batch.steps.steps(0, s - 1))
+    return policy.teacher_forced(cache, dyn, batch.expert.steps(0, s - 1))
+
+
+def assert_gmm_close(a: GaussianMixture, b: GaussianMixture, tol: float):
+    for f in fields(GaussianMixture):
+        torch.testing.assert_close(getattr(a, f.name), getattr(b, f.name), rtol=tol, atol=tol, msg=f.name)
+
+
+@pytest.mark.parametrize("naive", [False, True], ids=["efficient", "naive"])
+def test_rigid_motion_of_the_scene_frame_leaves_av_frame_outputs_unchanged(batch, naive):
+    policy, disc = tiny_models(torch.float64)
+    b64 = batch.to(torch.float64)
+    moved = rigid(b64, angle=2.4, shift=(37.0, -55.0))
+    with torch.no_grad():
+        assert_gmm_close(teacher_forced_gmm(policy, b64, naive), teacher_forced_gmm(policy, moved, naive), 1e-9)
+        noise = draw_noise((2, 3, HORIZON), 8, torch.Generator().manual_seed(0), dtype=torch.float64)
+        r0 = policy_rollout(policy, b64, noise, naive=naive)
+        r1 = policy_rollout(policy, moved, noise, naive=naive)
+        torch.testing.assert_close(r0.actions, r1.actions, rtol=1e-9, atol=1e-9)
+        torch.testing.assert_close(r0.log_probs, r1.log_probs, rtol=1e-9, atol=1e-9)
+        torch.testing.assert_close(rigid_poses(r0.poses, 2.4, (37.0, -55.0)), r1.poses, rtol=1e-9, atol=1e-9)
+        d0 = discriminator_logits(disc, b64, r0.poses[:, :, 1:], r0.motions[:, :, 1:])
+        d1 = discriminator_logits(disc, moved, r1.poses[:, :, 1:], r1.motions[:, :, 1:])
+        torch.testing.assert_close(d0, d1, rtol=1e-9, atol=1e-9)
+        # controls: moving only the map, or only the AV, does change the outputs
+        only_map = replace(b64, static=rigid(b64, 2.4, (37.0, -55.0)).static)
+        only_av = replace(b64, expert=moved.expert)
+        base = teacher_forced_gmm(policy, b64, naive).means
+        for other in (only_map, only_av):
+            assert (teacher_forced_gmm(policy, other, naive).means - base).abs().max() > 1e-4
+    # float32 (the shipped precision): the same to rounding
+    p32 = tiny_models(torch.float32)[0]
+    assert_gmm_close(teacher_forced_gmm(p32, batch, naive),
+                     teacher_forced_gmm(p32, rigid(batch, 2.4, (37.0, -55.0)), naive), 2e-3)
+
+
+def rigid_poses(p, angle, shift):
+    c, s = math.cos(angle), math.sin(angle)
+    return torch.stack([c * p[..., 0] - s * p[..., 1] + shift[0], s * p[..., 0] + c * p[..., 1] + shift[1],
+                        p[..., 2] + angle], -1)
+
+
+def test_efficient_and_naive_forms_are_the_same_function(batch):
+    policy, _ = tiny_models(torch.float64, seed=1)
+    b64 = batch.to(torch.float64)
+    with torch.no_grad():
+        assert_gmm_close(teacher_forced_gmm(policy, b64, False), teacher_forced_gmm(policy, b64, True), 1e-10)
+        noise = draw_noise((2, 4, HORIZON), 8, torch.Generator().manual_seed(2), dtype=torch.float64)
+        r0, r1 = policy_rollout(policy, b64, noise), policy_rollout(policy, b64, noise, naive=True)
+        torch.testing.assert_close(r0.poses, r1.poses, rtol=1e-10, atol=1e-10)
+    # the default (shipped) sizes in float32
+    torch.manual_seed(0)
+    full = Policy()
+    with torch.no_grad():
+        assert_gmm_close(teacher_forced_gmm(full, batch, False), teacher_forced_gmm(full, batch, True), 1e-4)
+
+
+def test_without_route_variant_ignores_the_route(batch):
+    torch.manual_seed(0)
+    policy = Policy(with_route(TINY_POLICY, False))
+    assert "route" not in policy.encoder.groups and "route" not in policy.encoder.block_groups
+    assert sum(p.numel() for p in policy.parameters()) < sum(p.numel() for p in Policy(TINY_POLICY).parameters())
+    other = replace(batch, static=replace(batch.static, route=torch.randn_like(batch.static.route)))
+    with torch.no_grad():
+        assert_gmm_close(teacher_forced_gmm(policy, batch, False), teacher_forced_gmm(policy, other, False), 0)
+
+
+# ---------------------------------------------------------------------------------------- gradients
+
+
+def test_mgail_loss_at_the_last_step_reaches_the_first_action(batch):
+    policy, disc = tiny_models()
+    noise = draw_noise((2, 2, HORIZON), 8, torch.Generator().manual_seed(0))
+    ro = policy_rollout(policy, batch, noise)
+    logits = discriminator_logits(disc, batch, ro.poses[:, :, 1:], ro.motions[:, :, 1:])
+    last = mgail_policy_loss(logits[:, :, -1])
+    (g,) = torch.autograd.grad(last, ro.step_actions[0], retain_graph=True)
+    assert g.abs().sum() > 0
+    # a BPTT window shorter than the horizon cuts exactly that path
+    ro_w = policy_rollout(policy, batch, noise, bptt_window=4)
+    logits_w = discriminator_logits(disc, batch, ro_w.poses[:, :, 1:], ro_w.motions[:, :, 1:])
+    (g_w,) = torch.autograd.grad(mgail_policy_loss(logits_w[:, :, -1]), ro_w.step_actions[0], allow_unused=True)
+    assert g_w is None or g_w.abs().sum() == 0
+    torch.testing.assert_close(ro_w.poses, ro.poses)                 # same forward values
+
+
+def test_mgail_gradient_matches_finite_differences(batch):
+    policy, disc = tiny_models(torch.float64, seed=3)
+    b64 = batch.to(torch.float64)
+    b64 = replace(b64, static=replace(b64.static, roadgraph=b64.static.roadgraph[:, :48],
+                                      roadgraph_mask=b64.static.roadgraph_mask[:, :48]))
+    t = 6
+    gumbel, normal = draw_noise((2, 1, t), 8, torch.Generator().manual_seed(1), dtype=torch.float64)
+
+    def last_step_loss(eps0: torch.Tensor) -> torch.Tensor:
+        n = torch.cat([eps0[:, :, None], normal[:, :, 1:]], dim=2)
+        cache = policy.encode_static(b64.static)
+        dyn = policy.encode_dynamic(cache, b64.steps.steps(0, b64.history - 1 + t))
+        # exact component choice: a finite difference sees no straight-through surrogate
+        ro = policy.rollout(cache, dyn, b64.history_track, (gumbel, n), straight_through=False)
+        logits = discriminator_logits(disc, b64, ro.poses[:, :, 1:], ro.motions[:, :, 1:])
+        return mgail_policy_loss(logits[:, :, -1])
+
+    eps0 = normal[:, :, 0].clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(last_step_loss(eps0), eps0)
+    fd = torch.zeros_like(grad)
+    h = 1e-6
+    with torch.no_grad():
+        for idx in np.ndindex(*grad.shape):
+            e = torch.zeros_like(grad)
+            e[idx] = h
+            fd[idx] = (last_step_loss(eps0 + e) - last_step_loss(eps0 - e)) / (2 * h)
+    assert grad.abs().max() > 1e-8
+    torch.testing.assert_close(grad, fd, rtol=1e-5, atol=1e-9)
+
+
+def test_combined_loss_routes_each_term_to_its_model(batch):
+    policy, disc = tiny_models(seed=4)
+    noise = draw_noise((2, 2, HORIZON), 8, torch.Generator().manual_seed(5))
+    w = LossWeights()
+    losses = mgail_bc_losses(policy, disc, batch, noise, w)
+    assert abs(w.mgail / (w.mgail + w.bc) - 2 / 3) < 1e-12
+    losses.total.backward()
+    pol = dict(policy.named_parameters())
+    dis = dict(disc.named_parameters())
+    got_p = {k: p.grad.clone() if p.grad is not None else torch.zeros_like(p) for k, p in pol.items()}
+    got_d = {k: p.grad.clone() if p.grad is not None else torch.zeros_like(p) for k, p in dis.items()}
+
+    # references, one term at a time
+    policy.zero_grad()
+    disc.zero_grad()
+    ref = mgail_bc_losses(policy, disc, batch, noise, w)
+    ref_p = torch.autograd.grad(w.mgail * ref.mgail + w.bc * ref.bc + ref.l2_policy, list(pol.values()),
+                                allow_unused=True, retain_graph=True)
+    ref_d = torch.autograd.grad(w.discriminator * ref.discriminator + ref.l2_discriminator, list(dis.values()),
+                                allow_unused=True, retain_graph=True)
+    for (k, got), r in zip(got_p.items(), ref_p, strict=True):
+        torch.testing.assert_close(got, torch.zeros_like(got) if r is None else r, rtol=1e-4, atol=1e-6, msg=k)
+    for (k, got), r in zip(got_d.items(), ref_d, strict=True):
+        torch.testing.assert_close(got, torch.zeros_like(got) if r is None else r, rtol=1e-4, atol=1e-6, msg=k)
+    # L_D alone gives the policy nothing; L_P alone gives the discriminator nothing
+    assert all(g is None for g in torch.autograd.grad(ref.discriminator, list(pol.values()), allow_unused=True,
+                                                      retain_graph=True))
+    assert all(g is None for g in torch.autograd.grad(ref.mgail, list(dis.values()), allow_unused=True))
+    assert any(g.abs().sum() > 0 for g in got_p.values()) and any(g.abs().sum() > 0 for g in got_d.values())
+
+
+def test_losses_are_the_stable_forms():
+    moderate = torch.tensor([-3.0, -1.0, 0.0, 3.0], dtype=torch.float64)
+    torch.testing.assert_close(mgail_policy_loss(moderate), -torch.log(torch.sigmoid(moderate)).mean())
+    extreme = torch.tensor([-200.0, 200.0])              # -log(sigmoid(-200)) overflows in float32
+    assert torch.isfinite(mgail_policy_loss(extreme)) and torch.isfinite(discriminator_loss(extreme, extreme))
+    torch.testing.assert_close(mgail_policy_loss(extreme), torch.tensor(100.0))
+    p = torch.sigmoid(torch.tensor([0.3, -0.4], dtype=torch.float64))
+    expected = -(torch.log(p[0]) + torch.log(1 - p[1]))
+    torch.testing.assert_close(discriminator_loss(torch.tensor([0.3]).double(), torch.tensor([-0.4]).double()),
+                               expected)
+
+
+def test_l2_penalty_covers_the_group_dense_layers_only():
+    policy, _ = tiny_models()
+    expected = 0.01 * sum(p.square().sum() for n, p in policy.named_parameters()
+                          if (".groups." in f".{n}" or n.startswith("encoder.ego.")) and n.endswith("weight")
+                          and ".norm." not in n)
+    torch.testing.assert_close(policy.l2_penalty(), expected)
+    policy.l2_penalty().backward()
+    touched = {n for n, p in policy.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+    assert touched and all(n.startswith(("encoder.groups.", "encoder.ego.")) for n in touched)
+
+
+def test_bc_overfits_one_batch(batch):
+    policy, _ = tiny_models(seed=7)
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(100):
+        loss = bc_loss(policy, batch)
+        opt.zero_grad()
+        (loss + policy.l2_penalty()).backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 10.0)
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < losses[0] - 8.0, (losses[0], losses[-1])
+    assert losses[-1] < 0.0                      # nats per step: well inside the action scales
+
+
+def test_step_api_matches_the_rollout(batch):
+    """``step`` (what an exported per-step graph runs) reproduces the rollout's first action."""
+    policy, _ = tiny_models(seed=8)
+    noise = draw_noise((2, 3, 2), 8, torch.Generator().manual_seed(9))
+    with torch.no_grad():
+        ro = policy_rollout(policy, batch, noise)
+        cache = policy.encode_static(batch.static)
+        h = batch.history
+        dyn = policy.encode_dynamic(cache, batch.steps.steps(0, h))
+        state = policy.warm_up(cache, dyn.steps(0, h - 1), batch.history_track.steps(0, h - 1)).expand(2, 3, -1)
+        track: AVTrack = batch.history_track
+        gmm, _ = policy.step(cache, dyn.steps(h - 1, h), track.pose[:, -1:].expand(2, 3, 3),
+                             track.motion[:, -1:].expand(2, 3, 3), track.size, state.contiguous())
+        torch.testing.assert_close(gmm.sample(noise[0][:, :, 0], noise[1][:, :, 0]), ro.actions[:, :, 0])
+    assert isinstance(batch.steps, StepInputs)
