@@ -10,8 +10,8 @@ route the router gives from there to the same goal (for the Route Generalization
 
 from __future__ import annotations
 
-import functools
 import dataclasses
+import functools
 from dataclasses import asdict, dataclass
 
 import numpy as np
