@@ -27,10 +27,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime as dt
-import importlib.metadata
 import json
 import os
-import platform
 import re
 import shlex
 import shutil
@@ -41,6 +39,7 @@ import threading
 import time
 from pathlib import Path
 
+import _machine  # bench/_machine.py: shared by every benchmark
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
@@ -49,38 +48,12 @@ if str(REPO) not in sys.path:
 
 DEFAULT_TOWNS = ("carla_Town01", "carla_Town02", "carla_Town03", "carla_Town04", "carla_Town06", "carla_Town07",
                  "carla_Town10HD")
-AGENT_COUNTS = (8, 16, 24, 32)
+AGENT_COUNTS = (8, 16, 24, 32, 40)
 E2E_TOWNS = ("carla_Town01", "carla_Town03", "carla_Town04", "carla_Town10HD")
 
 
 def machine_info() -> dict:
-    def version(pkg: str) -> str | None:
-        try:
-            return importlib.metadata.version(pkg)
-        except importlib.metadata.PackageNotFoundError:
-            return None
-
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                                cwd=REPO).stdout.strip()
-        dirty = bool(subprocess.run(["git", "status", "--porcelain"], capture_output=True, text=True,
-                                    cwd=REPO).stdout.strip())
-    except (OSError, subprocess.CalledProcessError):
-        commit, dirty = None, None
-    return {
-        "platform": platform.platform(),
-        "machine": platform.machine(),
-        "processor": platform.processor() or None,
-        "cpu_count": os.cpu_count(),
-        "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-        "loadavg_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "numba": version("numba"),
-        "ray": version("ray"),
-        "git_commit": commit,
-        "git_dirty": dirty,
-    }
+    return _machine.machine_info("numba", "ray")
 
 
 class ForeignLoad:
@@ -189,7 +162,8 @@ def timed_episode(map_id: str, seed: int, cfg, shards_dir: Path, unit_id: str) -
         cpu_start = time.process_time()
         t_start = time.perf_counter()
         rng = np.random.default_rng(seed)
-        scenario = spawn_scenario(router, rng, ScenarioConfig(num_agents=cfg.num_agents), seed=seed)
+        scenario = spawn_scenario(router, rng, ScenarioConfig(num_agents=cfg.num_agents,
+                                                              spawn_radius_m=cfg.spawn_radius_m), seed=seed)
         t_spawn = time.perf_counter()
         sim = scenario.sim
         sim.run(cfg.num_steps)
@@ -303,16 +277,20 @@ def _summarize(rows: list[dict]) -> dict:
 
 
 def bench_scaling(map_id: str, counts: tuple[int, ...], steps: int, seeds: int) -> dict:
+    """Spawned as the full config spawns (its spawn radius), so agents interact as they do in generation."""
     from core.data.episodes import router_for_map
+    from core.data.generate import CONFIGS
     from core.sim.scenario import ScenarioConfig, spawn_scenario
 
+    radius = CONFIGS["full"].episode.spawn_radius_m
     router = router_for_map(map_id)
     rows = []
     for n in counts:
         times, agents = [], []
         for k in range(seeds):
             seed = 7000 + 31 * n + k
-            sc = spawn_scenario(router, np.random.default_rng(seed), ScenarioConfig(num_agents=n), seed=seed)
+            sc = spawn_scenario(router, np.random.default_rng(seed),
+                                ScenarioConfig(num_agents=n, spawn_radius_m=radius), seed=seed)
             sim = sc.sim
             agents.append(sim.num_agents)
             sim.step()                                 # first step off the clock
@@ -328,7 +306,7 @@ def bench_scaling(map_id: str, counts: tuple[int, ...], steps: int, seeds: int) 
     a = np.log([r["agents"] for r in rows])
     t = np.log([r["mean_ms"] for r in rows])
     slope = float(np.polyfit(a, t, 1)[0]) if len(rows) > 1 else None
-    return {"map_id": map_id, "steps_per_seed": steps, "seeds": seeds, "rows": rows,
+    return {"map_id": map_id, "spawn_radius_m": radius, "steps_per_seed": steps, "seeds": seeds, "rows": rows,
             "loglog_slope_ms_vs_agents": slope}
 
 
@@ -546,8 +524,8 @@ def markdown(r: dict) -> str:
     sc = r["sim_scaling"]
     lines += [
         "",
-        f"## (b) Simulator step cost vs agents ({sc['map_id']}, {sc['seeds']} scenarios x {sc['steps_per_seed']} "
-        "steps each)",
+        f"## (b) Simulator step cost vs agents ({sc['map_id']}, spawn radius {sc['spawn_radius_m']} m as in `full`, "
+        f"{sc['seeds']} scenarios x {sc['steps_per_seed']} steps each)",
         "",
         "| agents requested | agents spawned | mean ms/step | p50 ms/step | p90 ms/step | us per agent-step |",
         "|---:|---:|---:|---:|---:|---:|",

@@ -29,14 +29,12 @@ import argparse
 import dataclasses
 import datetime as dt
 import json
-import os
-import platform
 import shlex
-import subprocess
 import sys
 import time
 from pathlib import Path
 
+import _machine  # bench/_machine.py: shared by every benchmark
 import numpy as np
 
 from core.geometry import box_corners, interpolate_polyline
@@ -51,35 +49,7 @@ CAR_LENGTH_M, CAR_WIDTH_M = 4.6, 2.0
 
 
 def machine_info() -> dict:
-    import importlib.metadata
-
-    def version(pkg: str) -> str | None:
-        try:
-            return importlib.metadata.version(pkg)
-        except importlib.metadata.PackageNotFoundError:
-            return None
-
-    try:
-        here = Path(__file__).parent
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                                cwd=here).stdout.strip()
-        dirty = bool(subprocess.run(["git", "status", "--porcelain"], capture_output=True, text=True,
-                                    cwd=here).stdout.strip())
-    except (OSError, subprocess.CalledProcessError):
-        commit, dirty = None, None
-    return {
-        "platform": platform.platform(),
-        "machine": platform.machine(),
-        "processor": platform.processor() or None,
-        "cpu_count": os.cpu_count(),
-        "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "scipy": version("scipy"),
-        "shapely": version("shapely"),
-        "git_commit": commit,
-        "git_dirty": dirty,
-    }
+    return _machine.machine_info("scipy", "shapely")
 
 
 def lane_chain(road_map, rng: np.random.Generator, min_length_m: float,

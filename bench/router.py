@@ -23,16 +23,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime as dt
-import importlib.metadata
 import json
-import os
-import platform
 import shlex
-import subprocess
 import sys
 import time
 from pathlib import Path
 
+import _machine  # bench/_machine.py: shared by every benchmark
 import numpy as np
 
 METHODS = ("dijkstra", "astar", "alt", "bidirectional_alt")
@@ -45,33 +42,7 @@ GOAL = {"map": "carla_Town04", "method": "bidirectional_alt", "max_p50_ms": 1.0,
 
 
 def machine_info() -> dict:
-    def version(pkg: str) -> str | None:
-        try:
-            return importlib.metadata.version(pkg)
-        except importlib.metadata.PackageNotFoundError:
-            return None
-
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                                cwd=Path(__file__).parent).stdout.strip()
-        dirty = bool(subprocess.run(["git", "status", "--porcelain"], capture_output=True, text=True,
-                                    cwd=Path(__file__).parent).stdout.strip())
-    except (OSError, subprocess.CalledProcessError):
-        commit, dirty = None, None
-    return {
-        "platform": platform.platform(),
-        "machine": platform.machine(),
-        "processor": platform.processor() or None,
-        "cpu_count": os.cpu_count(),
-        "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "numba": version("numba"),
-        "scipy": version("scipy"),
-        "lanelet2": version("lanelet2"),
-        "git_commit": commit,
-        "git_dirty": dirty,
-    }
+    return _machine.machine_info("numba", "scipy", "lanelet2")
 
 
 def draw_pairs(router, num_nodes: int, count: int, rng: np.random.Generator) -> tuple[list, int]:
