@@ -9,7 +9,8 @@ Groups (F = feature width):
 * ego (H, 7): AV history, oldest first, current last: [x, y, cos h, sin h, speed, length, width].
 * agents (N, H, 7): the N nearest other road users at the packing step, same features.
 * roadgraph (R, 7): [x, y, dx, dy, is_centerline, is_boundary, is_stop_line], the R points nearest the
-  AV within the radius; (dx, dy) the unit direction of travel (along the boundary for boundaries).
+  AV within the radius (points behind it count double distance; coincident bounds of neighbouring lanes
+  once); (dx, dy) the unit direction of travel (along the boundary for boundaries).
 * lights (L, 8): [x, y, dx, dy, unknown, red, yellow, green] for the L nearest controlled stop lines.
 * route (P, 4): [x, y, dx, dy], P points every ``route_step_m`` along the goal route from the AV onwards.
 Every group has a boolean mask of its leading shape: True where real, False where padding.
@@ -20,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from core.geometry import interpolate_polyline, polyline_arclength, project_to_polyline
 from core.maps.types import RoadMap
@@ -36,9 +38,9 @@ class FeatureConfig:
     history: int = 11                  # steps of history including the current one (0.67 s at 15 Hz)
     max_agents: int = 16
     agent_radius_m: float = 60.0
-    roadgraph_points: int = 384
+    roadgraph_points: int = 512
     roadgraph_radius_m: float = 80.0
-    roadgraph_step_m: float = 2.5
+    roadgraph_step_m: float = 3.0
     max_lights: int = 12
     light_radius_m: float = 80.0
     route_points: int = 40
@@ -48,17 +50,19 @@ class FeatureConfig:
 @dataclass(frozen=True)
 class PackedFeatures:
     """One scene's model inputs (float32 features, bool masks); ``frame`` = (x, y, heading) of the scene
-    frame in map coordinates, ``agent_rows`` the segment rows of the packed agents (-1: padding)."""
+    frame in map coordinates; ``agent_ids`` the ids of the packed agents and ``light_ids`` the stop-line
+    ids of the packed lights (-1: padding), so callers can follow them over time."""
 
     ego: np.ndarray
     ego_mask: np.ndarray
     agents: np.ndarray
     agents_mask: np.ndarray
-    agent_rows: np.ndarray
+    agent_ids: np.ndarray
     roadgraph: np.ndarray
     roadgraph_mask: np.ndarray
     lights: np.ndarray
     lights_mask: np.ndarray
+    light_ids: np.ndarray
     route: np.ndarray
     route_mask: np.ndarray
     frame: np.ndarray
@@ -97,6 +101,14 @@ class StaticContext:
                 pts.append(xy)
                 dirs.append(np.stack([np.cos(h), np.sin(h)], axis=-1))
                 kinds.append(np.full(n, kind))
+        # Neighbouring lanes' bounds coincide: of boundary points closer than 0.3 m keep the first (by a
+        # distance-only rule, so the choice does not depend on the map's orientation).
+        xy_all, kind_all = np.concatenate(pts), np.concatenate(kinds)
+        bound = np.flatnonzero(kind_all == 1)
+        pairs = cKDTree(xy_all[bound]).query_pairs(0.3, output_type="ndarray")
+        keep = np.ones(len(xy_all), bool)
+        keep[bound[pairs[:, 1]]] = False
+        pts, dirs, kinds = [xy_all[keep]], [np.concatenate(dirs)[keep]], [kind_all[keep]]
         for sl in road_map.stop_lines:
             pts.append(np.array([[sl.x, sl.y]]))
             dirs.append(np.array([[np.cos(sl.heading), np.sin(sl.heading)]]))
@@ -121,13 +133,13 @@ def static_context(road_map: RoadMap, step_m: float) -> StaticContext:
 
 
 def pack(road_map: RoadMap, ego_hist: np.ndarray, others_hist: np.ndarray, others_valid: np.ndarray,
-         others_rows: np.ndarray, light_ids: np.ndarray, light_states: np.ndarray, route_polyline: np.ndarray,
+         others_ids: np.ndarray, light_ids: np.ndarray, light_states: np.ndarray, route_polyline: np.ndarray,
          config: FeatureConfig) -> PackedFeatures:
     """Pack one scene from plain arrays (the service's entry).
 
     ego_hist: (H', 7) map-frame [x, y, heading, speed, length, width, valid] rows, oldest first, current
     last (H' may be shorter than ``config.history``: front-padded). others_hist: (A, H', 6) [x, y, heading,
-    speed, length, width] with others_valid (A, H'); others_rows (A,) ids reported back in ``agent_rows``.
+    speed, length, width] with others_valid (A, H'); others_ids (A,) reported back in ``agent_ids``.
     light_ids (L',) and light_states (L',) LIGHT_* codes at the current step; route_polyline (P', 2).
     """
     H = config.history
@@ -140,10 +152,11 @@ def pack(road_map: RoadMap, ego_hist: np.ndarray, others_hist: np.ndarray, other
     k = len(eh)
     ego[H - k:] = _states(eh[:, 0], eh[:, 1], eh[:, 2], eh[:, 3], eh[:, 4], eh[:, 5], frame)
     ego_mask[H - k:] = eh[:, 6] > 0.5
+    ego[~ego_mask] = 0.0                  # invalid history rows carry nothing (no NaN into the model)
 
     agents = np.zeros((config.max_agents, H, STATE_FEATURES), np.float32)
     agents_mask = np.zeros((config.max_agents, H), bool)
-    agent_rows = np.full(config.max_agents, -1, np.int64)
+    agent_ids = np.full(config.max_agents, -1, np.int64)
     if len(others_hist):
         oh, ov = others_hist[:, -H:], others_valid[:, -H:]
         d = np.where(ov[:, -1], np.hypot(oh[:, -1, 0] - cur[0], oh[:, -1, 1] - cur[1]), np.inf)
@@ -154,7 +167,7 @@ def pack(road_map: RoadMap, ego_hist: np.ndarray, others_hist: np.ndarray, other
             agents[slot, H - k:] = _states(oh[a, :, 0], oh[a, :, 1], oh[a, :, 2], oh[a, :, 3], oh[a, :, 4],
                                            oh[a, :, 5], frame)
             agents_mask[slot, H - k:] = ov[a]
-            agent_rows[slot] = others_rows[a]
+            agent_ids[slot] = others_ids[a]
         agents[~agents_mask] = 0.0
 
     ctx = static_context(road_map, config.roadgraph_step_m)
@@ -162,7 +175,10 @@ def pack(road_map: RoadMap, ego_hist: np.ndarray, others_hist: np.ndarray, other
     rg_mask = np.zeros(config.roadgraph_points, bool)
     d = np.hypot(ctx.xy[:, 0] - cur[0], ctx.xy[:, 1] - cur[1])
     cand = np.flatnonzero(d <= config.roadgraph_radius_m)
-    cand = cand[_nearest_first(d[cand], to_frame(ctx.xy[cand], frame))][: config.roadgraph_points]
+    local = to_frame(ctx.xy[cand], frame)
+    # What lies ahead matters more than what is behind: points behind the AV count twice their distance.
+    score = np.where(local[:, 0] >= 0, d[cand], 2.0 * d[cand])
+    cand = cand[_nearest_first(score, local)][: config.roadgraph_points]
     if len(cand):
         n = len(cand)
         roadgraph[:n, :2] = to_frame(ctx.xy[cand], frame)
@@ -172,6 +188,7 @@ def pack(road_map: RoadMap, ego_hist: np.ndarray, others_hist: np.ndarray, other
 
     lights = np.zeros((config.max_lights, LIGHT_FEATURES), np.float32)
     lights_mask = np.zeros(config.max_lights, bool)
+    packed_light_ids = np.full(config.max_lights, -1, np.int64)
     state_of = {int(i): int(s) for i, s in zip(light_ids, light_states, strict=True)}
     if len(ctx.light_ids):
         d = np.hypot(ctx.light_xy[:, 0] - cur[0], ctx.light_xy[:, 1] - cur[1])
@@ -183,6 +200,7 @@ def pack(road_map: RoadMap, ego_hist: np.ndarray, others_hist: np.ndarray, other
         states = np.array([state_of.get(int(i), LIGHT_UNKNOWN) for i in ctx.light_ids[cand]], dtype=np.int64)
         lights[np.arange(n), 4 + states] = 1.0
         lights_mask[:n] = True
+        packed_light_ids[:n] = ctx.light_ids[cand]
 
     route = np.zeros((config.route_points, ROUTE_FEATURES), np.float32)
     route_mask = np.zeros(config.route_points, bool)
@@ -198,8 +216,8 @@ def pack(road_map: RoadMap, ego_hist: np.ndarray, others_hist: np.ndarray, other
         route[:n, 2:4] = _rotate(np.stack([np.cos(h), np.sin(h)], axis=-1), -frame[2])
         route_mask[:n] = True
 
-    return PackedFeatures(ego, ego_mask, agents, agents_mask, agent_rows, roadgraph, rg_mask, lights, lights_mask,
-                          route, route_mask, frame)
+    return PackedFeatures(ego, ego_mask, agents, agents_mask, agent_ids, roadgraph, rg_mask, lights, lights_mask,
+                          packed_light_ids, route, route_mask, frame)
 
 
 def pack_segment(segment: Segment, road_map: RoadMap, config: FeatureConfig, step: int = CURRENT_STEP,

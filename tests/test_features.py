@@ -51,7 +51,7 @@ def test_whole_scene_rotation_and_translation_leave_features_unchanged(segment):
     for f in ("ego", "agents", "roadgraph", "lights", "route"):
         np.testing.assert_allclose(getattr(a, f), getattr(b, f), atol=2e-3, err_msg=f)
         assert np.array_equal(getattr(a, f + "_mask"), getattr(b, f + "_mask")), f
-    assert np.array_equal(a.agent_rows, b.agent_rows)
+    assert np.array_equal(a.agent_ids, b.agent_ids) and np.array_equal(a.light_ids, b.light_ids)
 
 
 def test_scene_frame_round_trip_and_ego_at_origin(segment):
@@ -71,5 +71,8 @@ def test_masks_padding_and_nearest_agents_first(segment):
     rd = np.hypot(f.roadgraph[f.roadgraph_mask, 0], f.roadgraph[f.roadgraph_mask, 1])
     assert rd.max() <= cfg.roadgraph_radius_m
     assert np.allclose(np.hypot(f.route[f.route_mask, 2], f.route[f.route_mask, 3]), 1.0, atol=1e-4)
-    # every packed agent row is a real other agent, never the AV
-    assert segment.ego_index not in set(f.agent_rows[f.agent_rows >= 0].tolist())
+    # every packed agent is a real other agent, never the AV
+    ego_id = int(segment.agent_ids[segment.ego_index])
+    assert ego_id not in set(f.agent_ids[f.agent_ids >= 0].tolist())
+    assert set(f.agent_ids[f.agent_ids >= 0].tolist()) <= set(segment.agent_ids.tolist())
+    assert set(f.light_ids[f.lights_mask].tolist()) <= set(segment.light_ids.tolist())

@@ -64,8 +64,8 @@ def road_map():
 
 @pytest.fixture(scope="module")
 def segments():
-    # seed 2: one AV turning through an intersection with two agents near, one going straight
-    segs = run_episode("synthetic_grid", 2, EpisodeConfig(num_agents=12, num_steps=160, egos_per_window=2))
+    # seed 1: two AVs with other agents near, one turning (pi/2) through an intersection, lights changing
+    segs = run_episode("synthetic_grid", 1, EpisodeConfig(num_agents=12, num_steps=160, egos_per_window=2))
     assert len(segs) == 2
     return segs
 
@@ -174,9 +174,10 @@ def test_batch_agrees_with_the_packed_features(batch, segments, road_map):
                                batch.static.lights[..., 4:])
     # per-step light states of the packed lights, checked against core's own packing: pack the segment at
     # CURRENT_STEP with step t's light states put in the current column
-    seg = segments[0]
-    ex = segment_example(seg, road_map, 135)
-    assert (np.diff(ex.light_states, axis=0) != 0).any()           # a light changes within this segment
+    examples = [(seg, segment_example(seg, road_map, 135)) for seg in segments]
+    changing = [(seg, ex) for seg, ex in examples if (np.diff(ex.light_states, axis=0) != 0).any()]
+    assert changing, "no packed light changes state in the test segments"
+    seg, ex = changing[0]
     for t in range(0, len(ex.light_states), 9):
         states = seg.light_states.copy()
         states[:, CURRENT_STEP] = seg.light_states[:, CURRENT_STEP - h + 1 + t]
@@ -262,7 +263,7 @@ def test_rigid_motion_of_the_scene_frame_leaves_av_frame_outputs_unchanged(batch
     # float32 (the shipped precision): the same to rounding
     p32 = tiny_models(torch.float32)[0]
     assert_gmm_close(teacher_forced_gmm(p32, batch, naive),
-                     teacher_forced_gmm(p32, rigid(batch, 2.4, (37.0, -55.0)), naive), 2e-3)
+                     teacher_forced_gmm(p32, rigid(batch, 2.4, (37.0, -55.0)), naive), 1e-4)
 
 
 def rigid_poses(p, angle, shift):
@@ -428,4 +429,8 @@ def test_step_api_matches_the_rollout(batch):
         gmm, _ = policy.step(cache, dyn.steps(h - 1, h), track.pose[:, -1:].expand(2, 3, 3),
                              track.motion[:, -1:].expand(2, 3, 3), track.size, state.contiguous())
         torch.testing.assert_close(gmm.sample(noise[0][:, :, 0], noise[1][:, :, 0]), ro.actions[:, :, 0])
+        # ... and the rollout's first step is the BC (teacher-forced) step at the current pose
+        tf = teacher_forced_gmm(policy, batch, naive=False)
+        first = GaussianMixture(*(getattr(tf, f.name)[:, h - 1:h] for f in fields(GaussianMixture)))
+        torch.testing.assert_close(first.log_prob(ro.actions[:, :, 0]), ro.log_probs[:, :, 0], rtol=1e-5, atol=1e-5)
     assert isinstance(batch.steps, StepInputs)

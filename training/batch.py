@@ -21,13 +21,12 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from core.features import FeatureConfig, PackedFeatures, from_frame, pack_segment, static_context, to_frame
+from core.features import FeatureConfig, PackedFeatures, pack_segment, to_frame
 from core.maps.types import RoadMap
 from core.scene import CURRENT_STEP, DT_S, LIGHT_UNKNOWN, SEGMENT_STEPS, Segment
 from training.model import AVTrack, StaticInputs, StepInputs, delta_actions
 
 LIGHT_STATES = 4
-_LIGHT_MATCH_M = 0.05
 
 
 @dataclass(frozen=True)
@@ -60,12 +59,12 @@ def segment_example(segment: Segment, road_map: RoadMap, horizon: int, config: F
     av_xy = to_frame(np.stack([t.x[e, lo:hi], t.y[e, lo:hi]], -1), frame)
     av_pose = np.concatenate([av_xy, (t.heading[e, lo:hi].astype(np.float64) - frame[2])[:, None]], -1)
 
-    # packed agent_rows hold agent *ids* (pack_segment passes segment.agent_ids): map them back to rows
+    # packed agents are named by id: map them back to segment rows
     row_of_id = {int(i): r for r, i in enumerate(segment.agent_ids.tolist())}
-    n = len(packed.agent_rows)
+    n = len(packed.agent_ids)
     agents = np.zeros((hi - lo, n, 7), np.float64)
     mask = np.zeros((hi - lo, n), bool)
-    for slot, aid in enumerate(packed.agent_rows.tolist()):
+    for slot, aid in enumerate(packed.agent_ids.tolist()):
         if aid < 0:
             continue
         r = row_of_id[aid]
@@ -77,15 +76,9 @@ def segment_example(segment: Segment, road_map: RoadMap, horizon: int, config: F
     agents[~mask] = 0.0
 
     light_states = np.full((hi - lo, len(packed.lights_mask)), LIGHT_UNKNOWN, np.int64)
-    ctx = static_context(road_map, config.roadgraph_step_m)
     seg_index = {int(i): k for k, i in enumerate(segment.light_ids.tolist())}
     for slot in np.flatnonzero(packed.lights_mask):
-        xy = from_frame(packed.lights[slot, :2].astype(np.float64), frame)
-        d = np.hypot(ctx.light_xy[:, 0] - xy[0], ctx.light_xy[:, 1] - xy[1])
-        j = int(np.argmin(d))
-        if d[j] > _LIGHT_MATCH_M:
-            raise ValueError(f"packed light {slot} matches no traffic light of map {road_map.map_id}")
-        k = seg_index.get(int(ctx.light_ids[j]))
+        k = seg_index.get(int(packed.light_ids[slot]))
         if k is not None:
             light_states[:, slot] = segment.light_states[k, lo:hi]
     return SceneExample(segment.segment_id, packed, av_pose, t.speed[e, lo:hi].astype(np.float64), agents, mask,

@@ -127,9 +127,10 @@ def mgail_bc_losses(policy: Policy, disc: Discriminator, batch: SceneBatch,
     h = batch.history
     states, motions = rollout.poses[:, :, 1:], rollout.motions[:, :, 1:]
 
-    expert_logits = discriminator_logits(disc, batch, batch.expert.pose[:, None, h:h + t],
-                                         batch.expert.motion[:, None, h:h + t])
-    policy_logits_d = discriminator_logits(disc, batch, states.detach(), motions.detach())
+    # expert (1 "sample") and detached policy states (S samples) through D in one pass
+    both = discriminator_logits(disc, batch, torch.cat([batch.expert.pose[:, None, h:h + t], states.detach()], 1),
+                                torch.cat([batch.expert.motion[:, None, h:h + t], motions.detach()], 1))
+    expert_logits, policy_logits_d = both[:, :1], both[:, 1:]
     l_d = discriminator_loss(expert_logits, policy_logits_d)
     with frozen(disc):
         policy_logits = discriminator_logits(disc, batch, states, motions)

@@ -7,10 +7,13 @@ attention, then a residual dense layer); the policy integrates the latents over 
 predicts a K = 8 Gaussian mixture over delta actions (``training.gmm``); the discriminator maps the
 latents of one state to one logit.
 
-Latents: "latent sizes 128 (policy) and 64 (discriminator)" is read as the *width* of each latent vector
-(``latent_dim``); their *count* (``num_latents``) is a separate knob, small by default (2 for the policy,
-2 for the discriminator) because the serving budget (32 samples x 90 steps in ~40 ms on 2 CPU cores)
-pays for every latent at every step. Heads: 4 x 8 for the policy, 1 x 32 for the discriminator.
+Latents: "a fixed-dimensional learnable latent bottleneck (sizes 128 and 64 for the policy and
+discriminator)" is read as the *width* of the latent vector (``latent_dim`` = 128 / 64); their *count*
+(``num_latents``) is a separate knob, 1 by default for both: the serving budget (32 samples x 90 steps in
+~40 ms on 2 CPU cores) pays for every latent at every step, and one 128-wide latent read by 4 heads per
+group (16 reads per step) with a GRU behind it is the cheapest reading of the paper's bottleneck. Heads:
+4 x 8 for the policy, 1 x 32 for the discriminator (the paper's draft: "four for the policy, one for the
+discriminator"). The GRU's input is the flattened latents (num_latents * latent_dim), its width 128.
 
 Frames. Inputs arrive in the *scene frame* (``core.features``: the AV's pose at the packing step). The
 policy must act in the AV's *current* frame, which moves every rollout step. Each token is embedded as
@@ -39,13 +42,20 @@ Two encoder forms with the same parameters therefore give the same outputs (to r
   scene frame, with their keys/values precomputed *per cross-attention block* (``encode_static``);
   other agents' states and light states are shared by all samples of a scene (agents follow their
   logs), so they are encoded once per scene and step for all samples (``encode_dynamic``); per sample
-  and step only the latents' queries, the 8- to 10-dimensional M-terms and the dense layers run.
+  and step only the latents' queries, the 8- to 10-dimensional M-terms and the dense layers run. A
+  block's cached keys are [W_k h_j, psi_j, padding bias] and values [W_v h_j, psi_j] with a learned null
+  token first, so with queries [Q / sqrt(dh), M^T (W_k G)^T Q / sqrt(dh), 1] one matmul gives all logits
+  and one matmul all values, and the S samples share the keys without copying them.
 Both are exactly invariant to a rigid motion of the whole scene frame (tested), which the efficient form
 would not be if static features went through an MLP on scene-frame coordinates.
 
 The AV's own group is its pose-free current state (previous delta action as velocities, size); in its
 own frame its pose is always the origin. It is added to every latent (a query-side term). Its history
 reaches the policy through the GRU, which is warmed up over the packed history (teacher forcing).
+
+Dynamic inputs come per step (``StepInputs``): in training the agents' and lights' logs; a service has
+no future, so it passes the agents' predicted states (or holds them) and the lights' current states for
+every step, history included (``PackedFeatures`` has only the current light states).
 
 Delta dynamics (paper, "Delta Actions Model"): s' = s + a, with (dx, dy) rotated from the AV frame into
 the scene frame and heading += dheading (``delta_step``); ``delta_actions`` is its exact inverse.
@@ -222,7 +232,7 @@ class EncoderConfig:
     embed_dim: int = 32                 # common group embedding width E (paper: dense layers (32, 32))
     group_hidden: int = 32
     latent_dim: int = 128               # latent width D (paper: 128 policy / 64 discriminator)
-    num_latents: int = 2
+    num_latents: int = 1
     heads: int = 4
     head_dim: int = 8
     group_order: tuple[str, ...] = ("roadgraph", "route", "lights", "agents")
@@ -329,10 +339,16 @@ class CrossAttentionBlock(nn.Module):
         attn = torch.softmax(torch.cat([null, logits], dim=-1), dim=-1)
         return self._residual(z, attn[..., 1:] @ v + attn[..., :1] * self.null_v)
 
+    def geometry_kv(self, geometry: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(W_k G, W_v G) as (H, dh, F) for the group's geometry weight G (E, F): parameters only, so the
+        static cache holds them."""
+        return (self.wk.weight @ geometry).view(self.heads, self.head_dim, -1), \
+            (self.wv.weight @ geometry).view(self.heads, self.head_dim, -1)
+
     def attend_factored(self, z: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, frame: torch.Tensor,
-                        geometry: torch.Tensor) -> torch.Tensor:
+                        gk: torch.Tensor, gv: torch.Tensor) -> torch.Tensor:
         """z (B, S, T, L, D); keys, values from ``factored_kv``, shared by the S samples (T' = 1 or T);
-        frame M (B, S, T, F, P); geometry: the group's G weight (E, F).
+        frame M (B, S, T, F, P); gk, gv from ``geometry_kv``.
 
         The samples (and, for T' = 1, the steps) are folded into the query rows so that the shared keys
         and values are multiplied in place, never copied per sample."""
@@ -350,8 +366,6 @@ class CrossAttentionBlock(nn.Module):
                 return x.reshape(b, h, s, t, l, x.shape[-1]).permute(0, 2, 3, 1, 4, 5)
             return x.reshape(b, t, h, s, l, x.shape[-1]).permute(0, 3, 1, 2, 4, 5)
 
-        gk = (self.wk.weight @ geometry).view(self.heads, self.head_dim, -1)        # (H, dh, F)
-        gv = (self.wv.weight @ geometry).view(self.heads, self.head_dim, -1)
         m = frame.unsqueeze(-3)                                                     # (B, S, T, 1, F, P)
         coef = torch.einsum("...hld,hdf->...hlf", q, gk) @ m                        # (B, S, T, H, L, P)
         q_ext = torch.cat([q, coef, torch.ones_like(q[..., :1])], dim=-1)
@@ -383,6 +397,7 @@ class StaticCache:
     light_psi: torch.Tensor                # (B, 1, 1, L, P)
     lights_mask: torch.Tensor              # (B, 1, 1, L)
     naive: bool
+    geometry_kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)  # per block
 
 
 @dataclass
@@ -472,8 +487,10 @@ class SceneEncoder(nn.Module):
                 groups[name] = self._factored(name, self.groups[name].content(f), psi_features(xy, dirs), mask)
         lxy = self._sample_dims(static.lights[..., :2] / self.cfg.pos_scale_m, 2)
         ldirs = self._sample_dims(static.lights[..., None, 2:4], 3)
+        geometry_kv = {} if naive else {i: self.blocks[i].geometry_kv(self.groups[g].geometry.weight)
+                                        for i, g in enumerate(self.block_groups)}
         return StaticCache(groups, lxy, ldirs, psi_features(lxy, ldirs), self._sample_dims(static.lights_mask, 1),
-                           naive)
+                           naive, geometry_kv)
 
     def encode_dynamic(self, cache: StaticCache, steps: StepInputs) -> DynamicCache:
         """Agents and light states over T' steps, once for all samples: (B, T', ...) -> (B, 1, T', ...)."""
@@ -530,7 +547,7 @@ class SceneEncoder(nn.Module):
                 enc = self.groups[name]
                 nf = 5 + 2 * enc.num_dirs
                 k, v = groups[name].kv[i]
-                z = self.blocks[i].attend_factored(z, k, v, frame[..., :nf, :nf + 1], enc.geometry.weight)
+                z = self.blocks[i].attend_factored(z, k, v, frame[..., :nf, :nf + 1], *cache.geometry_kv[i])
         return z.flatten(-2)
 
 
@@ -669,7 +686,7 @@ class Policy(nn.Module):
 
 @dataclass(frozen=True)
 class DiscriminatorConfig:
-    encoder: EncoderConfig = EncoderConfig(latent_dim=64, num_latents=2, heads=1, head_dim=32, ego_motion="speed")
+    encoder: EncoderConfig = EncoderConfig(latent_dim=64, num_latents=1, heads=1, head_dim=32, ego_motion="speed")
     hidden: int = 64
 
 
