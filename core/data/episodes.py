@@ -99,7 +99,7 @@ def _segment(router: Router, route: Route, window: AgentTrajectories, light_stat
         agents=agents,
         agent_ids=rows.astype(np.int64),
         agent_type=np.zeros(len(rows), dtype=np.int8),
-        fully_observed=agents.valid.all(axis=1),
+        fully_observed=np.asarray(agents.valid.all(axis=1)),
         ego_index=int(np.searchsorted(rows, ego)),
         light_ids=np.asarray(light_ids, dtype=np.int64),
         light_states=light_states.astype(np.int8),
