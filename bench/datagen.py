@@ -10,12 +10,15 @@
     (``remaining_route``, ``road_route``, ``Segment`` packing), then ``write_shard`` into a temporary dir.
     Each town's router (map load, lane graph, landmarks) is built and warmed up (one short episode, numba
     kernels loaded) first; that is reported separately and is not in the per-episode numbers. The first
-    episode is also re-run through ``run_episode`` and must give the same segment ids.
-(b) Simulator cost per step vs number of agents on Town03: ``Simulator.step`` timed per call.
+    episode is also re-run through ``run_episode`` and must give the same segments (else the run stops).
+(b) Simulator cost per step vs number of agents on Town03 (spawned with the full config's spawn radius):
+    ``Simulator.step`` timed per call.
 (c) End to end: ``generate()`` with a small config (``--episodes-e2e`` episodes across 4 towns, the full
-    config's episode settings) into a temporary dir, once with 1 worker (inline) and once with ``--workers``
-    (Ray), each in a fresh subprocess so both start cold (routers built, Ray started inside the timing, as in
-    ``planner gen-data``). Speed-up = 1-worker wall / N-worker wall (same segments).
+    config's episode settings and density) into a temporary dir, with 1 worker (inline) and with ``--workers``
+    (Ray), alternated ``--e2e-repeats`` times, each in a fresh subprocess so both start cold (routers built, Ray
+    started inside the timing, as in ``planner gen-data``). Speed-up = 1-worker wall / N-worker wall (same
+    shard contents, checked). The machine is shared: CPU used by processes outside this benchmark is sampled
+    from /proc during every phase and reported ("foreign load").
 (d) Disk bytes per 10k segments, from the shards (c) wrote (manifest ``bytes_on_disk`` and ``du``-style sizes).
 Plus the full dataset run (``data/full/manifest.json``, ``data/full.log``) when it exists.
 
@@ -30,6 +33,7 @@ import datetime as dt
 import json
 import os
 import re
+import resource
 import shlex
 import shutil
 import subprocess
@@ -70,42 +74,55 @@ class ForeignLoad:
         self.first: dict[int, float] = {}
         self.last: dict[int, float] = {}
         self.new: set[int] = set()
+        self.ours_first: dict[int, float] = {}
+        self.ours_last: dict[int, float] = {}
+        self.comm: dict[int, str] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, daemon=True)
 
     @staticmethod
-    def _read() -> dict[int, tuple[int, float]]:
+    def _read() -> dict[int, tuple[int, float, str]]:
+        """pid -> (ppid, CPU seconds so far, command name)."""
         out = {}
         for d in os.listdir("/proc"):
             if not d.isdigit():
                 continue
             try:
                 with open(f"/proc/{d}/stat") as f:
-                    fields = f.read().rsplit(")", 1)[1].split()
+                    head, tail = f.read().rsplit(")", 1)
             except OSError:
                 continue
-            out[int(d)] = (int(fields[1]), (int(fields[11]) + int(fields[12])) / ForeignLoad.TICK)
+            fields = tail.split()
+            out[int(d)] = (int(fields[1]), (int(fields[11]) + int(fields[12])) / ForeignLoad.TICK,
+                           head.split("(", 1)[1])
         return out
 
     def _sample(self, initial: bool = False) -> None:
         procs = self._read()
         me = os.getpid()
-        for pid, (_, cpu) in procs.items():
-            p, ours = pid, False
-            for _ in range(64):
-                if p == me:
+        for pid, (ppid, cpu, comm) in procs.items():
+            ours = pid in self.ours_first
+            p = pid
+            for _ in range(64):                                # a descendant of this process?
+                if ours or p == me or p in self.ours_first:
                     ours = True
                     break
                 if p not in procs or p <= 2:
                     break
                 p = procs[p][0]
-            if ours or pid <= 2 or procs[pid][0] == 2:          # us, init/kthreadd, kernel threads
+            if ours:
+                if pid != me:                                  # once ours, always ours (Ray's workers are
+                    self.ours_first.setdefault(pid, cpu if initial else 0.0)   # re-parented at shutdown)
+                    self.ours_last[pid] = cpu
+                continue
+            if pid <= 2 or ppid == 2:                          # init/kthreadd, kernel threads
                 continue
             if pid not in self.first:
                 self.first[pid] = cpu
                 if not initial:
                     self.new.add(pid)
             self.last[pid] = cpu
+            self.comm[pid] = comm
 
     def _loop(self) -> None:
         while not self._stop.wait(self.period_s):
@@ -124,8 +141,13 @@ class ForeignLoad:
         self.wall_s = time.perf_counter() - self.t0
 
     def result(self) -> dict:
-        cpu = sum(self.last[p] - (0.0 if p in self.new else self.first[p]) for p in self.last)
-        return {"foreign_cpu_s": cpu, "wall_s": self.wall_s, "foreign_cores_busy": cpu / self.wall_s}
+        used = {p: self.last[p] - (0.0 if p in self.new else self.first[p]) for p in self.last}
+        cpu = sum(used.values())
+        top = sorted(used, key=used.get, reverse=True)[:3]
+        ours = sum(self.ours_last[p] - self.ours_first[p] for p in self.ours_last)
+        return {"foreign_cpu_s": cpu, "wall_s": self.wall_s, "foreign_cores_busy": cpu / self.wall_s,
+                "children_cpu_s_sampled": ours,
+                "top_foreign": [{"pid": p, "comm": self.comm.get(p), "cpu_s": used[p]} for p in top if used[p] > 0]}
 
 
 # ------------------------------------------------------------------------------------------ (a) per town
@@ -242,7 +264,10 @@ def bench_towns(towns: list[str], episodes: int, tmp: Path) -> dict:
             row, segs = timed_episode(map_id, seed, cfg, tmp / "a_shards", unit_id)
             if not checked:                           # the instrumented copy must match run_episode
                 ref = run_episode(map_id, seed, cfg)
-                row["matches_run_episode"] = [s.segment_id for s in ref] == [s.segment_id for s in segs]
+                row["matches_run_episode"] = len(ref) == len(segs) and all(
+                    a.segment_id == b.segment_id and a.ego_index == b.ego_index
+                    and np.array_equal(a.agents.x, b.agents.x) and np.array_equal(a.agents.valid, b.agents.valid)
+                    for a, b in zip(ref, segs, strict=False))
                 if not row["matches_run_episode"]:
                     raise RuntimeError(f"instrumented episode differs from run_episode on {map_id} seed {seed}")
                 checked = True
@@ -361,13 +386,19 @@ def _child_ray_overhead(workers: int) -> None:
 
 
 def _run_child(args: list[str]) -> tuple[dict, float]:
+    """Runs this script in a fresh process; the result carries the CPU time of the whole process tree
+    (``getrusage(RUSAGE_CHILDREN)``: Ray's workers included, once they have been reaped)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     p = subprocess.run([sys.executable, str(Path(__file__).resolve()), *args], capture_output=True, text=True,
                        cwd=REPO, env=os.environ.copy())
     wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if p.returncode != 0:
         raise RuntimeError(f"child {args} failed ({p.returncode}):\n{p.stderr[-4000:]}")
-    return json.loads(p.stdout.strip().splitlines()[-1]), wall
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    res["tree_cpu_s"] = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return res, wall
 
 
 def _dir_bytes(root: Path) -> tuple[int, int]:
@@ -381,9 +412,18 @@ def _dir_bytes(root: Path) -> tuple[int, int]:
     return size, alloc
 
 
-def bench_e2e(episodes: int, workers: int, repeats: int, tmp: Path) -> dict:
-    runs = []
-    for rep in range(repeats):                    # alternate 1, N, 1, N: drift on a shared machine hits both
+FOREIGN_RETRY_CORES = 0.25       # a pair run while others used more than this is rerun (up to --e2e-retries)
+
+
+def bench_e2e(episodes: int, workers: int, repeats: int, retries: int, tmp: Path) -> dict:
+    runs: list[dict] = []
+    rep = 0
+    while True:                                   # alternate 1, N, 1, N: drift on a shared machine hits both
+        if rep >= repeats:
+            loaded = max(r["foreign_load"]["foreign_cores_busy"] for r in runs[-2:]) > FOREIGN_RETRY_CORES
+            if not loaded or rep >= repeats + retries:
+                break
+            print(f"  pair {rep - 1} ran under foreign load: once more", file=sys.stderr, flush=True)
         for w in (1, workers):
             out = tmp / f"e2e_r{rep}_w{w}"
             with ForeignLoad() as load:
@@ -394,6 +434,9 @@ def bench_e2e(episodes: int, workers: int, repeats: int, tmp: Path) -> dict:
             done = res["episode_done_at_s"]
             res.update(
                 repeat=rep, workers=w, process_wall_s=proc_wall, foreign_load=load.result(),
+                # reaped children's rusage misses Ray's workers (re-parented); the 1 Hz samples miss each
+                # process's last second: take the larger
+                tree_cores_used=max(res["tree_cpu_s"], load.result()["children_cpu_s_sampled"]) / proc_wall,
                 segments_per_s=res["num_segments"] / res["generate_wall_s"],
                 episodes_per_s=res["units"] / res["generate_wall_s"], shard_file_bytes=size,
                 shard_allocated_bytes=alloc, first_episode_done_s=done[0], last_episode_done_s=done[-1],
@@ -403,10 +446,12 @@ def bench_e2e(episodes: int, workers: int, repeats: int, tmp: Path) -> dict:
             runs.append(res)
             print(f"  generate() workers={w}: {res['num_segments']} segments in {res['generate_wall_s']:.1f} s "
                   f"(foreign load {load.result()['foreign_cores_busy']:.2f} cores)", file=sys.stderr, flush=True)
-    pairs = [(runs[2 * k], runs[2 * k + 1]) for k in range(repeats)]
+        rep += 1
+    pairs = [(runs[2 * k], runs[2 * k + 1]) for k in range(len(runs) // 2)]
     for base, par in pairs:
         par["speedup_vs_paired_1_worker"] = base["generate_wall_s"] / par["generate_wall_s"]
         base["speedup_vs_paired_1_worker"] = 1.0
+    clean = min(range(len(pairs)), key=lambda k: max(r["foreign_load"]["foreign_cores_busy"] for r in pairs[k]))
     best1 = min(r["generate_wall_s"] for r in runs if r["workers"] == 1)
     bestn = min(r["generate_wall_s"] for r in runs if r["workers"] == workers)
     with ForeignLoad() as load:
@@ -416,9 +461,13 @@ def bench_e2e(episodes: int, workers: int, repeats: int, tmp: Path) -> dict:
     base = runs[0]
     return {
         "config": {"runs_per_town": cfg.runs_per_town, "episode": dataclasses.asdict(cfg.episode),
-                   "density": list(cfg.density), "seed": cfg.seed, "repeats": repeats, "workers": workers},
+                   "density": list(cfg.density), "seed": cfg.seed, "repeats": repeats, "retries": retries,
+                   "retry_above_foreign_cores": FOREIGN_RETRY_CORES, "workers": workers},
         "runs": runs,
         "speedup_paired": [p["speedup_vs_paired_1_worker"] for _, p in pairs],
+        "cleanest_pair": clean,
+        "cleanest_pair_max_foreign_cores": max(r["foreign_load"]["foreign_cores_busy"] for r in pairs[clean]),
+        "speedup_cleanest_pair": pairs[clean][1]["speedup_vs_paired_1_worker"],
         "speedup_best_walls": best1 / bestn,
         # rough: the best parallel run less a bare Ray start + shutdown measured on its own
         "speedup_excluding_ray_startup_estimate": best1 / max(
@@ -546,24 +595,28 @@ def markdown(r: dict) -> str:
         "",
         "| repeat | workers | segments | generate() wall s | process wall s | episodes/s | segments/s | speed-up vs "
         "paired 1 worker | first episode done s | steady episodes/s (first to last done) | after last done s | "
-        "foreign load (cores) |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "cores used by the run | foreign load (cores) |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for run in e["runs"]:
         lines.append(f"| {run['repeat']} | {run['workers']} | {run['num_segments']} | {run['generate_wall_s']:.1f} | "
                      f"{run['process_wall_s']:.1f} | {run['episodes_per_s']:.2f} | {run['segments_per_s']:.1f} | "
                      f"{run['speedup_vs_paired_1_worker']:.2f}x | {run['first_episode_done_s']:.1f} | "
                      f"{run['steady_episodes_per_s']:.2f} | {run['finalize_and_shutdown_s']:.1f} | "
+                     f"{run['tree_cores_used']:.2f} | "
                      f"{run['foreign_load']['foreign_cores_busy']:.2f} |")
     ro = e["ray_overhead_s"]
     lines += [
         "",
+        f"Speed-up in the pair with the least foreign load (repeat {e['cleanest_pair']}, at most "
+        f"{e['cleanest_pair_max_foreign_cores']:.2f} foreign cores): **{e['speedup_cleanest_pair']:.2f}x**. "
         f"Speed-up of the best {e['config']['workers']}-worker wall over the best 1-worker wall: "
         f"{e['speedup_best_walls']:.2f}x; with a bare Ray start-up + shutdown taken off the parallel run "
         f"(estimate): {e['speedup_excluding_ray_startup_estimate']:.2f}x. Bare Ray on its own: init "
         f"{ro['init_s']:.1f} s, first tasks {ro['first_tasks_s']:.2f} s, shutdown {ro['shutdown_s']:.1f} s. "
         f"Identical shard contents in every run: {e['same_content']}. Foreign load: CPU used by processes "
-        "outside this benchmark (the machine is shared), averaged over the run.",
+        "outside this benchmark (the machine is shared), averaged over the run; cores used: CPU time of the run's "
+        "whole process tree (Ray included) over its wall time.",
         "",
         "## (d) Disk",
         "",
@@ -609,7 +662,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2, help="Ray workers for the parallel run in (c)")
     ap.add_argument("--towns", nargs="+", default=list(DEFAULT_TOWNS))
     ap.add_argument("--episodes-e2e", type=int, default=12, help="episodes in (c)")
-    ap.add_argument("--e2e-repeats", type=int, default=2, help="1-worker/N-worker pairs in (c)")
+    ap.add_argument("--e2e-repeats", type=int, default=1,
+                    help="1-worker/N-worker pairs in (c), alternated (each pair ~60 s)")
+    ap.add_argument("--e2e-retries", type=int, default=1,
+                    help=f"extra pairs in (c) while the last ran under > {FOREIGN_RETRY_CORES} cores of foreign load")
     ap.add_argument("--scaling-steps", type=int, default=150, help="timed steps per scenario in (b)")
     ap.add_argument("--scaling-seeds", type=int, default=4, help="scenarios per agent count in (b)")
     ap.add_argument("--full-root", type=Path, default=REPO / "data/full")
@@ -639,7 +695,7 @@ def main(argv: list[str] | None = None) -> int:
             scaling = bench_scaling("carla_Town03", AGENT_COUNTS, args.scaling_steps, args.scaling_seeds)
         scaling["foreign_load"] = load_b.result()
         print("(c) end to end generate()", file=sys.stderr, flush=True)
-        e2e = bench_e2e(args.episodes_e2e, args.workers, args.e2e_repeats, tmp)
+        e2e = bench_e2e(args.episodes_e2e, args.workers, args.e2e_repeats, args.e2e_retries, tmp)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     report = {
