@@ -436,6 +436,53 @@ def _run_eval(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# Kept literal so `planner --help` needs no torch; tests/test_train.py checks them against training.train.
+TRAIN_VARIANTS = ("bc", "bc_route", "mgail", "mgail_route", "mgail_bc", "mgail_bc_route")
+TRAIN_DEFAULTS = {"steps": 1000, "batch_size": 8, "horizon": 30, "seed": 0, "eval_every": 100, "workers": 0}
+
+
+def _configure_train(p: argparse.ArgumentParser) -> None:
+    d = TRAIN_DEFAULTS
+    p.add_argument("--variant", required=True, choices=TRAIN_VARIANTS,
+                   help="losses: bc (BC only), mgail (adversarial only), mgail_bc (adversarial : BC = 2 : 1); "
+                        "_route: with the route features")
+    p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (planner gen-data)")
+    p.add_argument("--out", required=True, type=Path, metavar="runs/NAME", help="run directory")
+    p.add_argument("--steps", type=_positive_int, default=d["steps"], metavar="N",
+                   help=f"optimizer steps; every variant trains on steps x batch size segments (default {d['steps']})")
+    p.add_argument("--batch-size", type=_positive_int, default=d["batch_size"], metavar="B",
+                   help=f"scenes per step, over all processes (default {d['batch_size']})")
+    p.add_argument("--horizon", type=_positive_int, default=d["horizon"], metavar="T",
+                   help=f"future steps for BC targets and closed-loop rollouts (default {d['horizon']}, 15 Hz)")
+    p.add_argument("--bptt-window", type=_positive_int, metavar="W",
+                   help="truncate backprop through the rollout every W steps (default: the whole horizon)")
+    p.add_argument("--seed", type=int, default=d["seed"], help=f"seed (default {d['seed']})")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from runs/NAME/checkpoint.pt exactly (a fresh start if there is none)")
+    p.add_argument("--eval-every", type=_positive_int, default=d["eval_every"], metavar="K",
+                   help=f"validation, checkpoint and curves every K steps (default {d['eval_every']})")
+    p.add_argument("--workers", type=int, default=d["workers"], metavar="N",
+                   help=f"data-loader worker processes, 0 builds batches inline (default {d['workers']})")
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    from training.train import TrainConfig, train
+    if args.workers < 0:
+        raise PlannerError(f"--workers must be >= 0, got {args.workers}")
+    cfg = TrainConfig(variant=args.variant, data=str(args.data), out=str(args.out), steps=args.steps,
+                      batch_size=args.batch_size, horizon=args.horizon, bptt_window=args.bptt_window,
+                      seed=args.seed, eval_every=args.eval_every, workers=args.workers, resume=args.resume)
+    last = train(cfg, ["planner", *sys.argv[1:]])
+    if os.environ.get("RANK", "0") != "0":                          # under torchrun, rank 0 speaks
+        return EXIT_OK
+    if "loss" not in last:
+        print(f"{args.out}: nothing to do, the run is at step {last['step']} of {args.steps}")
+    else:
+        print(f"{args.out}: step {last['step']}, loss {last['loss']:.4g}"
+              + (f", val BC NLL {last['val_bc']:.4g}" if "val_bc" in last else ""))
+    return EXIT_OK
+
+
 # ---------------------------------------------------------------------------------------------- wiring
 COMMANDS: tuple[Command, ...] = (
     Command(("maps", "fetch"), "fetch the CARLA town maps into the cache (idempotent)",
@@ -452,6 +499,8 @@ COMMANDS: tuple[Command, ...] = (
             _configure_gen_data, _run_gen_data),
     Command(("eval",), "score a policy in closed loop on a test set with the paper's metrics",
             _configure_eval, _run_eval),
+    Command(("train",), "train a policy variant (BC / MGAIL / MGAIL + BC, with or without route)",
+            _configure_train, _run_train),
 )
 GROUP_HELP = {"maps": "fetch and inspect the HD maps"}
 

@@ -1,0 +1,230 @@
+"""``planner train`` (training/train.py, training/data.py): every variant runs, runs resume exactly, checkpoints
+survive interrupted writes, data parallel equals one process. All on a 24-segment synthetic-grid dataset."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from core.data.episodes import EpisodeConfig
+from core.data.generate import GenConfig, generate
+from core.errors import PlannerError
+from training import train as train_mod
+from training.data import epoch_indices
+from training.train import VARIANTS, TrainConfig, load_checkpoint, save_checkpoint, train
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = {"batch_size": 2, "horizon": 4}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _single_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)           # tiny ops: threading only costs on a shared 2-core machine
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("data") / "tiny"
+    generate(GenConfig("tiny", {"synthetic_grid": 4}, EpisodeConfig(num_steps=160, egos_per_window=3, window_stride=9),
+                       density=(10, 14)), root, workers=1)
+    return root
+
+
+def subprocess_env() -> dict[str, str]:
+    return {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+
+
+def cli_train(variant: str, data: Path, out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "cli.main", "train", "--variant", variant, "--data", str(data), "--out", str(out),
+            "--steps", "3", "--batch-size", "2", "--horizon", "4", "--eval-every", "2", *extra]
+
+
+# ---------------------------------------------------------------------------------------------- config
+
+
+def test_cli_literals_match_train_config():
+    from cli.main import TRAIN_DEFAULTS, TRAIN_VARIANTS
+
+    assert TRAIN_VARIANTS == VARIANTS
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    assert {k: defaults[k] for k in TRAIN_DEFAULTS} == TRAIN_DEFAULTS
+
+
+def test_other_commands_do_not_import_torch():
+    code = "import sys, cli.main; cli.main.build_parser(); assert 'torch' not in sys.modules, 'torch imported'"
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_variant_weights_and_route():
+    w = {v: TrainConfig(v, "d", "o").loss_weights() for v in VARIANTS}
+    for v in ("bc", "bc_route"):
+        assert (w[v].bc, w[v].mgail, w[v].discriminator) == (1.0, 0.0, 0.0)
+    for v in ("mgail", "mgail_route"):
+        assert w[v].bc == 0.0 and w[v].mgail > 0 and w[v].discriminator > 0
+    for v in ("mgail_bc", "mgail_bc_route"):
+        assert math.isclose(w[v].mgail / w[v].bc, 2.0) and w[v].discriminator > 0
+    assert [TrainConfig(v, "d", "o").route for v in VARIANTS] == [False, True] * 3
+    with pytest.raises(PlannerError, match="variant"):
+        TrainConfig("gail", "d", "o")
+    with pytest.raises(PlannerError, match="horizon"):
+        TrainConfig("bc", "d", "o", horizon=136)
+
+
+def test_epoch_indices_cover_the_pool_once_per_epoch():
+    pool = np.arange(10, 17)
+    stream = np.concatenate([epoch_indices(3, s, 3, pool) for s in range(7)])           # 21 = 3 epochs of 7
+    for e in range(3):
+        assert sorted(stream[7 * e:7 * e + 7]) == list(pool)
+    assert np.array_equal(epoch_indices(3, 5, 3, pool), stream[15:18])                # a pure function of step
+    assert not np.array_equal(stream[:7], stream[7:14])
+
+
+# ---------------------------------------------------------------------------------------------- smoke
+
+
+@pytest.mark.slow
+def test_every_variant_trains_from_the_command_line(dataset, tmp_path):
+    runs = {v: tmp_path / v for v in VARIANTS}
+
+    def bptt(v):                                   # one variant with a truncated backprop window
+        return ("--bptt-window", "2") if v == "mgail_route" else ()
+
+    pending = list(runs.items())
+    failures = []
+    while pending:                                 # two at a time: the machine has two cores
+        batch, pending = pending[:2], pending[2:]
+        procs = [(v, subprocess.Popen(cli_train(v, dataset, out, *bptt(v)), cwd=REPO, env=subprocess_env(),
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+                 for v, out in batch]
+        for v, p in procs:
+            _, stderr = p.communicate(timeout=300)
+            if p.returncode != 0:
+                failures.append((v, p.returncode, stderr[-2000:]))
+    assert not failures, failures
+    for v, out in runs.items():
+        assert {p.name for p in out.iterdir()} == {"metrics.jsonl", "curves.png", "checkpoint.pt", "config.json"}, v
+        records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+        assert [r["step"] for r in records] == [0, 1, 2, 3], v
+        expected = {"loss", "grad_norm_policy", "seconds"} | ({"bc"} if "bc" in v else set())
+        if v.startswith("mgail"):
+            expected |= {"discriminator", "mgail", "grad_norm_discriminator"}
+        for r in records[1:]:
+            assert expected <= set(r), (v, r)
+            assert all(math.isfinite(r[k]) for k in expected), (v, r)
+        assert all(math.isfinite(records[i]["val_bc"]) for i in (0, 2, 3)), v
+        config = json.loads((out / "config.json").read_text())
+        assert config["config"]["variant"] == v and config["config"]["steps"] * config["config"]["batch_size"] == 6
+        assert config["dataset_id"] == json.loads((dataset / "manifest.json").read_text())["dataset_id"]
+        assert "planner train" in config["command"] and "git_commit" in config
+        ckpt = load_checkpoint(out / "checkpoint.pt")
+        assert ckpt["step"] == 3 and (ckpt["discriminator"] is not None) == v.startswith("mgail")
+        assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# ---------------------------------------------------------------------------------------------- resume
+
+
+def test_resume_equals_an_uninterrupted_run(dataset, tmp_path):
+    def cfg(out, steps, **kw):
+        return TrainConfig("mgail_bc_route", str(dataset), str(out), steps=steps, eval_every=2, val_segments=2,
+                           **TINY, **kw)
+
+    train(cfg(tmp_path / "full", 4), ["test"])
+    train(cfg(tmp_path / "split", 2), ["test"])
+    with open(tmp_path / "split" / "metrics.jsonl", "a") as f:         # a kill after logging past the checkpoint
+        f.write(json.dumps({"step": 3, "loss": 123.0}) + "\n")
+    with pytest.raises(PlannerError, match="--resume"):
+        train(cfg(tmp_path / "split", 4), ["test"])
+    with pytest.raises(PlannerError, match="horizon"):
+        train(dataclasses.replace(cfg(tmp_path / "split", 4, resume=True), horizon=5), ["test"])
+    train(cfg(tmp_path / "split", 4, resume=True), ["test", "--resume"])
+
+    full, split = (load_checkpoint(tmp_path / d / "checkpoint.pt") for d in ("full", "split"))
+    assert full["step"] == split["step"] == 4
+    for model in ("policy", "discriminator"):
+        for k, v in full[model].items():
+            torch.testing.assert_close(split[model][k], v, rtol=0, atol=1e-6, msg=f"{model}.{k}")
+    for opt in ("opt_policy", "opt_discriminator"):
+        for pid, state in full[opt]["state"].items():
+            for k, v in state.items():
+                torch.testing.assert_close(split[opt]["state"][pid][k], v, rtol=1e-6, atol=1e-6, msg=f"{opt}.{k}")
+    assert torch.equal(full["rng"]["noise"], split["rng"]["noise"])
+
+    def losses(d):
+        return [{k: v for k, v in r.items() if k not in ("seconds", "data_seconds", "elapsed_s")}
+                for r in train_mod.read_metrics(tmp_path / d / "metrics.jsonl")]
+
+    a, b = losses("full"), losses("split")
+    assert [r["step"] for r in b] == [0, 1, 2, 3, 4]
+    for ra, rb in zip(a, b, strict=True):
+        assert ra.keys() == rb.keys()
+        for k in ra:
+            assert ra[k] == pytest.approx(rb[k], rel=1e-6, abs=1e-6), (ra["step"], k)
+    config = json.loads((tmp_path / "split" / "config.json").read_text())
+    assert [r["step"] for r in config["resumes"]] == [2] and config["config"]["steps"] == 4
+
+
+def test_interrupted_checkpoint_write_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
+    path = tmp_path / "checkpoint.pt"
+    save_checkpoint(path, {"step": 1, "w": torch.arange(3.0)})
+
+    def fail_after_write(src, dst):          # the temp file is complete and fsynced; the rename never happens
+        assert Path(src).stat().st_size > 0
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_mod.os, "replace", fail_after_write)
+    with pytest.raises(KeyboardInterrupt):
+        save_checkpoint(path, {"step": 2, "w": torch.zeros(1000)})
+    monkeypatch.undo()
+
+    def fail_mid_write(obj, f):              # a torn temp file
+        f.write(b"PK\x03\x04 half a zip")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(train_mod.torch, "save", fail_mid_write)
+    with pytest.raises(OSError, match="disk full"):
+        save_checkpoint(path, {"step": 3})
+    monkeypatch.undo()
+
+    ckpt = load_checkpoint(path)
+    assert ckpt["step"] == 1 and torch.equal(ckpt["w"], torch.arange(3.0))
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]    # no temp files left behind
+
+
+# ---------------------------------------------------------------------------------------------- data parallel
+
+
+@pytest.mark.slow
+def test_two_processes_equal_one_on_the_same_global_batch(dataset, tmp_path):
+    extra = ("--batch-size", "4", "--steps", "3", "--eval-every", "3")
+    one = subprocess.run(cli_train("mgail_bc_route", dataset, tmp_path / "one", *extra), cwd=REPO,
+                         env=subprocess_env(), capture_output=True, text=True, timeout=300)
+    assert one.returncode == 0, one.stderr[-2000:]
+    two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                          *cli_train("mgail_bc_route", dataset, tmp_path / "two", *extra)[1:]],
+                         cwd=REPO, env=subprocess_env(), capture_output=True, text=True, timeout=300)
+    assert two.returncode == 0, two.stderr[-2000:]
+    assert json.loads((tmp_path / "two" / "config.json").read_text())["world_size"] == 2
+    a, b = (train_mod.read_metrics(tmp_path / d / "metrics.jsonl") for d in ("one", "two"))
+    assert [r["step"] for r in a] == [r["step"] for r in b] == [0, 1, 2, 3]
+    for ra, rb in zip(a, b, strict=True):
+        for k in ("loss", "bc", "discriminator", "mgail", "grad_norm_policy", "grad_norm_discriminator", "val_bc"):
+            if k in ra:
+                assert rb[k] == pytest.approx(ra[k], rel=1e-4, abs=1e-5), (ra["step"], k)
+    ca, cb = (load_checkpoint(tmp_path / d / "checkpoint.pt") for d in ("one", "two"))
+    for model in ("policy", "discriminator"):
+        for k, v in ca[model].items():
+            torch.testing.assert_close(cb[model][k], v, rtol=1e-4, atol=1e-5, msg=f"{model}.{k}")

@@ -1,0 +1,112 @@
+"""Training data: which segments a step trains on, and segment -> ``SceneExample`` -> ``SceneBatch``.
+
+Batches are a pure function of (seed, step): ``epoch_indices`` walks a fresh seeded permutation of the
+train pool every epoch (every segment once per epoch, no replacement within one), so
+
+* a resumed run reads exactly the batches an uninterrupted one would, with no sampler state to save;
+* a ``torch.utils.data.DataLoader`` may build batches ahead (workers, prefetch) without changing them;
+* data-parallel ranks take contiguous slices of the same global batch (``StepBatches(rank=, world=)``).
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from core.data.storage import DatasetReader
+from core.features import FeatureConfig
+from core.maps import load_map
+from core.maps.types import RoadMap
+from training.batch import SceneBatch, SceneExample, collate, segment_example
+
+
+def epoch_indices(seed: int, step: int, batch_size: int, pool: np.ndarray) -> np.ndarray:
+    """(batch_size,) global segment indices of training step ``step`` (0-based): samples
+    ``step * batch_size ...`` of the stream "epoch e = permutation_e(pool)", permutation_e from (seed, e)."""
+    n = len(pool)
+    if n == 0:
+        raise ValueError("empty training pool")
+    k = step * batch_size + np.arange(batch_size)
+    epochs, pos = k // n, k % n
+    out = np.empty(batch_size, np.int64)
+    for e in np.unique(epochs):
+        perm = np.random.default_rng([seed, int(e)]).permutation(n)
+        sel = epochs == e
+        out[sel] = pool[perm[pos[sel]]]
+    return out
+
+
+class SegmentExamples:
+    """Global segment index -> ``SceneExample`` for one dataset, horizon and feature packing.
+
+    The reader opens lazily, so a DataLoader worker forked before first use maps the shards itself; maps
+    are loaded once per process and id; up to ``cache_size`` examples stay in memory (LRU; one example of
+    the default packing is ~60 kB, so 2048 cost ~120 MB per process)."""
+
+    def __init__(self, root: str | Path, horizon: int, features: FeatureConfig | None = None,
+                 cache_size: int = 2048):
+        self.root, self.horizon = Path(root), horizon
+        self.features = features or FeatureConfig()
+        self.cache_size = cache_size
+        self._reader: DatasetReader | None = None
+        self._maps: dict[str, RoadMap] = {}
+        self._cache: OrderedDict[int, SceneExample] = OrderedDict()
+
+    @property
+    def reader(self) -> DatasetReader:
+        if self._reader is None:
+            self._reader = DatasetReader(self.root)
+        return self._reader
+
+    def __getitem__(self, index: int) -> SceneExample:
+        index = int(index)
+        if index in self._cache:
+            self._cache.move_to_end(index)
+            return self._cache[index]
+        segment = self.reader[index]
+        if segment.map_id not in self._maps:
+            self._maps[segment.map_id] = load_map(segment.map_id)
+        example = segment_example(segment, self._maps[segment.map_id], self.horizon, self.features)
+        if self.cache_size > 0:
+            self._cache[index] = example
+            while len(self._cache) > self.cache_size:
+                self._cache.popitem(last=False)
+        return example
+
+    def batch(self, indices: np.ndarray) -> SceneBatch:
+        return collate([self[int(i)] for i in indices])
+
+
+class StepBatches(torch.utils.data.Dataset):
+    """Map-style dataset over training steps: item ``step`` is this rank's slice of that step's global batch
+    (``batch_size`` is the global size; each of ``world`` ranks takes ``batch_size // world`` contiguous
+    examples)."""
+
+    def __init__(self, examples: SegmentExamples, pool: np.ndarray, batch_size: int, seed: int, steps: int,
+                 rank: int = 0, world: int = 1):
+        if batch_size % world:
+            raise ValueError(f"batch size {batch_size} is not divisible by the world size {world}")
+        self.examples, self.pool, self.batch_size, self.seed, self.steps = examples, pool, batch_size, seed, steps
+        self.rank, self.world = rank, world
+
+    def __len__(self) -> int:
+        return self.steps
+
+    def indices(self, step: int) -> np.ndarray:
+        per_rank = self.batch_size // self.world
+        return epoch_indices(self.seed, step, self.batch_size, self.pool)[self.rank * per_rank:
+                                                                            (self.rank + 1) * per_rank]
+
+    def __getitem__(self, step: int) -> SceneBatch:
+        return self.examples.batch(self.indices(int(step)))
+
+
+def step_loader(batches: StepBatches, start: int, workers: int) -> torch.utils.data.DataLoader:
+    """Batches for steps start .. batches.steps - 1 in order; ``workers`` > 0 builds them in worker
+    processes ahead of the loop (the batches are the same either way)."""
+    return torch.utils.data.DataLoader(batches, batch_size=None, sampler=range(start, batches.steps),
+                                       num_workers=workers, prefetch_factor=2 if workers else None,
+                                       persistent_workers=False)

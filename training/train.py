@@ -1,0 +1,441 @@
+"""Train one policy variant of Table 1 (``planner train``); reads top to bottom like a cleanrl script.
+
+Variants (paper, Table 1): ``bc`` (L_BC only), ``mgail`` (L_D and L_P only), ``mgail_bc`` (adversarial : BC
+= 2 : 1 on the policy, ``LossWeights()``), each with (``*_route``) or without the route group. Every variant
+gets the same budget: ``steps`` x ``batch_size`` training segments; the loss weights are the only difference
+between the BC, MGAIL and MGAIL + BC runs, and the route group the only difference between a variant and
+its ``_route`` twin.
+
+One step: a batch of train segments (``training.data``: a pure function of seed and step), for MGAIL
+variants fresh rollout noise from a seeded generator, ``training.losses`` (``bc_loss`` + L2, or
+``mgail_bc_losses``), one backward, each model's gradient clipped to an L2 norm of ``grad_clip`` and
+stepped by its own Adam (lr 3e-4, as in the paper).
+
+A run directory ``out`` holds:
+
+* ``config.json``: the exact ``TrainConfig`` (loss weights resolved), the model configs, the dataset id from
+  its manifest, the git commit, the command line, and one entry per resume;
+* ``metrics.jsonl``: one JSON object per step (``step`` = updates done, ``examples`` = step x batch size,
+  every loss term, discriminator accuracies, pre-clip gradient norms, ``seconds`` of compute and
+  ``data_seconds`` waiting for the batch) plus ``val_bc`` (BC NLL on the first ``val_segments`` val
+  segments, nats per step) every ``eval_every`` steps, at step 0 and at the last step;
+* ``checkpoint.pt``: models, optimizers, step and every RNG state, written every ``eval_every`` steps and at
+  the end to a temporary file in the same directory, fsynced, then ``os.replace``-d over the old one: a kill
+  at any moment leaves the previous checkpoint or the new one, never a torn file;
+* ``curves.png``: the training curves, redrawn with every checkpoint.
+
+``resume`` continues from ``checkpoint.pt`` exactly: the same batches (they depend on the step only), the
+same noise stream (its generator state is in the checkpoint), the same optimizer moments, so N steps +
+resume + N steps equals 2N steps (tests/test_train.py). Metrics past the checkpoint (written before a kill)
+are dropped on resume.
+
+Data parallel: under ``torchrun --nproc_per_node P`` (env ``WORLD_SIZE`` > 1) every rank builds the same
+models from the same seed, draws the same global noise, trains on its contiguous 1/P of each global batch
+and averages gradients with one all-reduce (gloo) before clipping, so P processes compute the same update
+as one process on the whole batch (to float rounding); rank 0 alone validates and writes the run directory.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import datetime as _dt
+import json
+import math
+import os
+import random
+import secrets
+import shlex
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from core.data.storage import DatasetReader, code_version
+from core.errors import PlannerError
+from core.scene import CURRENT_STEP, SEGMENT_STEPS
+from training.data import SegmentExamples, StepBatches, step_loader
+from training.gmm import draw_noise
+from training.losses import LossWeights, bc_loss, mgail_bc_losses
+from training.model import Discriminator, DiscriminatorConfig, Policy, PolicyConfig, with_route
+
+VARIANTS = ("bc", "bc_route", "mgail", "mgail_route", "mgail_bc", "mgail_bc_route")
+MAX_HORIZON = SEGMENT_STEPS - CURRENT_STEP - 1          # future steps a segment holds after the current one
+CHECKPOINT_FILE = "checkpoint.pt"
+CONFIG_FILE = "config.json"
+METRICS_FILE = "metrics.jsonl"
+CURVES_FILE = "curves.png"
+# may change between a run and its resume: they do not change what the steps compute
+RESUMABLE_CHANGES = ("data", "out", "steps", "eval_every", "workers", "resume", "val_segments")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    variant: str                         # one of VARIANTS: bc | mgail | mgail_bc, each optionally + "_route"
+    data: str                            # dataset root (planner gen-data); trains on "train", validates on "val"
+    out: str                             # run directory (runs/NAME)
+    steps: int = 1000                    # optimizer steps; the budget is steps x batch_size for every variant
+    batch_size: int = 8                  # global batch (scenes per step, split across data-parallel ranks)
+    horizon: int = 30                    # future steps (2 s at 15 Hz) for BC targets and closed-loop rollouts
+    bptt_window: int | None = None       # detach the rollout every W steps (None: backprop the whole horizon)
+    samples: int = 1                     # closed-loop rollouts per scene per step (MGAIL variants)
+    lr: float = 3e-4                     # Adam, both models (paper)
+    grad_clip: float = 10.0              # max L2 norm of each model's gradient (paper)
+    seed: int = 0                        # seeds python, numpy, torch (init), the noise stream and the batches
+    eval_every: int = 100                # validation, checkpoint and curves every K steps (and at the end)
+    val_segments: int = 16               # the first N val segments score the BC NLL
+    workers: int = 0                     # DataLoader worker processes (0: batches built inline)
+    resume: bool = False                 # continue from out/checkpoint.pt (a fresh start if there is none)
+    weights: LossWeights | None = None   # None: from the variant (bc*: BC only; mgail*: adversarial only;
+    #                                      mgail_bc*: LossWeights(), adversarial : BC = 2 : 1)
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise PlannerError(f"unknown variant {self.variant!r}; variants are {', '.join(VARIANTS)}")
+        for name in ("steps", "batch_size", "samples", "eval_every", "val_segments"):
+            if getattr(self, name) < 1:
+                raise PlannerError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 1 <= self.horizon <= MAX_HORIZON:
+            raise PlannerError(f"horizon must be in 1..{MAX_HORIZON} (a segment's future), got {self.horizon}")
+        if self.bptt_window is not None and self.bptt_window < 1:
+            raise PlannerError(f"bptt_window must be >= 1, got {self.bptt_window}")
+        if self.workers < 0 or not (self.lr > 0 and self.grad_clip > 0):
+            raise PlannerError("workers must be >= 0 and lr, grad_clip > 0")
+
+    @property
+    def route(self) -> bool:
+        return self.variant.endswith("_route")
+
+    @property
+    def adversarial(self) -> bool:
+        return self.variant.startswith("mgail")
+
+    def loss_weights(self) -> LossWeights:
+        if self.weights is not None:
+            return self.weights
+        if self.variant.startswith("mgail_bc"):
+            return LossWeights()
+        if self.adversarial:
+            return LossWeights(discriminator=1.0, mgail=1.0, bc=0.0)
+        return LossWeights(discriminator=0.0, mgail=0.0, bc=1.0)
+
+    def to_json(self) -> dict[str, Any]:
+        return {**dataclasses.asdict(self), "weights": dataclasses.asdict(self.loss_weights())}
+
+
+# ---------------------------------------------------------------------------------------------------- run files
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write(path: Path, write) -> None:
+    """``write(file)`` into a temporary file beside ``path``, fsync, ``os.replace``: readers see the old file or
+    the new one. On any failure the temporary file is removed and ``path`` is untouched."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    try:
+        with open(tmp, "xb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(path.parent)
+
+
+def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    atomic_write(path, lambda f: torch.save(state, f))
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def write_json(path: Path, obj: Any) -> None:
+    atomic_write(path, lambda f: f.write(json.dumps(obj, indent=1, allow_nan=False).encode()))
+
+
+def read_metrics(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def rng_states(noise: torch.Generator) -> dict[str, Any]:
+    py = random.getstate()
+    np_state: tuple = np.random.get_state(legacy=True)  # type: ignore[assignment]  # noqa: NPY002
+    return {"python": [py[0], list(py[1]), py[2]],
+            "numpy": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
+            "torch": torch.get_rng_state(), "noise": noise.get_state()}
+
+
+def restore_rng_states(states: dict[str, Any], noise: torch.Generator) -> None:
+    py = states["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    n = states["numpy"]
+    np.random.set_state((n[0], np.asarray(n[1], np.uint32), n[2], n[3], n[4]))  # noqa: NPY002
+    torch.set_rng_state(states["torch"])
+    noise.set_state(states["noise"])
+
+
+def git_commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parents[1], check=True,
+                             capture_output=True, text=True, timeout=10)
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def check_resumable(saved: dict[str, Any], cfg: TrainConfig, saved_dataset: str, dataset: str) -> None:
+    now = cfg.to_json()
+    diff = sorted(k for k in set(saved) | set(now) if k not in RESUMABLE_CHANGES and saved.get(k) != now.get(k))
+    if diff:
+        raise PlannerError("cannot resume: the run was made with different "
+                           + ", ".join(f"{k} ({saved.get(k)!r} != {now.get(k)!r})" for k in diff))
+    if saved_dataset != dataset:
+        raise PlannerError(f"cannot resume: the run trained on dataset {saved_dataset}, --data is {dataset}")
+
+
+def plot_curves(records: list[dict[str, Any]], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    def series(key):
+        pts = [(r["step"], r[key]) for r in records if r.get(key) is not None and math.isfinite(r[key])]
+        return ([p[0] for p in pts], [p[1] for p in pts]) if pts else None
+
+    panels = [("BC NLL (nats/step)", ("bc", "val_bc")), ("adversarial", ("discriminator", "mgail")),
+              ("total loss", ("loss",)), ("grad norm (pre-clip)", ("grad_norm_policy", "grad_norm_discriminator"))]
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7), constrained_layout=True)
+    for ax, (name, keys) in zip(axes.flat, panels, strict=True):
+        for key in keys:
+            if (s := series(key)) is not None:
+                ax.plot(*s, marker="o" if key == "val_bc" else None, ms=3, lw=1, label=key)
+        if name.startswith("grad") and ax.lines:
+            ax.set_yscale("log")
+        ax.set_title(name)
+        ax.set_xlabel("step")
+        if ax.lines:
+            ax.legend(fontsize=8)
+    fig.suptitle(title)
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=90))
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------------- distributed
+
+
+def init_distributed() -> tuple[int, int, bool]:
+    """(rank, world size, whether this call created the process group); torchrun sets the env vars."""
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        return 0, 1, False
+    import torch.distributed as dist
+
+    created = not dist.is_initialized()
+    if created:
+        dist.init_process_group("gloo")
+    return dist.get_rank(), dist.get_world_size(), created
+
+
+def all_reduce_mean(tensors: list[torch.Tensor], world: int) -> None:
+    """Average ``tensors`` in place over the ranks with one flat all-reduce."""
+    if world == 1 or not tensors:
+        return
+    import torch.distributed as dist
+
+    flat = torch.cat([t.reshape(-1) for t in tensors])
+    dist.all_reduce(flat)
+    flat /= world
+    offset = 0
+    for t in tensors:
+        t.copy_(flat[offset:offset + t.numel()].view_as(t))
+        offset += t.numel()
+
+
+# ---------------------------------------------------------------------------------------------------- training
+
+
+@torch.no_grad()
+def validation_bc(policy: Policy, batches: list) -> float | None:
+    """Mean BC NLL (nats per step) over the validation batches, weighted by their scene counts."""
+    if not batches:
+        return None
+    total = sum(bc_loss(policy, b).item() * len(b.segment_ids) for b in batches)
+    return total / sum(len(b.segment_ids) for b in batches)
+
+
+def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]:
+    """Run (or resume) one training run; returns the last metrics record."""
+    out = Path(cfg.out)
+    weights = cfg.loss_weights()
+    command = shlex.join(sys.argv if argv is None else argv)
+
+    # ---- distributed: one process unless torchrun started several
+    rank, world, own_group = init_distributed()
+    main_proc = rank == 0
+    if cfg.batch_size % world:
+        raise PlannerError(f"batch size {cfg.batch_size} is not divisible by {world} processes")
+
+    # ---- seeding: every rank alike (same initial models, same noise for the global batch)
+    random.seed(cfg.seed)
+    np.random.seed(cfg.seed)                  # noqa: NPY002 (the legacy global stream, for code that uses it)
+    torch.manual_seed(cfg.seed)
+    noise_gen = torch.Generator().manual_seed(cfg.seed)
+
+    # ---- data
+    reader = DatasetReader(cfg.data)
+    train_pool = reader.split_indices("train")
+    if len(train_pool) == 0:
+        raise PlannerError(f"{cfg.data}: no train segments")
+    examples = SegmentExamples(cfg.data, cfg.horizon)
+    batches = StepBatches(examples, train_pool, cfg.batch_size, cfg.seed, cfg.steps, rank, world)
+    val_pool = reader.split_indices("val")[:cfg.val_segments]
+    val_batches = ([examples.batch(val_pool[i:i + cfg.batch_size]) for i in range(0, len(val_pool), cfg.batch_size)]
+                   if main_proc else [])
+
+    # ---- models and optimizers
+    policy = Policy(with_route(PolicyConfig(), cfg.route))
+    disc = Discriminator(with_route(DiscriminatorConfig(), cfg.route)) if cfg.adversarial else None
+    opt_policy = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+    opt_disc = torch.optim.Adam(disc.parameters(), lr=cfg.lr) if disc is not None else None
+    params = list(policy.parameters()) + (list(disc.parameters()) if disc is not None else [])
+
+    # ---- run directory: fresh, or resume from the checkpoint
+    ckpt_path, config_path, metrics_path = out / CHECKPOINT_FILE, out / CONFIG_FILE, out / METRICS_FILE
+    start = 0
+    run_info: dict[str, Any] = {
+        "config": cfg.to_json(), "dataset_id": reader.dataset_id, "dataset_root": str(Path(cfg.data).resolve()),
+        "git_commit": git_commit(), "code_version": code_version(), "command": command, "world_size": world,
+        "torch": torch.__version__, "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "model": {"policy": dataclasses.asdict(policy.cfg),
+                  "discriminator": dataclasses.asdict(disc.cfg) if disc is not None else None},
+        "resumes": []}
+    if ckpt_path.exists():
+        if not cfg.resume:
+            raise PlannerError(f"{ckpt_path} exists: pass --resume to continue that run, or choose another --out")
+        ckpt = load_checkpoint(ckpt_path)
+        check_resumable(ckpt["config"], cfg, ckpt["dataset_id"], reader.dataset_id)
+        policy.load_state_dict(ckpt["policy"])
+        opt_policy.load_state_dict(ckpt["opt_policy"])
+        if disc is not None and opt_disc is not None:
+            disc.load_state_dict(ckpt["discriminator"])
+            opt_disc.load_state_dict(ckpt["opt_discriminator"])
+        restore_rng_states(ckpt["rng"], noise_gen)
+        start = int(ckpt["step"])
+        if config_path.exists():
+            previous = json.loads(config_path.read_text())
+            run_info = {**previous, "config": cfg.to_json(),
+                        "resumes": [*previous.get("resumes", []),
+                                    {"step": start, "command": command, "git_commit": run_info["git_commit"],
+                                     "world_size": world, "created": run_info["created"]}]}
+    elif world > 1:
+        import torch.distributed as dist
+
+        for p in params:                                    # the same seed gives the same init; make sure
+            dist.broadcast(p.data, 0)
+    if main_proc:
+        out.mkdir(parents=True, exist_ok=True)
+        for stale in out.glob(".*.tmp"):                   # a kill mid-write leaves these; never read
+            stale.unlink()
+        write_json(config_path, run_info)
+        # drop what was logged past the checkpoint (all of it for a fresh start)
+        kept = [r for r in read_metrics(metrics_path) if r["step"] <= start] if start else []
+        atomic_write(metrics_path, lambda f: f.write("".join(json.dumps(r) + "\n" for r in kept).encode()))
+
+    def log(record: dict[str, Any]) -> None:
+        with open(metrics_path, "a") as f:
+            f.write(json.dumps(record, allow_nan=True) + "\n")
+
+    def checkpoint(step: int) -> None:
+        state = {"step": step, "config": cfg.to_json(), "dataset_id": reader.dataset_id,
+                 "policy": policy.state_dict(), "opt_policy": opt_policy.state_dict(),
+                 "discriminator": disc.state_dict() if disc is not None else None,
+                 "opt_discriminator": opt_disc.state_dict() if opt_disc is not None else None,
+                 "rng": rng_states(noise_gen)}
+        save_checkpoint(ckpt_path, state)
+        plot_curves(read_metrics(metrics_path), out / CURVES_FILE,
+                    f"{cfg.variant}: {Path(cfg.out).name} (batch {cfg.batch_size}, horizon {cfg.horizon})")
+
+    if main_proc and start == 0 and (val := validation_bc(policy, val_batches)) is not None:
+        log({"step": 0, "examples": 0, "val_bc": val})
+
+    # ---- the loop
+    from tqdm import tqdm
+
+    bar = tqdm(total=cfg.steps, initial=start, unit="step", dynamic_ncols=True, disable=not main_proc)
+    record: dict[str, Any] = {"step": start}
+    t_run, t_data = time.perf_counter(), time.perf_counter()
+    for step, batch in enumerate(step_loader(batches, start, cfg.workers), start=start):
+        t0 = time.perf_counter()
+        values: dict[str, torch.Tensor] = {}
+        if disc is not None:
+            gumbel, normal = draw_noise((cfg.batch_size, cfg.samples, cfg.horizon), policy.cfg.num_components,
+                                        noise_gen)
+            rows = slice(rank * (cfg.batch_size // world), (rank + 1) * (cfg.batch_size // world))
+            losses = mgail_bc_losses(policy, disc, batch, (gumbel[rows], normal[rows]), weights, cfg.bptt_window)
+            total = losses.total
+            values.update(discriminator=losses.discriminator, mgail=losses.mgail,
+                          l2_discriminator=losses.l2_discriminator,
+                          d_expert_acc=(losses.expert_logits > 0).float().mean(),
+                          d_policy_acc=(losses.policy_logits < 0).float().mean(), l2_policy=losses.l2_policy)
+            if weights.bc:
+                values["bc"] = losses.bc
+        else:
+            bc, l2 = bc_loss(policy, batch), policy.l2_penalty(weights.l2)
+            total = weights.bc * bc + l2
+            values.update(bc=bc, l2_policy=l2)
+        values = {"loss": total, **values}
+
+        opt_policy.zero_grad(set_to_none=True)
+        if opt_disc is not None:
+            opt_disc.zero_grad(set_to_none=True)
+        total.backward()
+        all_reduce_mean([p.grad for p in params if p.grad is not None], world)
+        grad_norms = {"grad_norm_policy": torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)}
+        opt_policy.step()
+        if disc is not None and opt_disc is not None:
+            grad_norms["grad_norm_discriminator"] = torch.nn.utils.clip_grad_norm_(disc.parameters(), cfg.grad_clip)
+            opt_disc.step()
+
+        scalars = torch.stack([v.detach().float() for v in values.values()])
+        all_reduce_mean([scalars], world)                   # log the global batch's means
+        done = step + 1
+        record = {"step": done, "examples": done * cfg.batch_size,
+                  **{k: float(v) for k, v in zip(values, scalars.tolist(), strict=True)},
+                  **{k: float(v) for k, v in grad_norms.items()},
+                  "seconds": time.perf_counter() - t0, "data_seconds": t0 - t_data,
+                  "elapsed_s": time.perf_counter() - t_run}
+        at_eval = done % cfg.eval_every == 0 or done == cfg.steps
+        if main_proc:
+            if at_eval and (val := validation_bc(policy, val_batches)) is not None:
+                record["val_bc"] = val
+            log(record)
+            if at_eval:
+                checkpoint(done)
+            bar.set_postfix({k: f"{record[k]:.3g}" for k in ("bc", "discriminator", "mgail") if k in record},
+                            refresh=False)
+            bar.update(1)
+        t_data = time.perf_counter()
+    bar.close()
+    if own_group:
+        import torch.distributed as dist
+
+        dist.destroy_process_group()
+    return record
