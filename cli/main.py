@@ -407,7 +407,9 @@ def _run_gen_data(args: argparse.Namespace) -> int:
 
 
 def _configure_eval(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--policy", required=True, help="'playback' (the logged expert) or a trained run")
+    p.add_argument("--policy", required=True,
+                   help="'playback' (the logged expert), 'constant_velocity' (a sanity baseline) or a trained run "
+                        "directory (planner train --out)")
     p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (planner gen-data)")
     p.add_argument("--test-set", required=True,
                    choices=("unbiased", "route_generalization", "interactive", "unseen_town"))
@@ -424,8 +426,15 @@ def _run_eval(args: argparse.Namespace) -> int:
     from core.data.storage import DatasetReader
     from core.evaluation import TABLE_HEADER, evaluate, table_row, write_report
 
-    report = evaluate(DatasetReader(args.data), args.policy, args.test_set, route=args.route, limit=args.limit,
-                      seed=args.seed, workers=args.workers)
+    batch_policy = None
+    name = args.policy
+    if Path(args.policy).is_dir():          # a trained run (planner train): torch, imported only here
+        from training.closed_loop import LearnedPolicy
+
+        batch_policy = LearnedPolicy(args.policy, seed=args.seed)
+        name = f"{batch_policy.name} (step {batch_policy.step})"
+    report = evaluate(DatasetReader(args.data), name, args.test_set, route=args.route, limit=args.limit,
+                      seed=args.seed, workers=args.workers, batch_policy=batch_policy)
     print(f"{args.policy} on {args.test_set} ({args.route} route), {report['n_segments']} segments, "
           f"{report['seconds']:.1f} s")
     print(TABLE_HEADER)

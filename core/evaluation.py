@@ -83,11 +83,31 @@ def _score_chunk(root: str, policy_name: str, route: str, cases: list[TestCase])
     return _score(DatasetReader(root), POLICIES[policy_name], route, cases)
 
 
+BatchPolicy = Callable[[list[Segment], list[RouteRef]], list[Segment]]
+
+
+def _score_batched(reader: DatasetReader, policy: BatchPolicy, route: str, cases: list[TestCase],
+                   batch_size: int) -> tuple[list, dict[str, int]]:
+    """Learned policies roll out many segments at once (batched inference), then score each."""
+    rows = []
+    per_map: dict[str, int] = {}
+    for k in range(0, len(cases), batch_size):
+        segs = [reader[c.index] for c in cases[k:k + batch_size]]
+        goals = [goal_route(s, route) for s in segs]
+        for seg, goal, rollout in zip(segs, goals, policy(segs, goals), strict=True):
+            graph, index = _map_context(seg.map_id)
+            rows.append(evaluate_segment(rollout, seg, graph, index, route=goal))
+            per_map[seg.map_id] = per_map.get(seg.map_id, 0) + 1
+    return rows, per_map
+
+
 def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str = "logged",
-             limit: int | None = None, seed: int = 0, policy: Policy | None = None, workers: int = 1) -> dict:
-    """Score ``policy`` (or the named built-in) on ``test_set``; returns the report dict. ``workers`` > 1
-    scores built-in policies in that many processes (order-independent: the pooled numbers are the same)."""
-    if policy is None:
+             limit: int | None = None, seed: int = 0, policy: Policy | None = None, workers: int = 1,
+             batch_policy: BatchPolicy | None = None, batch_size: int = 32) -> dict:
+    """Score ``policy`` (or the named built-in, or a ``batch_policy`` such as a trained run) on ``test_set``;
+    returns the report dict. ``workers`` > 1 scores built-in policies in that many processes
+    (order-independent: the pooled numbers are the same)."""
+    if policy is None and batch_policy is None:
         if policy_name not in POLICIES:
             raise PlannerError(f"unknown policy {policy_name!r}; built in: {', '.join(POLICIES)} "
                                "(a trained run directory needs the training extra)")
@@ -98,7 +118,10 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
         cases = [c for c in cases if reader[c.index].alternative_routes]
     if not cases:
         raise PlannerError(f"test set {test_set!r} is empty in {reader.root}")
-    if workers > 1 and policy_name in POLICIES:
+    per_map: dict[str, int]
+    if batch_policy is not None:
+        rows, per_map = _score_batched(reader, batch_policy, route, cases, batch_size)
+    elif workers > 1 and policy_name in POLICIES:
         from concurrent.futures import ProcessPoolExecutor
 
         chunks = [cases[k::workers] for k in range(workers)]
@@ -106,11 +129,12 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
             parts = list(pool.map(_score_chunk, [str(reader.root)] * workers, [policy_name] * workers,
                                   [route] * workers, chunks))
         rows = [r for part in parts for r in part[0]]
-        per_map: dict[str, int] = {}
+        per_map = {}
         for part in parts:
             for k, v in part[1].items():
                 per_map[k] = per_map.get(k, 0) + v
     else:
+        assert policy is not None
         rows, per_map = _score(reader, policy, route, cases)
     pooled = aggregate(rows)
     return {

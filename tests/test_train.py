@@ -228,3 +228,30 @@ def test_two_processes_equal_one_on_the_same_global_batch(dataset, tmp_path):
     for model in ("policy", "discriminator"):
         for k, v in ca[model].items():
             torch.testing.assert_close(cb[model][k], v, rtol=1e-4, atol=1e-5, msg=f"{model}.{k}")
+
+
+def test_trained_run_evaluates_in_closed_loop(dataset, tmp_path):
+    """planner eval with a run directory: the AV's future is the policy's, everything else the log's."""
+    from core.data import DatasetReader
+    from core.evaluation import evaluate
+    from core.scene import CURRENT_STEP
+    from training.closed_loop import LearnedPolicy
+
+    out = tmp_path / "bc_route"
+    train(TrainConfig("bc_route", str(dataset), str(out), steps=2, batch_size=2, horizon=4, eval_every=2,
+                      val_segments=2))
+    policy = LearnedPolicy(out, seed=0)
+    reader = DatasetReader(dataset)
+    seg = reader[int(reader.split_indices("test")[0])]
+    rolled = policy([seg], [seg.logged_route])[0]
+    e, a, b = seg.ego_index, seg.agents, rolled.agents
+    others = np.arange(a.num_agents) != e
+    assert np.array_equal(a.x[others], b.x[others]) and np.array_equal(a.x[e, :CURRENT_STEP + 1],
+                                                                         b.x[e, :CURRENT_STEP + 1])
+    assert not np.allclose(a.x[e, CURRENT_STEP + 1:], b.x[e, CURRENT_STEP + 1:])       # the policy drove
+    assert np.all(np.isfinite(b.x[e])) and np.all(np.isfinite(b.heading[e]))
+    again = LearnedPolicy(out, seed=0)([seg], [seg.logged_route])[0]
+    assert np.array_equal(again.agents.x, b.x)                                           # seeded: reproducible
+    report = evaluate(reader, "bc_route", "unbiased", batch_policy=LearnedPolicy(out, seed=0), batch_size=4)
+    assert report["n_segments"] == len(reader.split_indices("test"))
+    assert 0.0 <= report["metrics"]["success"]["mean"] <= 100.0
