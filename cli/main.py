@@ -435,6 +435,11 @@ def _run_eval(args: argparse.Namespace) -> int:
         name = f"{batch_policy.name} (step {batch_policy.step})"
     report = evaluate(DatasetReader(args.data), name, args.test_set, route=args.route, limit=args.limit,
                       seed=args.seed, workers=args.workers, batch_policy=batch_policy)
+    if batch_policy is not None:            # what trained the policy, so the report can be reproduced
+        info = batch_policy.run_info
+        report["policy_run"] = {"dir": str(args.policy), "step": batch_policy.step, "config": info.get("config"),
+                                "dataset_id": info.get("dataset_id"), "git_commit": info.get("git_commit"),
+                                "command": info.get("command")}
     print(f"{args.policy} on {args.test_set} ({args.route} route), {report['n_segments']} segments, "
           f"{report['seconds']:.1f} s")
     print(TABLE_HEADER)
