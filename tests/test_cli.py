@@ -90,8 +90,7 @@ def test_help_and_missing_command():
 
 def test_console_script_is_installed():
     script = Path(sys.executable).parent / "planner"
-    if not script.exists():
-        pytest.skip("console script not installed next to this interpreter")
+    assert script.exists(), "the package's console script must be installed beside the interpreter (pip install -e .)"
     proc = subprocess.run([str(script), "route", "--help"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0 and "--goal-lane" in proc.stdout
 

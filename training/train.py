@@ -37,14 +37,12 @@ as one process on the whole batch (to float rounding); rank 0 alone validates an
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import datetime as _dt
 import json
 import math
 import os
 import random
-import secrets
 import shlex
 import subprocess
 import sys
@@ -59,6 +57,7 @@ import torch
 
 from core.data.storage import DatasetReader, code_version
 from core.errors import PlannerError
+from core.fileio import atomic_write
 from core.scene import CURRENT_STEP, SEGMENT_STEPS
 from training.data import SegmentExamples, StepBatches, step_loader
 from training.gmm import draw_noise
@@ -130,31 +129,6 @@ class TrainConfig:
 
 
 # ---------------------------------------------------------------------------------------------------- run files
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write(path: Path, write) -> None:
-    """``write(file)`` into a temporary file beside ``path``, fsync, ``os.replace``: readers see the old file or
-    the new one. On any failure the temporary file is removed and ``path`` is untouched."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    try:
-        with open(tmp, "xb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    _fsync_dir(path.parent)
 
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:

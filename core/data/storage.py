@@ -75,6 +75,7 @@ from typing import Any
 import numpy as np
 
 from core.errors import PlannerError
+from core.fileio import fsync_dir
 from core.scene import SEGMENT_STEPS, AgentTrajectories, RouteRef, Segment
 
 log = logging.getLogger(__name__)
@@ -232,14 +233,6 @@ def _sha256_file(path: Path) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _write_bytes_durable(path: Path, data: bytes) -> None:
     with open(path, "wb") as f:
         f.write(data)
@@ -251,7 +244,7 @@ def _atomic_write_json(path: Path, obj: Any) -> None:
     tmp = path.with_name(path.name + TMP_SUFFIX)
     _write_bytes_durable(tmp, json.dumps(obj, indent=1, sort_keys=True, allow_nan=False).encode())
     os.replace(tmp, path)
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
 
 
 def _json_roundtrips(obj: Any) -> bool:
@@ -443,7 +436,7 @@ def write_shard(shards_dir: str | os.PathLike, segments: Sequence[Segment], shar
         num_points=len(arrays["points"]), num_steps=SEGMENT_STEPS, files=files,
     )
     _write_bytes_durable(tmp / SHARD_FILE, json.dumps(info.to_json(), indent=1, sort_keys=True).encode())
-    _fsync_dir(tmp)
+    fsync_dir(tmp)
     try:
         os.rename(tmp, final)
     except OSError as e:
@@ -451,7 +444,7 @@ def write_shard(shards_dir: str | os.PathLike, segments: Sequence[Segment], shar
             shutil.rmtree(tmp, ignore_errors=True)
             raise DatasetError("shard was written concurrently by someone else", shard=shard_name) from e
         raise
-    _fsync_dir(shards_dir)
+    fsync_dir(shards_dir)
     return _with_shard_json_record(info, final)
 
 
