@@ -255,3 +255,22 @@ def test_trained_run_evaluates_in_closed_loop(dataset, tmp_path):
     report = evaluate(reader, "bc_route", "unbiased", batch_policy=LearnedPolicy(out, seed=0), batch_size=4)
     assert report["n_segments"] == len(reader.split_indices("test"))
     assert 0.0 <= report["metrics"]["success"]["mean"] <= 100.0
+
+
+def test_cli_eval_of_a_trained_run_records_how_it_was_trained(dataset, tmp_path):
+    run = tmp_path / "run"
+    proc = subprocess.run(cli_train("bc_route", dataset, run), capture_output=True, text=True, timeout=300,
+                          env=subprocess_env())
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    base = tmp_path / "reports" / "bc_route_unbiased"
+    proc = subprocess.run([sys.executable, "-m", "cli.main", "eval", "--policy", str(run), "--data", str(dataset),
+                           "--test-set", "unbiased", "--out", str(base)], capture_output=True, text=True, timeout=300,
+                          env=subprocess_env())
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    report = json.loads(base.with_suffix(".json").read_text())
+    assert report["policy"] == "run (step 3)"
+    assert report["policy_run"]["config"]["variant"] == "bc_route" and report["policy_run"]["step"] == 3
+    assert report["policy_run"]["dataset_id"] == json.loads((dataset / "manifest.json").read_text())["dataset_id"]
+    bad = subprocess.run([sys.executable, "-m", "cli.main", "eval", "--policy", str(tmp_path), "--data", str(dataset),
+                          "--test-set", "unbiased"], capture_output=True, text=True, timeout=300, env=subprocess_env())
+    assert bad.returncode == 2 and "not a trained run" in bad.stderr
