@@ -37,6 +37,7 @@ DEFAULT_MAPS = (
     "carla_Town01", "carla_Town02", "carla_Town03", "carla_Town04", "carla_Town06", "carla_Town07",
     "carla_Town10HD", "synthetic_grid",
 )
+PURE_PYTHON_PAIRS = 30         # uncompiled kernel on this many pairs per map (it is ~20x slower)
 LANELET2_COST_ID = 1            # RoutingCostTravelTime, to match cost="time"
 GOAL = {"map": "carla_Town04", "method": "bidirectional_alt", "max_p50_ms": 1.0, "max_settled_ratio": 0.2}
 
@@ -116,8 +117,23 @@ def bench_map(map_id: str, n_pairs: int, seed: int, config) -> dict:
             "cost_mismatches_vs_dijkstra": int(mismatch.sum()),
         }
 
+    # The same bidirectional ALT uncompiled (numba's .py_func) on the first pairs: the reason core uses numba.
+    from core.routing.search import bidirectional_alt
+
+    sub = pairs[:PURE_PYTHON_PAIRS]
+    py_times, py_outs = time_queries(
+        lambda s, t: bidirectional_alt.py_func(*router.fwd, *router.rev, s, t, router.d_from, router.d_to), sub)
+    nb_times, _ = time_queries(
+        lambda s, t: bidirectional_alt(*router.fwd, *router.rev, s, t, router.d_from, router.d_to), sub)
+    pure_python = {"pairs": len(sub), "p50_ms": float(np.median(py_times) * 1e3),
+                   "numba_p50_ms": float(np.median(nb_times) * 1e3),
+                   "numba_speedup": float(np.median(py_times) / np.median(nb_times)),
+                   "cost_mismatches": int(sum(not np.isclose(o[0], c) for o, c in
+                                              zip(py_outs, costs["bidirectional_alt"][:len(sub)], strict=True)))}
+
     out = {
         "map_id": map_id,
+        "pure_python_bidirectional_alt": pure_python,
         "graph": {
             "lanes": len(road_map.lanes),
             "nodes": int(graph.num_nodes),
@@ -196,6 +212,11 @@ def markdown(report: dict) -> str:
                 f"| | {ll['lanelets']} lanelets | | {ll['graph_build_s']:.2f} | Lanelet2 shortestPath (lane "
                 f"level) | {ll['p50_ms']:.3f} | {ll['p99_ms']:.3f} | | | | | no path: {ll['no_path']} |"
             )
+    lines += ["", "| map | bidirectional ALT, pure Python p50 ms | numba p50 ms | numba speed-up |",
+              "|---|---:|---:|---:|"]
+    for r in report["maps"]:
+        q = r["pure_python_bidirectional_alt"]
+        lines.append(f"| {r['map_id']} | {q['p50_ms']:.2f} | {q['numba_p50_ms']:.3f} | {q['numba_speedup']:.0f}x |")
     goal = report["goal"]
     lines += [
         "",
