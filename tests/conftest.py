@@ -36,3 +36,23 @@ def router_for(map_id: str, cost: str = "time", lane_changes: bool = True) -> Ro
 @pytest.fixture(scope="session")
 def synthetic_map():
     return load_map("synthetic_grid")
+
+
+def tiny_gen_config():
+    """A dataset in seconds: four short episodes on the synthetic grid (no CARLA maps needed)."""
+    from core.data.episodes import EpisodeConfig
+    from core.data.generate import GenConfig
+
+    return GenConfig("tiny", {"synthetic_grid": 4}, EpisodeConfig(num_steps=160, egos_per_window=3, window_stride=9),
+                     density=(10, 14))
+
+
+@pytest.fixture(scope="module")
+def torch_single_thread():
+    """Tiny torch ops: threading only costs on a shared 2-core machine."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from core.data import DatasetError, DatasetReader, verify
-from core.data.episodes import EpisodeConfig
-from core.data.generate import GenConfig, generate
+from core.data.generate import generate
 from core.data.test_sets import interactive_agents, select
 
-TINY = GenConfig("tiny", {"synthetic_grid": 4}, EpisodeConfig(num_steps=160, egos_per_window=3, window_stride=9),
-                 density=(10, 14))
+from .conftest import tiny_gen_config
+
+TINY = tiny_gen_config()
 
 
 def test_generate_splits_by_run_and_is_deterministic(tmp_path):

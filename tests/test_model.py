@@ -49,12 +49,7 @@ TINY_POLICY = PolicyConfig(encoder=TINY_ENCODER, gru_hidden=24)
 TINY_DISC = DiscriminatorConfig(encoder=replace(TINY_ENCODER, heads=1, head_dim=12, ego_motion="speed"), hidden=16)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _single_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)           # tiny ops: threading only costs on a shared 2-core machine
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("torch_single_thread")
 
 
 @pytest.fixture(scope="module")

@@ -15,30 +15,25 @@ import numpy as np
 import pytest
 import torch
 
-from core.data.episodes import EpisodeConfig
-from core.data.generate import GenConfig, generate
+from core.data.generate import generate
 from core.errors import PlannerError
 from training import train as train_mod
 from training.data import epoch_indices
 from training.train import VARIANTS, TrainConfig, load_checkpoint, save_checkpoint, train
 
+from .conftest import tiny_gen_config
+
 REPO = Path(__file__).resolve().parents[1]
 TINY = {"batch_size": 2, "horizon": 4}
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _single_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)           # tiny ops: threading only costs on a shared 2-core machine
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("torch_single_thread")
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("data") / "tiny"
-    generate(GenConfig("tiny", {"synthetic_grid": 4}, EpisodeConfig(num_steps=160, egos_per_window=3, window_stride=9),
-                       density=(10, 14)), root, workers=1)
+    generate(tiny_gen_config(), root, workers=1)
     return root
 
 
