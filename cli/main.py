@@ -417,6 +417,9 @@ def _configure_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--limit", type=_positive_int, metavar="N", help="at most N segments (seeded random draw)")
     p.add_argument("--seed", type=int, default=0, help="seed of the draw (default 0)")
     p.add_argument("--workers", type=_positive_int, default=1, metavar="N", help="scoring processes (default 1)")
+    p.add_argument("--encoder", choices=("efficient", "naive"), default="efficient",
+                   help="a trained run's encoder form: the cached 'efficient' one (default) or the 'naive' "
+                        "re-encoding of every group at every step (same parameters; the ablation)")
     p.add_argument("--out", type=Path, metavar="reports/NAME", help="write NAME.json and NAME.md")
 
 
@@ -431,8 +434,12 @@ def _run_eval(args: argparse.Namespace) -> int:
     if Path(args.policy).is_dir():          # a trained run (planner train): torch, imported only here
         from training.closed_loop import LearnedPolicy
 
-        batch_policy = LearnedPolicy(args.policy, seed=args.seed)
+        batch_policy = LearnedPolicy(args.policy, seed=args.seed, naive=args.encoder == "naive")
         name = f"{batch_policy.name} (step {batch_policy.step})"
+        if batch_policy.naive:
+            name += ", naive encoder"
+    elif args.encoder != "efficient":
+        raise PlannerError("--encoder applies to trained runs only")
     report = evaluate(DatasetReader(args.data), name, args.test_set, route=args.route, limit=args.limit,
                       seed=args.seed, workers=args.workers, batch_policy=batch_policy)
     if batch_policy is not None:            # what trained the policy, so the report can be reproduced
@@ -447,6 +454,37 @@ def _run_eval(args: argparse.Namespace) -> int:
     if args.out:
         for path in write_report(report, args.out, shlex.join(["planner", *sys.argv[1:]])):
             print(path)
+    return EXIT_OK
+
+
+def _configure_table(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--reports", required=True, nargs="+", type=Path, metavar="R.json",
+                   help="evaluation reports (planner eval --out) of the same segments, one row each, in order")
+    p.add_argument("--title", required=True, help="the table's heading")
+    p.add_argument("--notes", type=Path, metavar="FILE", help="markdown to print under the table")
+    p.add_argument("--out", required=True, type=Path, metavar="reports/NAME", help="write NAME.json and NAME.md")
+
+
+def _run_table(args: argparse.Namespace) -> int:
+    import json
+    import shlex
+
+    from core.evaluation import comparison_table
+    from core.fileio import atomic_write
+
+    reports = []
+    for path in args.reports:
+        try:
+            reports.append(json.loads(path.read_text()))
+        except (OSError, ValueError) as exc:
+            raise PlannerError(f"cannot read report {path}: {exc}") from exc
+    notes = args.notes.read_text().strip() if args.notes else ""
+    table, md = comparison_table(reports, args.title, shlex.join(["planner", *sys.argv[1:]]), notes)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    for path, text in ((args.out.with_suffix(".json"), json.dumps(table, indent=2) + "\n"),
+                       (args.out.with_suffix(".md"), md)):
+        atomic_write(path, lambda f, t=text: f.write(t.encode()))
+        print(path)
     return EXIT_OK
 
 
@@ -513,6 +551,8 @@ COMMANDS: tuple[Command, ...] = (
             _configure_gen_data, _run_gen_data),
     Command(("eval",), "score a policy in closed loop on a test set with the paper's metrics",
             _configure_eval, _run_eval),
+    Command(("table",), "put evaluation reports of the same segments side by side (e.g. the paper's Table 1)",
+            _configure_table, _run_table),
     Command(("train",), "train a policy variant (BC / MGAIL / MGAIL + BC, with or without route)",
             _configure_train, _run_train),
 )

@@ -9,6 +9,7 @@ through the same signature.
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 import math
 import time
@@ -146,6 +147,8 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
                     for k, v in pooled.items()},
         "segments_per_map": dict(sorted(per_map.items())),
         "dataset": {"root": str(reader.root), "dataset_id": reader.dataset_id},
+        # which segments were scored: reports with equal digests are comparable row by row (``table``)
+        "cases_sha256": hashlib.sha256(json.dumps([c.index for c in cases]).encode()).hexdigest(),
         "seconds": round(time.perf_counter() - t0, 2),
         "expert": "scripted driver on CARLA towns",
     }
@@ -181,3 +184,36 @@ def write_report(report: dict, out: Path, command: str) -> tuple[Path, Path]:
           f"segments per map: {report['segments_per_map']}.\n")
     md_path.write_text(md)
     return json_path, md_path
+
+
+def comparison_table(reports: list[dict], title: str, command: str, notes: str = "") -> tuple[dict, str]:
+    """One table (JSON + markdown) from several evaluation reports of the *same* segments: refuses reports
+    of different test sets, routes, datasets or segment draws (a row-by-row comparison would be wrong)."""
+    if not reports:
+        raise PlannerError("no reports to tabulate")
+    keys = ("test_set", "route", "n_segments", "cases_sha256")
+    ref = reports[0]
+    for r in reports[1:]:
+        for k in keys:
+            if r.get(k) != ref.get(k):
+                raise PlannerError(f"report {r['policy']!r} differs from {ref['policy']!r} in {k}: "
+                                   f"{r.get(k)!r} != {ref.get(k)!r} (evaluate both on the same segments)")
+        if r["dataset"]["dataset_id"] != ref["dataset"]["dataset_id"]:
+            raise PlannerError(f"report {r['policy']!r} is on dataset {r['dataset']['dataset_id']}, "
+                               f"{ref['policy']!r} on {ref['dataset']['dataset_id']}")
+    table = {"title": title, "command": command, **{k: ref[k] for k in keys}, "dataset": ref["dataset"],
+             "expert": ref["expert"],
+             "rows": [{"policy": r["policy"], "metrics": r["metrics"], "command": r.get("command"),
+                       "policy_run": r.get("policy_run")} for r in reports]}
+    lines = [f"# {title}", "",
+             f"Test set `{ref['test_set']}`, {ref['route']} route, {ref['n_segments']} segments of dataset "
+             f"`{ref['dataset']['dataset_id']}` (segment draw `{ref['cases_sha256'][:12]}`, the same for every "
+             f"row); expert = {ref['expert']}; other agents on log playback; mean ± 95 % CI.", "",
+             TABLE_HEADER, *(table_row(r) for r in reports), ""]
+    if notes:
+        lines += [notes, ""]
+    lines += ["Rows and the commands that made them:", ""]
+    lines += [f"- {r['policy']}: `{r.get('command')}`"
+              + (f" (trained by `{r['policy_run']['command']}`)" if r.get("policy_run") else "") for r in reports]
+    lines += ["", f"Table: `{command}`", ""]
+    return table, "\n".join(lines)

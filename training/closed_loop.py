@@ -30,13 +30,14 @@ HORIZON = SEGMENT_STEPS - CURRENT_STEP - 1          # the whole 9 s future
 class LearnedPolicy:
     batch_size = 32
 
-    def __init__(self, run_dir: str | Path, seed: int = 0):
+    def __init__(self, run_dir: str | Path, seed: int = 0, naive: bool = False):
         run = Path(run_dir)
         config_path, ckpt_path = run / "config.json", run / "checkpoint.pt"
         if not config_path.exists() or not ckpt_path.exists():
             raise PlannerError(f"{run} is not a trained run (needs config.json and checkpoint.pt from planner train)")
         info = json.loads(config_path.read_text())
         self.name = run.name
+        self.naive = naive          # the naive re-encoding encoder form (same parameters; the ablation row)
         self.run_info = info
         cfg = _tuples(info["model"]["policy"])
         cfg["encoder"] = EncoderConfig(**_tuples(cfg["encoder"]))
@@ -56,7 +57,8 @@ class LearnedPolicy:
         batch = collate(examples)
         noise = draw_noise((len(examples), 1, HORIZON), self.policy.cfg.num_components, self.generator)
         with torch.no_grad():
-            poses = policy_rollout(self.policy, batch, noise).poses[:, 0].double().numpy()   # (B, T + 1, 3)
+            rollout = policy_rollout(self.policy, batch, noise, naive=self.naive)
+        poses = rollout.poses[:, 0].double().numpy()                                     # (B, T + 1, 3)
         return [_with_av_future(seg, ex.packed.frame, p) for seg, ex, p in zip(segments, examples, poses,
                                                                                    strict=True)]
 
