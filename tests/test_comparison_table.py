@@ -27,5 +27,5 @@ def test_rows_in_order_with_their_numbers_and_commands():
 @pytest.mark.parametrize("other", [_report("x", 1.0, sha="b" * 64), _report("x", 1.0, n=11),
                                    _report("x", 1.0, dataset="d2")])
 def test_refuses_reports_of_different_segments(other):
-    with pytest.raises(PlannerError, match="differs|dataset"):
+    with pytest.raises(PlannerError, match=r"differs|dataset"):
         comparison_table([_report("playback", 99.0), other], "T1", "cmd")
