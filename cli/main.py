@@ -488,6 +488,63 @@ def _run_table(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _configure_loadtest(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--url", required=True, metavar="URL", help="the planning service, e.g. http://127.0.0.1:8000")
+    p.add_argument("--compare", metavar="URL2",
+                   help="a second service (another model): the same snapshots go to both, the report puts them "
+                        "side by side")
+    p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (planner gen-data)")
+    p.add_argument("--test-set", default="unbiased",
+                   choices=("unbiased", "route_generalization", "interactive", "unseen_town"),
+                   help="where the snapshots come from (default unbiased)")
+    p.add_argument("--limit", type=_positive_int, default=50, metavar="N",
+                   help="distinct snapshots, replayed in a cycle (default 50; only maps the service serves)")
+    p.add_argument("--concurrency", type=_positive_int, default=1, metavar="C",
+                   help="clients (closed loop) or most requests in flight (with --rate) (default 1)")
+    p.add_argument("--duration", type=_positive_float, default=30.0, metavar="S",
+                   help="seconds of sending per service (default 30)")
+    p.add_argument("--rate", type=_positive_float, metavar="R",
+                   help="open loop: R requests/s on a fixed schedule (default: closed loop)")
+    p.add_argument("--num-samples", type=_positive_int, default=32, metavar="N", help="samples per request (32)")
+    p.add_argument("--horizon", type=_positive_float, default=6.0, metavar="S", help="plan horizon in s (6)")
+    p.add_argument("--timeout", type=_positive_float, default=60.0, metavar="S", help="per-request timeout (60 s)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the snapshot draw (default 0)")
+    p.add_argument("--out", required=True, type=Path, metavar="reports/NAME", help="write NAME.json and NAME.md")
+
+
+def _run_loadtest(args: argparse.Namespace) -> int:
+    import shlex
+
+    from core.data.storage import DatasetReader
+    from service import loadtest as lt
+
+    urls = [args.url] + ([args.compare] if args.compare else [])
+    served = lt.served_maps(args.url)          # None: the service does not say; send everything
+    snapshots = lt.load_snapshots(args.data, args.test_set, args.limit, args.seed, maps=served,
+                                  num_samples=args.num_samples, horizon_s=args.horizon)
+    if not snapshots:
+        raise PlannerError(f"no {args.test_set} snapshots in {args.data}"
+                           + (f" on the maps {args.url} serves ({', '.join(served)})" if served else ""))
+    print(f"{len(snapshots)} {args.test_set} snapshots from {args.data}; {args.duration:g} s per service, "
+          f"concurrency {args.concurrency}" + (f", {args.rate:g} req/s" if args.rate else ", closed loop"))
+    results = []
+    for url in urls:
+        res = lt.run_load(url, snapshots, args.concurrency, args.duration, args.rate, args.timeout)
+        ld = lt.load_summary(res)
+        lat = ld["latency_ms"]
+        print(f"{url}: {ld['requests']} requests, {ld['ok']} ok, {ld['achieved_rps']:.2f} req/s, "
+              f"p50 {lat['p50']:.1f} ms, p99 {lat['p99']:.1f} ms, errors {ld['errors'] or 'none'}")
+        results.append(res)
+    settings = {"data": str(args.data), "dataset_id": DatasetReader(args.data).dataset_id, "test_set": args.test_set,
+                "limit": args.limit, "seed": args.seed, "concurrency": args.concurrency, "duration_s": args.duration,
+                "rate_hz": args.rate, "num_samples": args.num_samples, "horizon_s": args.horizon,
+                "timeout_s": args.timeout, "urls": urls, "served_maps": served}
+    report = lt.build_report(snapshots, results, settings, shlex.join(["planner", *sys.argv[1:]]))
+    for path in lt.write_report(report, args.out):
+        print(path)
+    return EXIT_OK
+
+
 # Kept literal so `planner --help` needs no torch; tests/test_train.py checks them against training.train.
 TRAIN_VARIANTS = ("bc", "bc_route", "mgail", "mgail_route", "mgail_bc", "mgail_bc_route")
 TRAIN_DEFAULTS = {"steps": 1000, "batch_size": 8, "horizon": 30, "seed": 0, "eval_every": 100, "workers": 0}
@@ -555,6 +612,8 @@ COMMANDS: tuple[Command, ...] = (
             _configure_table, _run_table),
     Command(("train",), "train a policy variant (BC / MGAIL / MGAIL + BC, with or without route)",
             _configure_train, _run_train),
+    Command(("loadtest",), "replay test-set snapshots against POST /plan: latency, errors, plan quality",
+            _configure_loadtest, _run_loadtest),
 )
 GROUP_HELP = {"maps": "fetch and inspect the HD maps"}
 
