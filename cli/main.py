@@ -592,6 +592,32 @@ def _run_train(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# ---------------------------------------------------------------------------------------------- export
+def _configure_export(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", required=True, type=Path, metavar="runs/NAME",
+                   help="trained run directory (config.json + checkpoint.pt of planner train)")
+    p.add_argument("--out", required=True, type=Path, metavar="models/NAME",
+                   help="model directory to write (model.onnx + manifest.json)")
+    p.add_argument("--name", help="model name (default: the run directory's name)")
+    p.add_argument("--version", help="model version (default: <run>-step<N>-<sha256 prefix>)")
+    p.add_argument("--eval-report", type=_existing_file, metavar="PATH",
+                   help="planner eval report (.json) to ship as the evaluation summary "
+                        "(default: reports/<run name>_unbiased.json if present)")
+
+
+def _run_export(args: argparse.Namespace) -> int:
+    import shlex
+
+    from export.onnx_export import export_run  # torch: imported only here
+
+    manifest = export_run(args.checkpoint, args.out, name=args.name, version=args.version,
+                          eval_report=args.eval_report, command=shlex.join(["planner", *sys.argv[1:]]))
+    size = manifest["files"]["model"]["bytes"]
+    print(f"{args.out}: {manifest['name']} {manifest['version']}, model.onnx {size / 1e6:.2f} MB, "
+          f"sha256 {manifest['sha256'][:12]}, evaluation {'included' if manifest['evaluation'] else 'none'}")
+    return EXIT_OK
+
+
 # ---------------------------------------------------------------------------------------------- wiring
 COMMANDS: tuple[Command, ...] = (
     Command(("maps", "fetch"), "fetch the CARLA town maps into the cache (idempotent)",
@@ -614,6 +640,8 @@ COMMANDS: tuple[Command, ...] = (
             _configure_train, _run_train),
     Command(("loadtest",), "replay test-set snapshots against POST /plan: latency, errors, plan quality",
             _configure_loadtest, _run_loadtest),
+    Command(("export",), "export a trained run to ONNX (model.onnx + manifest.json) for the service",
+            _configure_export, _run_export),
 )
 GROUP_HELP = {"maps": "fetch and inspect the HD maps"}
 
