@@ -1,0 +1,50 @@
+"""Dependencies of the route handlers: the app's state, readiness, the per-map bundle."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from typing import Annotated, Any
+
+from fastapi import Depends, Request
+
+from service.api.errors import ServiceNotReady, UnknownMapHTTP
+from service.core.config import Settings
+from service.core.metrics import Metrics
+from service.planning.pipeline import MapBundle
+
+
+@dataclass
+class AppState:
+    """What the lifespan loads once; ``ready`` flips when every map and the model are in."""
+
+    settings: Settings
+    metrics: Metrics
+    runtime: Any = None
+    maps: dict[str, MapBundle] = field(default_factory=dict)
+    ready: bool = False
+    status: str = "starting"
+    plan_slots: threading.BoundedSemaphore | None = None
+
+
+def get_state(request: Request) -> AppState:
+    return request.app.state.planner
+
+
+def ready_state(request: Request) -> AppState:
+    state: AppState = request.app.state.planner
+    if not state.ready:
+        raise ServiceNotReady(f"not ready: {state.status}")
+    return state
+
+
+def map_bundle(state: AppState, map_id: str) -> MapBundle:
+    bundle = state.maps.get(map_id)
+    if bundle is None:
+        served = ", ".join(sorted(state.maps)) or "none"
+        raise UnknownMapHTTP(f"unknown map {map_id!r}; this service serves: {served}")
+    return bundle
+
+
+State = Annotated[AppState, Depends(get_state)]
+ReadyState = Annotated[AppState, Depends(ready_state)]

@@ -1,0 +1,33 @@
+"""POST /plan: route, sample the policy in closed loop, verify, rank, fall back."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+from fastapi.responses import JSONResponse
+
+from service.api.deps import ReadyState, map_bundle
+from service.api.schemas import ErrorResponse, PlanRequest, PlanResponse
+from service.planning.pipeline import plan
+
+router = APIRouter(tags=["planning"])
+
+ERRORS: dict[int | str, dict] = {
+    400: {"model": ErrorResponse, "description": "malformed JSON"},
+    404: {"model": ErrorResponse, "description": "unknown map"},
+    413: {"model": ErrorResponse, "description": "body over the limit"},
+    415: {"model": ErrorResponse, "description": "not application/json"},
+    422: {"model": ErrorResponse, "description": "invalid request, pose off the map, goal unreachable"},
+    503: {"model": ErrorResponse, "description": "still loading"},
+}
+
+
+@router.post("/plan", response_model=PlanResponse, responses=ERRORS)
+def plan_endpoint(req: PlanRequest, state: ReadyState) -> JSONResponse:
+    """Plan for the AV: candidates (best first), their checks, the selected plan. Coordinates: the map's
+    right-handed frame, metres, radians; states 1/15 s apart."""
+    bundle = map_bundle(state, req.map_id)
+    assert state.plan_slots is not None
+    with state.plan_slots:
+        body = plan(req, bundle, state.runtime)
+    state.metrics.observe_plan(body)
+    return JSONResponse(body)      # already plain JSON types; skips re-validating ~15k numbers

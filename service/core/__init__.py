@@ -1,0 +1,1 @@
+"""Service settings and shared runtime objects (metrics)."""

@@ -1,0 +1,37 @@
+"""Prometheus metrics of one app (own registry: two apps in one process do not collide)."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Histogram
+
+LATENCY_BUCKETS_S = (0.005, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.08, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0, 5.0)
+STAGE_BUCKETS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.03, 0.05, 0.1, 0.2, 0.5, 1.0)
+
+
+class Metrics:
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.requests = Counter("planner_http_requests", "HTTP requests by endpoint, method and status",
+                                ("endpoint", "method", "status"), registry=r)
+        self.latency = Histogram("planner_http_request_duration_seconds", "HTTP request latency by endpoint",
+                                 ("endpoint", "method"), buckets=LATENCY_BUCKETS_S, registry=r)
+        self.stage = Histogram("planner_plan_stage_seconds", "time per /plan pipeline stage", ("stage",),
+                               buckets=STAGE_BUCKETS_S, registry=r)
+        self.candidates = Histogram("planner_plan_candidates", "sampled candidates per /plan request",
+                                    buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256), registry=r)
+        self.valid_fraction = Histogram("planner_plan_valid_fraction", "fraction of sampled candidates that pass "
+                                        "every check, per /plan request",
+                                        buckets=(0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0), registry=r)
+        self.fallbacks = Counter("planner_plan_fallbacks", "/plan answers whose selected plan is the fallback",
+                                 registry=r)
+
+    def observe_plan(self, body: dict) -> None:
+        for name, ms in body["timing_ms"].items():
+            if name != "total":
+                self.stage.labels(name).observe(ms / 1e3)
+        n = int(body["num_samples"])
+        self.candidates.observe(n)
+        self.valid_fraction.observe(body["num_valid"] / max(n, 1))
+        if body["fallback"]:
+            self.fallbacks.inc()

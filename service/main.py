@@ -1,0 +1,158 @@
+"""The planning service: ``uvicorn service.main:app`` (settings from ``PLANNER_*`` environment variables).
+
+Start-up (``lifespan``), never at import:
+1. in the foreground, before the server accepts connections: the model (``export.runtime.PolicyRuntime``
+   checks the ONNX file's sha256 and I/O spec against the manifest), the settings' limits against the
+   model's, and that every map to serve is in the cache. Any failure refuses to start: one clear
+   ``refusing to start: ...`` line, and uvicorn exits non-zero;
+2. in a background thread: per map the lane graph, the router's landmarks and the lane index, then one
+   warm-up plan through the whole pipeline. Meanwhile ``/healthz`` answers 200 and ``/readyz`` 503 with
+   the progress; when everything is in, ``/readyz`` turns 200. A failure here also stops the process
+   with a non-zero exit code (a half-loaded service must not look healthy).
+
+Nothing under ``service/`` imports torch.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import threading
+import time
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI
+
+from core.errors import MapLoadError, PlannerError
+from service.api import errors
+from service.api.deps import AppState
+from service.api.middleware import BodyLimitMiddleware, MetricsMiddleware
+from service.api.routes import health, maps, metrics, model, plan, route
+from service.core.config import Settings, get_settings
+from service.core.metrics import Metrics
+
+log = logging.getLogger("service")
+EXIT_REFUSED = 3
+
+
+def _configure_logging() -> None:
+    if not log.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        log.addHandler(handler)
+        log.setLevel(logging.INFO)
+        log.propagate = False
+
+
+def load_model(settings: Settings):
+    """The policy runtime, its limits checked against the settings (raises ModelError / PlannerError)."""
+    from export.runtime import PolicyRuntime
+
+    runtime = PolicyRuntime(settings.model_dir, threads=settings.onnx_threads)
+    if settings.max_samples > runtime.max_samples:
+        raise PlannerError(f"PLANNER_MAX_SAMPLES={settings.max_samples} exceeds the model's limit of "
+                           f"{runtime.max_samples} samples ({Path(settings.model_dir) / 'manifest.json'})")
+    if settings.max_horizon_steps > runtime.max_horizon_steps:
+        raise PlannerError(f"PLANNER_MAX_HORIZON_S={settings.max_horizon_s} ({settings.max_horizon_steps} steps) "
+                           f"exceeds the model's limit of {runtime.max_horizon_steps} steps "
+                           f"({Path(settings.model_dir) / 'manifest.json'})")
+    return runtime
+
+
+def check_map_cache(settings: Settings) -> None:
+    from core.maps.fetch import TOWNS, default_cache_dir
+
+    cache = Path(settings.map_cache or default_cache_dir())
+    for map_id in settings.maps:
+        if map_id in TOWNS and not (cache / map_id / "metadata.json").exists():
+            raise MapLoadError(f"map {map_id} is not in the cache {cache}; run `planner maps fetch` first "
+                               f"(or set PLANNER_MAP_CACHE / PLANNER_MAPS)")
+
+
+def warm_up_plan(bundle, runtime) -> None:
+    """One small plan on a long lane of the map: compiles and caches everything the first request needs,
+    and proves the pipeline runs end to end before /readyz says so."""
+    import numpy as np
+
+    from service.api.schemas import Ego, Goal, History, PlanOptions, PlanRequest
+    from service.planning.pipeline import plan as run_plan
+
+    lane = max((l for l in bundle.road_map.lanes.values() if not l.is_intersection), key=lambda l: l.length_m)
+    from core.geometry import interpolate_polyline
+
+    xy, h = interpolate_polyline(lane.centerline, np.array([2.0, lane.length_m - 2.0]))
+    req = PlanRequest(map_id=bundle.road_map.map_id,
+                      ego=Ego(history=History(x=[float(xy[0, 0])], y=[float(xy[0, 1])], heading=[float(h[0])],
+                                              speed_mps=[5.0])),
+                      goal=Goal(x=float(xy[1, 0]), y=float(xy[1, 1])),
+                      options=PlanOptions(num_samples=min(4, runtime.max_samples), horizon_s=1.0, alternatives=1))
+    try:
+        run_plan(req, bundle, runtime)
+    except PlannerError as exc:      # a map where the chosen lane cannot be planned on: not fatal
+        log.warning("warm-up plan on %s skipped: %s", bundle.road_map.map_id, exc)
+
+
+def load_maps(state: AppState) -> None:
+    """Background start-up: maps, lane graphs, routers, lane indices, warm-up; then ready."""
+    from core.maps import load_map
+    from service.planning.pipeline import MapBundle
+
+    settings = state.settings
+    try:
+        for i, map_id in enumerate(settings.maps):
+            state.status = f"loading map {i + 1}/{len(settings.maps)} ({map_id})"
+            t0 = time.perf_counter()
+            road_map = load_map(map_id, Path(settings.map_cache) if settings.map_cache else None)
+            road_map.validate()
+            state.maps[map_id] = MapBundle.build(road_map)
+            log.info("loaded %s in %.1f s", map_id, time.perf_counter() - t0)
+        state.status = "warming up"
+        warm_up_plan(state.maps[settings.maps[0]], state.runtime)
+        state.ready = True
+        state.status = "ready"
+        log.info("ready: %d map(s), model %s %s", len(state.maps), state.runtime.name, state.runtime.version)
+    except Exception as exc:   # whatever it is, the service must not run half-loaded
+        log.error("refusing to start: %s: %s", type(exc).__name__, exc)
+        for h in log.handlers:
+            h.flush()
+        sys.stderr.flush()
+        os._exit(EXIT_REFUSED)
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI):
+    state: AppState = app.state.planner
+    try:
+        state.status = "loading model"
+        state.runtime = load_model(state.settings)
+        check_map_cache(state.settings)
+    except (PlannerError, OSError) as exc:
+        log.error("refusing to start: %s", exc)
+        raise
+    thread = threading.Thread(target=load_maps, args=(state,), name="planner-load", daemon=True)
+    thread.start()
+    yield
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The ASGI app (cheap: nothing is loaded until the lifespan runs)."""
+    _configure_logging()
+    settings = settings or get_settings()
+    app = FastAPI(title="MGAIL planning service", version="0.1.0", lifespan=lifespan,
+                  description="Route -> sample the MGAIL policy in closed loop -> verify -> rank. Coordinates: "
+                              "the map's right-handed frame (metres, radians); states 1/15 s apart.")
+    state = AppState(settings=settings, metrics=Metrics(),
+                     plan_slots=threading.BoundedSemaphore(settings.max_concurrent_plans))
+    app.state.planner = state
+    errors.install(app)
+    for r in (plan.router, route.router, maps.router, model.router, health.router, metrics.router):
+        app.include_router(r)
+    # add_middleware wraps: the last added runs first. Metrics see every request, 413/415 included.
+    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(MetricsMiddleware, metrics=state.metrics)
+    return app
+
+
+app = create_app()

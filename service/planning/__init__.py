@@ -1,0 +1,1 @@
+"""The /plan pipeline in small steps: request -> arrays (scene), verify, rank, fallback, pipeline."""

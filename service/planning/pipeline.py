@@ -1,0 +1,214 @@
+"""The /plan pipeline: route -> pack -> roll the policy out -> verify -> rank -> (fallback) -> response.
+
+Each stage is timed (``timing_ms``). Errors a client can cause are ``core.errors.PlannerError``s
+(``OffMapError``: the AV or the goal is not on the map or the AV faces against traffic; ``NoRouteError``:
+the goal cannot be reached, with the reason; ``PlanRequestError``: anything else about the request), which
+the HTTP layer answers with 422.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from core.errors import PlannerError
+from core.features import from_frame, pack
+from core.maps.lane_index import LaneIndex
+from core.maps.types import RoadMap
+from core.routing import LaneGraph, Route, Router
+from core.scene import DT_S
+from service.api.schemas import Goal, PlanRequest
+from service.planning import fallback as fallback_mod
+from service.planning import rank as rank_mod
+from service.planning.scene import agent_boxes, agent_futures, light_one_hot, model_futures, scene_arrays
+from service.planning.verify import NO_FAILURE, FastLaneQuery, Verification, verify
+
+DIGITS = 3                       # mm, mrad in responses
+
+
+class PlanRequestError(PlannerError):
+    code = "invalid_request"
+
+
+@dataclass
+class MapBundle:
+    """Everything the service keeps per map, built once at start-up."""
+
+    road_map: RoadMap
+    graph: LaneGraph
+    router: Router
+    lanes: FastLaneQuery
+
+    @classmethod
+    def build(cls, road_map: RoadMap) -> MapBundle:
+        graph = LaneGraph(road_map)
+        router = Router(graph)
+        index = LaneIndex(road_map)
+        router._lane_index = index          # one index per map, shared with the router's own queries
+        bundle = cls(road_map, graph, router, FastLaneQuery(index))
+        bundle.warm_up()
+        return bundle
+
+    def warm_up(self) -> None:
+        """Compile the router's numba kernels now, not in the first request."""
+        node = int(self.graph.num_nodes // 2)
+        pose = (float(self.graph.xy[node, 0]), float(self.graph.xy[node, 1]), float(self.graph.heading[node]))
+        try:
+            self.router.routes(pose, goal_node=min(node + 1, self.graph.num_nodes - 1), alternatives=2)
+        except PlannerError:
+            pass
+
+
+@dataclass
+class Timer:
+    ms: dict[str, float] = field(default_factory=dict)
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.ms[name] = self.ms.get(name, 0.0) + 1e3 * (time.perf_counter() - t0)
+
+
+def routes_for(router: Router, pose: tuple[float, float, float], goal: Goal, alternatives: int) -> list[Route]:
+    """The best route and up to ``alternatives - 1`` alternatives from the pose to the goal."""
+    if goal.lane_id is not None:
+        return router.routes(pose, goal_lane=int(goal.lane_id), alternatives=alternatives)
+    return router.routes(pose, goal=(float(goal.x), float(goal.y)), alternatives=alternatives)  # type: ignore[arg-type]
+
+
+def route_dict(route: Route) -> dict:
+    return route.to_dict()
+
+
+def _check_dict(step: int, dt_s: float) -> dict:
+    return {"ok": step == NO_FAILURE, "first_failure_s": None if step == NO_FAILURE else round(step * dt_s, 4)}
+
+
+def _candidate_dicts(poses: np.ndarray, ver: Verification, log_prob_sum: np.ndarray | None, score: np.ndarray,
+                     order: np.ndarray, t_s: list[float], is_fallback: bool, rank_offset: int) -> list[dict]:
+    out = []
+    xs, ys = np.round(poses[..., 0], DIGITS), np.round(poses[..., 1], DIGITS)
+    hs, vs = np.round(poses[..., 2], DIGITS + 1), np.round(ver.speed_mps, DIGITS)
+    valid = ver.valid
+    for r, i in enumerate(order.tolist()):
+        out.append({
+            "rank": rank_offset + r,
+            "sample_index": None if is_fallback else i,
+            "fallback": is_fallback,
+            "trajectory": {"t_s": t_s, "x": xs[i].tolist(), "y": ys[i].tolist(), "heading": hs[i].tolist(),
+                           "speed_mps": vs[i].tolist()},
+            "log_prob": None if log_prob_sum is None else round(float(log_prob_sum[i]), 4),
+            "checks": {
+                "collision": {**_check_dict(int(ver.collision_step[i]), DT_S),
+                              "agent_id": None if ver.collision_agent[i] < 0 else int(ver.collision_agent[i])},
+                "offroad": _check_dict(int(ver.offroad_step[i]), DT_S),
+                "route": _check_dict(int(ver.route_step[i]), DT_S),
+                "kinematics": {**_check_dict(int(ver.kinematics_step[i]), DT_S), "reason": ver.kinematics_reason[i],
+                               "max_accel_mps2": round(float(ver.max_accel_mps2[i]), 3),
+                               "max_decel_mps2": round(float(ver.max_decel_mps2[i]), 3),
+                               "max_lateral_accel_mps2": round(float(ver.max_lateral_accel_mps2[i]), 3),
+                               "max_curvature_1pm": round(float(ver.max_curvature_1pm[i]), 4)},
+                "progress_m": round(float(ver.progress_m[i]), 3),
+                "accel_rms_mps2": round(float(ver.accel_rms_mps2[i]), 3),
+                "jerk_rms_mps3": round(float(ver.jerk_rms_mps3[i]), 3),
+            },
+            "valid": bool(valid[i]),
+            "score": round(float(score[i]), 4),
+        })
+    return out
+
+
+def plan(req: PlanRequest, bundle: MapBundle, runtime: Any) -> dict:
+    """Answer one /plan request (the body of ``PlanResponse``)."""
+    timer = Timer()
+    t_start = time.perf_counter()
+    opts = req.options
+    horizon = opts.horizon_steps
+    if horizon > runtime.max_horizon_steps:
+        raise PlanRequestError(f"horizon {opts.horizon_s} s = {horizon} steps exceeds the model's "
+                               f"{runtime.max_horizon_steps} steps")
+    if opts.num_samples > runtime.max_samples:
+        raise PlanRequestError(f"num_samples {opts.num_samples} exceeds the model's {runtime.max_samples}")
+
+    with timer.stage("scene"):
+        scene = scene_arrays(req)
+        cur = scene.ego_hist[-1]
+        pose = (float(cur[0]), float(cur[1]), float(cur[2]))
+    with timer.stage("route"):
+        routes = routes_for(bundle.router, pose, req.goal, opts.alternatives)
+        if opts.route_index >= len(routes):
+            raise PlanRequestError(f"route_index {opts.route_index} asked for, but only {len(routes)} route(s) "
+                                   f"found to the goal")
+        route = routes[opts.route_index]
+    with timer.stage("pack"):
+        packed = pack(bundle.road_map, scene.ego_hist, scene.others_hist, scene.others_valid, scene.others_ids,
+                      scene.light_ids, scene.light_states, route.polyline, runtime.feature_config)
+    with timer.stage("futures"):
+        fut_states, fut_valid = agent_futures(req, horizon)
+        boxes = agent_boxes(req, fut_states)
+        m_fut, m_mask = model_futures(packed, scene, fut_states, fut_valid)
+        lights = light_one_hot(packed, scene, horizon)
+    with timer.stage("rollout"):
+        result = runtime.rollout(packed, m_fut, m_mask, lights, opts.num_samples, horizon, seed=opts.seed)
+    with timer.stage("transform"):
+        scene_poses = np.asarray(result.poses, dtype=np.float64)                 # (S, T + 1, 3)
+        poses = np.concatenate([from_frame(scene_poses[..., :2], packed.frame),
+                                (scene_poses[..., 2:3] + packed.frame[2])], axis=-1)
+        poses[:, 0] = cur[:3]                                                     # exactly the given pose
+        log_probs = np.asarray(result.log_probs, dtype=np.float64)                # (S, T)
+    length_m, width_m, speed0 = float(req.ego.length_m), float(req.ego.width_m), float(cur[3])
+    with timer.stage("verify"):
+        ver = verify(poses, length_m, width_m, speed0, boxes, fut_valid, scene.others_ids, bundle.lanes,
+                     route.road_lanes, route.polyline)
+    with timer.stage("rank"):
+        score = rank_mod.scores(ver.progress_m, ver.accel_rms_mps2, ver.jerk_rms_mps3, log_probs.mean(axis=1))
+        order = rank_mod.rank(ver.valid, score)
+        num_valid = int(ver.valid.sum())
+    fallback_cand: list[dict] = []
+    t_s = np.round(np.arange(horizon + 1) * DT_S, 4).tolist()
+    if num_valid == 0:
+        with timer.stage("fallback"):
+            fb_poses = fallback_mod.comfortable_stop(cur[:3], speed0, route.polyline, horizon)
+            fb_ver = verify(fb_poses, length_m, width_m, speed0, boxes, fut_valid, scene.others_ids, bundle.lanes,
+                            route.road_lanes, route.polyline)
+            fb_score = rank_mod.scores(fb_ver.progress_m, fb_ver.accel_rms_mps2, fb_ver.jerk_rms_mps3, None)
+            fallback_cand = _candidate_dicts(fb_poses, fb_ver, None, fb_score, np.zeros(1, np.int64), t_s, True, 0)
+    with timer.stage("serialize"):
+        which = opts.return_candidates
+        if which == "all":
+            keep = order
+        elif which == "valid":
+            keep = order[ver.valid[order]]
+        elif which == "selected":
+            keep = order[:0] if fallback_cand else order[:1]
+        else:
+            keep = order[:int(which)]
+        sampled = _candidate_dicts(poses, ver, log_probs.sum(axis=1), score, keep, t_s, False,
+                                   1 if fallback_cand else 0)
+        candidates = fallback_cand + sampled            # the fallback, when there is one, is selected: first
+        selected = 0 if candidates else None
+    timing = dict(timer.ms)
+    for k, v in getattr(result, "timing_ms", {}).items():
+        timing[f"rollout.{k}"] = float(v)
+    timing["total"] = 1e3 * (time.perf_counter() - t_start)
+    return {
+        "model": {"name": runtime.name, "version": runtime.version, "sha256": runtime.sha256},
+        "map_id": bundle.road_map.map_id,
+        "route": route_dict(route),
+        "alternatives": [route_dict(r) for i, r in enumerate(routes) if i != opts.route_index],
+        "candidates": candidates,
+        "selected_index": selected,
+        "fallback": bool(fallback_cand),
+        "num_samples": int(opts.num_samples),
+        "num_valid": num_valid,
+        "timing_ms": {k: round(v, 3) for k, v in timing.items()},
+        "meta": req.meta,
+    }

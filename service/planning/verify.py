@@ -1,0 +1,335 @@
+"""Verify every candidate trajectory at once: collision, off-road, road-route, progress, kinematics.
+
+Shapes: S candidates, T future steps (pose index 1..T of a rollout; the current pose, index 0, is not
+checked: the AV is where it is), A other agents. Boxes ``(..., 5)`` = [x, y, length, width, heading]
+(``core.geometry``); metres, radians, seconds, map frame. The checks are core's
+(``core.metrics.checks``): the same definitions and tolerances as the closed-loop metrics.
+
+* collision: the AV's oriented box overlaps an agent's box at the same step (separating-axis test,
+  ``core.geometry.boxes_overlap``, touching counts); a circle pre-test (centre distance > the sum of the
+  half diagonals cannot overlap) keeps the SAT to the few pairs that could. Reports the first step and
+  the agent hit there (lowest id on ties).
+* offroad: a corner of the AV's box is more than ``OFFROAD_TOLERANCE_M`` from every lane.
+* route: the AV's centre is more than ``ROUTE_TOLERANCE_M`` from every lane of the route's road-route.
+* progress: arc length gained along the route polyline (``route_progress_m``).
+* kinematics (bounds in ``KinematicLimits``): speed along the heading from pose differences; the
+  acceleration is the change of the speed's trailing mean over ``smooth_steps`` (8 steps, 0.53 s),
+  averaged again over as many steps (a triangular filter over ~1 s: sampled actions jitter by
+  ~0.5 m/s per step, which is noise, not a 7 m/s^2 acceleration); lateral acceleration = smoothed speed x
+  smoothed yaw rate, curvature = smoothed yaw rate / smoothed speed (only above
+  ``curvature_min_speed_mps``); reversing faster than ``max_reverse_mps`` (smoothed speed).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from core.geometry import box_corners, boxes_overlap, project_to_polyline, wrap_angle
+from core.maps.lane_index import ON_OUTLINE_M, LaneIndex
+from core.metrics.checks import OFFROAD_TOLERANCE_M, ROUTE_TOLERANCE_M
+from core.scene import DT_S
+
+NO_FAILURE = -1
+LANE_CHUNK_STEPS = 15          # 1 s
+
+
+@dataclass(frozen=True)
+class KinematicLimits:
+    """Plausibility bounds of a car's motion (not comfort: the ranking handles comfort).
+
+    4 m/s^2 forward is a brisk car; 8 m/s^2 braking is an emergency stop on dry asphalt; 6 m/s^2 lateral
+    is near the tyres' limit; 0.25 1/m (4 m radius) is tighter than any car's turning circle at speed."""
+
+    max_accel_mps2: float = 4.0
+    max_decel_mps2: float = 8.0
+    max_lateral_accel_mps2: float = 6.0
+    max_curvature_1pm: float = 0.25
+    curvature_min_speed_mps: float = 2.0
+    max_reverse_mps: float = 0.5
+    smooth_steps: int = 8
+
+
+@dataclass(frozen=True)
+class Verification:
+    """Per candidate ``(S,)``: the first failing step of each check (pose index 1..T; NO_FAILURE if none),
+    the agent id hit first (-1), progress and the kinematic summaries; ``valid`` = no check failed."""
+
+    collision_step: np.ndarray
+    collision_agent: np.ndarray
+    offroad_step: np.ndarray
+    route_step: np.ndarray
+    kinematics_step: np.ndarray
+    kinematics_reason: list[str | None]
+    progress_m: np.ndarray
+    speed_mps: np.ndarray            # (S, T + 1) signed speed per pose (index 0: the given current speed)
+    max_accel_mps2: np.ndarray
+    max_decel_mps2: np.ndarray
+    max_lateral_accel_mps2: np.ndarray
+    max_curvature_1pm: np.ndarray
+    accel_rms_mps2: np.ndarray
+    jerk_rms_mps3: np.ndarray
+
+    @property
+    def valid(self) -> np.ndarray:
+        return ((self.collision_step == NO_FAILURE) & (self.offroad_step == NO_FAILURE)
+                & (self.route_step == NO_FAILURE) & (self.kinematics_step == NO_FAILURE))
+
+
+def first_true(flags: np.ndarray, offset: int = 1) -> np.ndarray:
+    """Index (+ ``offset``) of the first True along the last axis, NO_FAILURE where none."""
+    any_ = flags.any(axis=-1)
+    return np.where(any_, np.argmax(flags, axis=-1) + offset, NO_FAILURE)
+
+
+def ego_boxes(poses: np.ndarray, length_m: float, width_m: float) -> np.ndarray:
+    """(S, T, 5) boxes of poses (S, T, 3) [x, y, heading]."""
+    s, t = poses.shape[:2]
+    size = np.broadcast_to(np.array([length_m, width_m]), (s, t, 2))
+    return np.concatenate([poses[..., :2], size, poses[..., 2:3]], axis=-1)
+
+
+def collisions(ego: np.ndarray, others: np.ndarray, others_valid: np.ndarray) -> np.ndarray:
+    """(S, A, T) bool: candidate s's box ``ego (S, T, 5)`` overlaps agent a's ``others (A, T, 5)`` at step t,
+    the agent valid ``(A, T)`` there. Only pairs whose bounding circles meet reach the SAT test."""
+    s, t = ego.shape[:2]
+    a = others.shape[0]
+    out = np.zeros((s, a, t), dtype=bool)
+    if a == 0 or s == 0:
+        return out
+    reach = 0.5 * np.hypot(ego[..., 2], ego[..., 3])[:, None] + 0.5 * np.hypot(others[..., 2], others[..., 3])[None]
+    d2 = (ego[:, None, :, 0] - others[None, :, :, 0]) ** 2 + (ego[:, None, :, 1] - others[None, :, :, 1]) ** 2
+    near = (d2 <= reach ** 2) & others_valid[None]                           # (S, A, T)
+    si, ai, ti = np.nonzero(near)
+    if len(si):
+        out[si, ai, ti] = boxes_overlap(ego[si, ti], others[ai, ti])
+    return out
+
+
+class FastLaneQuery:
+    """``LaneIndex.lane_flags`` (within a tolerance of the union of the lane polygons, and of a lane set),
+    the same definition, faster for the many points of S candidates x T steps:
+
+    1. each point is tested against the polygon of the lane of its nearest centerline sample (matplotlib's
+       C point-in-path test; a point it puts inside, even on the outline, is within any tolerance >= 0);
+    2. the points this does not settle are tested for being inside every lane whose centerline samples
+       lie within the index's search radius (``LaneIndex``'s bound);
+    3. the points still not settled are within the tolerance of a lane iff some piece of its outline is:
+       every outline edge is cut into pieces of at most ``OUTLINE_PIECE_M``, a KD-tree over the pieces'
+       midpoints finds those within tolerance + half a piece, and the exact point-to-segment distance
+       decides (no point x every-vertex matrices: CARLA lane outlines have up to ~1,200 vertices).
+    """
+
+    OUTLINE_PIECE_M = 1.0
+
+    def __init__(self, index: LaneIndex):
+        from matplotlib.path import Path as MplPath
+
+        self.index = index
+        lanes = index.road_map.lanes
+        self.paths = {lid: MplPath(lane.polygon) for lid, lane in lanes.items()}
+        a_all, b_all, lane_all = [], [], []
+        for lid, lane in lanes.items():
+            a = lane.polygon
+            b = np.roll(a, -1, axis=0)
+            k = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / self.OUTLINE_PIECE_M)).astype(np.int64)
+            edge = np.repeat(np.arange(len(a)), k)
+            j = np.arange(int(k.sum())) - np.repeat(np.cumsum(k) - k, k)
+            t0, t1 = (j / k[edge])[:, None], ((j + 1) / k[edge])[:, None]
+            d = (b - a)[edge]
+            a_all.append(a[edge] + t0 * d)
+            b_all.append(a[edge] + t1 * d)
+            lane_all.append(np.full(len(edge), lid, dtype=np.int64))
+        self.seg_a, self.seg_b = np.concatenate(a_all), np.concatenate(b_all)
+        self.seg_lane = np.concatenate(lane_all)
+        self.seg_half_m = float(0.5 * np.linalg.norm(self.seg_b - self.seg_a, axis=1).max())
+        self.seg_tree = cKDTree(0.5 * (self.seg_a + self.seg_b))
+
+    def _near_outline(self, pts: np.ndarray, tolerance_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """(point row, lane id) pairs, the point within ``tolerance_m`` of that lane's outline."""
+        tol = max(tolerance_m, ON_OUTLINE_M)
+        cand = self.seg_tree.query_ball_point(pts, tol + self.seg_half_m + 1e-9)
+        counts = np.fromiter((len(c) for c in cand), dtype=np.int64, count=len(cand))
+        if counts.sum() == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        seg = np.fromiter(itertools.chain.from_iterable(cand), dtype=np.int64, count=int(counts.sum()))
+        row = np.repeat(np.arange(len(pts)), counts)
+        a, ab = self.seg_a[seg], self.seg_b[seg] - self.seg_a[seg]
+        ap = pts[row] - a
+        t = np.clip(np.einsum("nk,nk->n", ap, ab) / np.maximum(np.einsum("nk,nk->n", ab, ab), 1e-18), 0.0, 1.0)
+        close = np.sum((ap - t[:, None] * ab) ** 2, axis=1) <= tol * tol
+        return row[close], self.seg_lane[seg[close]]
+
+    def lane_flags(self, points: np.ndarray, tolerance_m: float, lane_ids: frozenset[int] | None = None,
+                   need_on_road: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(on_road, in_set) like ``LaneIndex.lane_flags`` for points (N, 2). ``need_on_road`` (N,) bool:
+        rows whose on-road flag the caller does not need (False) are only resolved for ``in_set``."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        n = len(pts)
+        wanted = frozenset() if lane_ids is None else lane_ids
+        on_road = np.zeros(n, dtype=bool)
+        in_set = np.zeros(n, dtype=bool)
+        finite = np.all(np.isfinite(pts), axis=1)
+        need_road = np.ones(n, dtype=bool) if need_on_road is None else np.asarray(need_on_road, bool).reshape(-1)
+        need_set = np.full(n, lane_ids is not None)
+
+        def unsettled(rows: np.ndarray) -> np.ndarray:
+            return rows[(need_road[rows] & ~on_road[rows]) | (need_set[rows] & ~in_set[rows])]
+
+        def mark(rows: np.ndarray, lanes: np.ndarray) -> None:
+            on_road[rows] = True
+            if wanted:
+                hit = np.isin(lanes, np.fromiter(wanted, dtype=np.int64, count=len(wanted)))
+                in_set[rows[hit]] = True
+
+        idx = self.index
+        radius = np.hypot(idx.max_half_width + tolerance_m, idx.step_m) + 0.5     # LaneIndex's bound
+        rows = np.flatnonzero(finite)
+        reachable = np.zeros(n, dtype=bool)
+        if len(rows):                                                   # 1. the nearest sample's lane
+            dist, nearest = idx.tree.query(pts[rows])
+            reachable[rows] = dist <= radius            # beyond it no lane is within the tolerance
+            for lid, r in _groups(idx.lane[nearest], rows):
+                inside = r[self.paths[lid].contains_points(pts[r])]
+                mark(inside, np.full(len(inside), lid))
+        todo = unsettled(np.flatnonzero(reachable))
+        if len(todo):                                                   # 2. inside any nearby lane
+            cand = idx.tree.query_ball_point(pts[todo], radius)
+            counts = np.fromiter((len(c) for c in cand), dtype=np.int64, count=len(cand))
+            if counts.sum():
+                flat = np.fromiter(itertools.chain.from_iterable(cand), dtype=np.int64, count=int(counts.sum()))
+                key = np.unique(idx.lane[flat].astype(np.int64) * n + np.repeat(todo, counts))
+                for lid, p in _groups(key // n, key % n):
+                    p = unsettled(p)
+                    if len(p):
+                        inside = p[self.paths[lid].contains_points(pts[p])]
+                        mark(inside, np.full(len(inside), lid))
+            todo = unsettled(todo)
+        if len(todo):                                                   # 3. near some outline
+            r, lanes = self._near_outline(pts[todo], tolerance_m)
+            mark(todo[r], lanes)
+        return on_road, in_set
+
+
+def _groups(keys: np.ndarray, values: np.ndarray):
+    """(key, values with that key) for each distinct key."""
+    order = np.argsort(keys, kind="stable")
+    k, v = keys[order], values[order]
+    starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    for i, j in zip(starts, np.r_[starts[1:], len(k)], strict=True):
+        yield int(k[i]), v[i:j]
+
+
+def kinematics(poses: np.ndarray, speed0_mps: float, limits: KinematicLimits, dt_s: float = DT_S) -> dict:
+    """Per-candidate kinematic quantities from poses (S, T + 1, 3); see the module docstring."""
+    d = np.diff(poses[..., :2], axis=1)                                       # (S, T, 2)
+    h_prev = poses[:, :-1, 2]
+    v = (d[..., 0] * np.cos(h_prev) + d[..., 1] * np.sin(h_prev)) / dt_s      # (S, T) signed speed
+    speed = np.concatenate([np.full((len(poses), 1), speed0_mps), v], axis=1)  # (S, T + 1)
+    yaw_rate = wrap_angle(np.diff(poses[..., 2], axis=1)) / dt_s              # (S, T)
+    k = max(1, min(limits.smooth_steps, speed.shape[1]))
+
+    def smooth(x: np.ndarray) -> np.ndarray:
+        """Trailing moving average (causal; the first k-1 values average what exists)."""
+        c = np.cumsum(np.pad(x, ((0, 0), (k, 0)), mode="edge"), axis=1)
+        return (c[:, k:] - c[:, :-k]) / k
+
+    v_s = smooth(speed)                                                       # (S, T + 1)
+    accel = smooth(np.diff(v_s, axis=1) / dt_s)                               # (S, T): triangular filter
+    jerk = np.diff(accel, axis=1) / dt_s if accel.shape[1] > 1 else np.zeros_like(accel)
+    yaw_s = smooth(yaw_rate)
+    v_mid = v_s[:, 1:]
+    lat = np.abs(v_mid * yaw_s)
+    curv = np.where(np.abs(v_mid) >= limits.curvature_min_speed_mps, np.abs(yaw_s) / np.maximum(np.abs(v_mid), 1e-6),
+                    0.0)
+    fails = {
+        "acceleration": accel > limits.max_accel_mps2,
+        "deceleration": -accel > limits.max_decel_mps2,
+        "lateral acceleration": lat > limits.max_lateral_accel_mps2,
+        "curvature": curv > limits.max_curvature_1pm,
+        "reversing": v_s[:, 1:] < -limits.max_reverse_mps,
+    }
+    step = np.full(len(poses), NO_FAILURE)
+    reason: list[str | None] = [None] * len(poses)
+    for name, f in fails.items():
+        first = first_true(f)
+        better = (first != NO_FAILURE) & ((step == NO_FAILURE) | (first < step))
+        step = np.where(better, first, step)
+        for s in np.flatnonzero(better).tolist():
+            reason[s] = name
+    return {
+        "step": step, "reason": reason, "speed": speed,
+        "max_accel": np.maximum(accel.max(axis=1), 0.0), "max_decel": np.maximum(-accel.min(axis=1), 0.0),
+        "max_lat": lat.max(axis=1), "max_curv": curv.max(axis=1),
+        "accel_rms": np.sqrt(np.mean(accel ** 2, axis=1)), "jerk_rms": np.sqrt(np.mean(jerk ** 2, axis=1)),
+    }
+
+
+def lane_checks(boxes: np.ndarray, lanes: FastLaneQuery, road_lanes: frozenset[int],
+                chunk_steps: int = LANE_CHUNK_STEPS) -> tuple[np.ndarray, np.ndarray]:
+    """First off-road and first off-route step (S,) of boxes (S, T, 5). Steps are tested in chunks of
+    ``chunk_steps``; a candidate leaves a check's queries once it has failed it (only the first failure is
+    reported), so a sample that drifts off the road does not pay for every later point."""
+    s, t = boxes.shape[:2]
+    offroad_step = np.full(s, NO_FAILURE)
+    route_step = np.full(s, NO_FAILURE)
+    one_query = OFFROAD_TOLERANCE_M == ROUTE_TOLERANCE_M
+    for lo in range(0, t, chunk_steps):
+        hi = min(t, lo + chunk_steps)
+        off_rows = np.flatnonzero(offroad_step == NO_FAILURE)
+        route_rows = np.flatnonzero(route_step == NO_FAILURE)
+        if len(off_rows) == 0 and len(route_rows) == 0:
+            break
+        corners = box_corners(boxes[off_rows, lo:hi]).reshape(-1, 2)          # (s' * c * 4, 2)
+        centres = boxes[route_rows, lo:hi, :2].reshape(-1, 2)                   # (s'' * c, 2)
+        if one_query:
+            pts = np.concatenate([corners, centres])
+            need_road = np.r_[np.ones(len(corners), bool), np.zeros(len(centres), bool)]
+            on_road, in_route = lanes.lane_flags(pts, OFFROAD_TOLERANCE_M, road_lanes, need_road)
+            corner_on, centre_in = on_road[:len(corners)], in_route[len(corners):]
+        else:
+            corner_on, _ = lanes.lane_flags(corners, OFFROAD_TOLERANCE_M)
+            _, centre_in = lanes.lane_flags(centres, ROUTE_TOLERANCE_M, road_lanes, np.zeros(len(centres), bool))
+        off = first_true(~corner_on.reshape(len(off_rows), hi - lo, 4).all(axis=-1), offset=lo + 1)
+        offroad_step[off_rows] = off
+        route_step[route_rows] = first_true(~centre_in.reshape(len(route_rows), hi - lo), offset=lo + 1)
+    return offroad_step, route_step
+
+
+def verify(poses: np.ndarray, length_m: float, width_m: float, speed0_mps: float, agent_boxes: np.ndarray,
+           agent_valid: np.ndarray, agent_ids: np.ndarray, lanes: FastLaneQuery, road_lanes: frozenset[int],
+           route_polyline: np.ndarray, limits: KinematicLimits | None = None) -> Verification:
+    """All checks for candidates ``poses`` (S, T + 1, 3) map frame against agents ``agent_boxes`` (A, T, 5)
+    valid (A, T) at the same T future steps; ``agent_ids`` (A,)."""
+    limits = limits or KinematicLimits()
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[-1] != 3 or poses.shape[1] < 2:
+        raise ValueError(f"poses must be (S, T + 1 >= 2, 3), got {poses.shape}")
+    s, t = poses.shape[0], poses.shape[1] - 1
+    if agent_boxes.shape[1:] != (t, 5) or agent_valid.shape != agent_boxes.shape[:2]:
+        raise ValueError(f"agents must be (A, {t}, 5) with valid (A, {t}), got {agent_boxes.shape}, "
+                         f"{agent_valid.shape}")
+    boxes = ego_boxes(poses[:, 1:], length_m, width_m)                       # (S, T, 5)
+
+    hit = collisions(boxes, agent_boxes, agent_valid)                        # (S, A, T)
+    hit_any = hit.any(axis=1)                                                # (S, T)
+    collision_step = first_true(hit_any)
+    collision_agent = np.full(s, -1, dtype=np.int64)
+    ids = np.asarray(agent_ids, dtype=np.int64)
+    for i in np.flatnonzero(collision_step != NO_FAILURE).tolist():
+        who = np.flatnonzero(hit[i, :, collision_step[i] - 1])
+        collision_agent[i] = int(ids[who].min())
+
+    offroad_step, route_step = lane_checks(boxes, lanes, road_lanes)
+
+    poly = np.asarray(route_polyline, dtype=np.float64)
+    ends, _ = project_to_polyline(poses[:, [0, -1], :2].reshape(-1, 2), poly)
+    progress = ends.reshape(s, 2) @ np.array([-1.0, 1.0])
+
+    kin = kinematics(poses, speed0_mps, limits)
+    return Verification(collision_step, collision_agent, offroad_step, route_step, kin["step"], kin["reason"],
+                        progress, kin["speed"], kin["max_accel"], kin["max_decel"], kin["max_lat"], kin["max_curv"],
+                        kin["accel_rms"], kin["jerk_rms"])
