@@ -50,6 +50,8 @@ ENV DEBIAN_FRONTEND=noninteractive \
     PLANNER_MAP_CACHE=/opt/maps \
     PLANNER_MODEL_DIR=/app/models/default \
     NUMBA_CACHE_DIR=/opt/numba-cache \
+    MPLCONFIGDIR=/tmp/matplotlib \
+    PLANNER_HOST=0.0.0.0 \
     PLANNER_PORT=8000
 RUN apt-get update \
     && apt-get install -y --no-install-recommends python3 \

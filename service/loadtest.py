@@ -488,7 +488,9 @@ def render_markdown(report: dict) -> str:
 
     quality_table("## Trajectories (each snapshot's first answer; mean ± 95 % half-width)",
                   [sv["quality"] for sv in svcs], [sv["snapshots_answered"] for sv in svcs])
-    if "paired" in report:
+    if "paired" in report and report["paired"]["snapshots"] == 0:
+        lines += ["", "## Paired", "", "No snapshot was answered by both services."]
+    elif "paired" in report:
         quality_table(f"## Paired: the {report['paired']['snapshots']} snapshots both services answered",
                       report["paired"]["quality"], [report["paired"]["snapshots"]] * 2)
     lines += [

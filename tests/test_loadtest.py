@@ -24,7 +24,7 @@ from core.scene import CURRENT_STEP, DT_S
 from service import loadtest as lt
 
 ROOT = Path(__file__).resolve().parent.parent
-MODEL_DIR = ROOT / "models" / "default"
+MODEL_DIR = Path(os.environ.get("PLANNER_MODEL_DIR", ROOT / "models" / "default"))     # what the server serves
 MAP_ID = "carla_Town03"
 READY_TIMEOUT_S = 300
 
@@ -53,7 +53,7 @@ def dataset(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     """``uvicorn service.main:app`` serving models/default on Town03 only; yields its base URL."""
-    assert (MODEL_DIR / "manifest.json").is_file(), "models/default is part of the repo (planner export)"
+    assert (MODEL_DIR / "manifest.json").is_file(), f"no model in {MODEL_DIR} (models/default is in the repo)"
     port = _free_port()
     log = tmp_path_factory.mktemp("server") / "uvicorn.log"
     env = {**os.environ, "PLANNER_MAPS": MAP_ID, "PLANNER_MODEL_DIR": str(MODEL_DIR), "PLANNER_ONNX_THREADS": "1"}
@@ -203,13 +203,14 @@ def test_transport_errors_are_counted(snapshots):
 # ---------------------------------------------------------------------------------------------- real server
 @pytest.mark.slow
 def test_cli_against_a_real_server_and_a_404_path(server, dataset, tmp_path):
-    from cli.main import main
-
     out = tmp_path / "reports" / "lt"
     bad = server + "/no-such-prefix"
-    rc = main(["loadtest", "--url", server, "--compare", bad, "--data", str(dataset), "--test-set", "unbiased",
-               "--concurrency", "2", "--duration", "3", "--limit", "3", "--num-samples", "8", "--out", str(out)])
-    assert rc == 0
+    proc = subprocess.run([sys.executable, "-m", "cli", "loadtest", "--url", server, "--compare", bad, "--data",
+                           str(dataset), "--test-set", "unbiased", "--concurrency", "2", "--duration", "3", "--limit",
+                           "3", "--num-samples", "8", "--out", str(out)], cwd=ROOT, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert f"{out}.json" in proc.stdout and f"{out}.md" in proc.stdout
     report = json.loads(out.with_suffix(".json").read_text())
     md = out.with_suffix(".md").read_text()
     good, wrong = report["services"]
