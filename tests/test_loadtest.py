@@ -275,3 +275,18 @@ def test_open_loop_sends_on_schedule(server, snapshots):
     assert summary["requests"] == 8 and summary["offered_rps"] == 4.0
     assert [s.t_s for s in res.samples] == pytest.approx([k / 4.0 for k in range(8)])
     assert summary["ok"] == 8, summary["errors"]
+
+
+@pytest.mark.slow
+def test_locustfile_runs_against_the_server(server, dataset, tmp_path):
+    """bench/locustfile.py for a few seconds, headless: /plan requests succeed (locust: the dev extra)."""
+    import csv
+
+    env = {**os.environ, "PLANNER_LOCUST_DATA": str(dataset), "PLANNER_LOCUST_LIMIT": "2"}
+    locustfile = str(ROOT / "bench" / "locustfile.py")
+    cmd = [sys.executable, "-m", "locust", "-f", locustfile, "--host", server, "--headless", "-u", "1", "-r", "1",
+           "-t", "3s", "--csv", str(tmp_path / "lc"), "--only-summary"]
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = {r["Name"]: r for r in csv.DictReader(open(tmp_path / "lc_stats.csv"))}
+    assert int(rows["/plan"]["Request Count"]) > 0 and int(rows["/plan"]["Failure Count"]) == 0
