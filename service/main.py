@@ -4,11 +4,11 @@ Start-up (``lifespan``), never at import:
 1. in the foreground, before the server accepts connections: the model (``export.runtime.PolicyRuntime``
    checks the ONNX file's sha256 and I/O spec against the manifest), the settings' limits against the
    model's, and that every map to serve is in the cache. Any failure refuses to start: one clear
-   ``refusing to start: ...`` line, and uvicorn exits non-zero;
+   ``refusing to start: ...`` line on stderr and exit code 3 (``EXIT_REFUSED``);
 2. in a background thread: per map the lane graph, the router's landmarks and the lane index, then one
    warm-up plan through the whole pipeline. Meanwhile ``/healthz`` answers 200 and ``/readyz`` 503 with
    the progress; when everything is in, ``/readyz`` turns 200. A failure here also stops the process
-   with a non-zero exit code (a half-loaded service must not look healthy).
+   with exit code 3 (a half-loaded service must not look healthy).
 
 Nothing under ``service/`` imports torch.
 """
@@ -114,11 +114,16 @@ def load_maps(state: AppState) -> None:
         state.status = "ready"
         log.info("ready: %d map(s), model %s %s", len(state.maps), state.runtime.name, state.runtime.version)
     except Exception as exc:   # whatever it is, the service must not run half-loaded
-        log.error("refusing to start: %s: %s", type(exc).__name__, exc)
-        for h in log.handlers:
-            h.flush()
-        sys.stderr.flush()
-        os._exit(EXIT_REFUSED)
+        refuse(f"{type(exc).__name__}: {exc}")
+
+
+def refuse(message: str) -> None:
+    """One clear line, then exit non-zero at once (no traceback: it is the environment, not a bug)."""
+    log.error("refusing to start: %s", message)
+    for h in log.handlers:
+        h.flush()
+    sys.stderr.flush()
+    os._exit(EXIT_REFUSED)
 
 
 @asynccontextmanager
@@ -129,8 +134,7 @@ async def lifespan(app: FastAPI):
         state.runtime = load_model(state.settings)
         check_map_cache(state.settings)
     except (PlannerError, OSError) as exc:
-        log.error("refusing to start: %s", exc)
-        raise
+        refuse(str(exc))
     thread = threading.Thread(target=load_maps, args=(state,), name="planner-load", daemon=True)
     thread.start()
     yield
