@@ -14,13 +14,12 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q --disable-pip-version-check -e '.[dev]'
 	touch $@
 
-# Until the planning service exists, `make run` is the main job as far as it goes: fetch the real maps,
-# route across Town03 (best route + alternatives) and render it to town03_route.png.
+# The planning service on 127.0.0.1:8000 (models/default, every fetched town; settings: PLANNER_* env vars,
+# see service/core/config.py). Try it: curl -s -X POST localhost:8000/plan -H 'Content-Type: application/json'
+# --data @examples/plan_request.json
 run: venv
 	$(BIN)/planner maps fetch
-	$(BIN)/planner route --map carla_Town03 --start=-76.3,-169.5,1.86 --goal 82.6,164.9 --alternatives 3
-	$(BIN)/planner render-map --map carla_Town03 --out town03_route.png \
-	    --route=-76.3,-169.5,1.86:82.6,164.9 --alternatives 3
+	$(BIN)/uvicorn service.main:app --host 127.0.0.1 --port 8000
 
 test: venv
 	$(BIN)/planner maps fetch

@@ -5,9 +5,10 @@ Start-up (``lifespan``), never at import:
    checks the ONNX file's sha256 and I/O spec against the manifest), the settings' limits against the
    model's, and that every map to serve is in the cache. Any failure refuses to start: one clear
    ``refusing to start: ...`` line on stderr and exit code 3 (``EXIT_REFUSED``);
-2. in a background thread: per map the lane graph, the router's landmarks and the lane index, then one
-   warm-up plan through the whole pipeline. Meanwhile ``/healthz`` answers 200 and ``/readyz`` 503 with
-   the progress; when everything is in, ``/readyz`` turns 200. A failure here also stops the process
+2. in a background thread: per map the lane graph, the router's landmarks, the lane index and the
+   feature packer's roadgraph samples, then one warm-up plan through the whole pipeline. Meanwhile
+   ``/healthz`` answers 200 and ``/readyz`` 503 with the progress; when every map is in, ``/readyz``
+   turns 200. A failure here also stops the process
    with exit code 3 (a half-loaded service must not look healthy).
 
 Nothing under ``service/`` imports torch.
@@ -96,6 +97,7 @@ def warm_up_plan(bundle, runtime) -> None:
 
 def load_maps(state: AppState) -> None:
     """Background start-up: maps, lane graphs, routers, lane indices, warm-up; then ready."""
+    from core.features import static_context
     from core.maps import load_map
     from service.planning.pipeline import MapBundle
 
@@ -106,10 +108,12 @@ def load_maps(state: AppState) -> None:
             t0 = time.perf_counter()
             road_map = load_map(map_id, Path(settings.map_cache) if settings.map_cache else None)
             road_map.validate()
-            state.maps[map_id] = MapBundle.build(road_map)
+            bundle = MapBundle.build(road_map)
+            static_context(road_map, state.runtime.feature_config.roadgraph_step_m)   # pack()'s per-map cache
+            state.status = f"warming up on {map_id}"
+            warm_up_plan(bundle, state.runtime)
+            state.maps[map_id] = bundle
             log.info("loaded %s in %.1f s", map_id, time.perf_counter() - t0)
-        state.status = "warming up"
-        warm_up_plan(state.maps[settings.maps[0]], state.runtime)
         state.ready = True
         state.status = "ready"
         log.info("ready: %d map(s), model %s %s", len(state.maps), state.runtime.name, state.runtime.version)
