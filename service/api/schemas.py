@@ -116,7 +116,9 @@ class PlanOptions(_Strict):
                              description="seconds; rounded to whole 1/15 s steps")
     seed: int = Field(0, ge=0, le=2**63 - 1, description="sampling noise seed: same seed, same candidates")
     route_index: int = Field(0, ge=0, lt=_S.max_alternatives, description="which route (0: the best)")
-    alternatives: int = Field(3, ge=1, le=_S.max_alternatives, description="routes to look for (best included)")
+    alternatives: int = Field(1, ge=1, le=_S.max_alternatives,
+                              description="routes to look for, the best included (1: the best only; each "
+                                          "alternative costs a penalty search of the lane graph, ~10-50 ms)")
     return_candidates: Literal["all", "valid", "selected"] | Annotated[int, Field(ge=1, le=_S.max_samples + 1)] = (
         Field("all", description="'all', 'valid', 'selected' or the top-k by rank"))
 

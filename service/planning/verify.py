@@ -29,7 +29,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from core.geometry import box_corners, boxes_overlap, project_to_polyline, wrap_angle
-from core.maps.lane_index import ON_OUTLINE_M, LaneIndex
+from core.maps.lane_index import ON_OUTLINE_M, LaneIndex, _distance_to_outline
 from core.metrics.checks import OFFROAD_TOLERANCE_M, ROUTE_TOLERANCE_M
 from core.scene import DT_S
 
@@ -113,8 +113,13 @@ class FastLaneQuery:
     """``LaneIndex.lane_flags`` (within a tolerance of the union of the lane polygons, and of a lane set),
     the same definition, faster for the many points of S candidates x T steps:
 
-    1. each point is tested against the polygon of the lane of its nearest centerline sample (matplotlib's
-       C point-in-path test; a point it puts inside, even on the outline, is within any tolerance >= 0);
+    0. discs: every centerline sample of the index carries the radius of the largest disc around it that
+       lies inside its lane's polygon (its distance to the outline, 0 if it lies outside); a point within
+       radius + tolerance of one of its ``DISC_NEIGHBOURS`` nearest samples is within the tolerance of that
+       lane. One vectorised k-NN query settles most points of a trajectory that stays on its lanes;
+    1. each point left is tested against the polygon of the lane of its nearest centerline sample
+       (matplotlib's C point-in-path test; a point it puts inside, even on the outline, is within any
+       tolerance >= 0);
     2. the points this does not settle are tested for being inside every lane whose centerline samples
        lie within the index's search radius (``LaneIndex``'s bound);
     3. the points still not settled are within the tolerance of a lane iff some piece of its outline is:
@@ -124,6 +129,7 @@ class FastLaneQuery:
     """
 
     OUTLINE_PIECE_M = 1.0
+    DISC_NEIGHBOURS = 4
 
     def __init__(self, index: LaneIndex):
         from matplotlib.path import Path as MplPath
@@ -147,6 +153,12 @@ class FastLaneQuery:
         self.seg_lane = np.concatenate(lane_all)
         self.seg_half_m = float(0.5 * np.linalg.norm(self.seg_b - self.seg_a, axis=1).max())
         self.seg_tree = cKDTree(0.5 * (self.seg_a + self.seg_b))
+        radius = np.zeros(len(index.xy))
+        for lid, rows in _groups(index.lane.astype(np.int64), np.arange(len(index.xy))):
+            pts = index.xy[rows]
+            inside = self.paths[lid].contains_points(pts)
+            radius[rows] = np.where(inside, _distance_to_outline(pts, lanes[lid].polygon), 0.0)
+        self.disc_radius_m = radius
 
     def _near_outline(self, pts: np.ndarray, tolerance_m: float) -> tuple[np.ndarray, np.ndarray]:
         """(point row, lane id) pairs, the point within ``tolerance_m`` of that lane's outline."""
@@ -189,9 +201,17 @@ class FastLaneQuery:
         radius = np.hypot(idx.max_half_width + tolerance_m, idx.step_m) + 0.5     # LaneIndex's bound
         rows = np.flatnonzero(finite)
         reachable = np.zeros(n, dtype=bool)
+        if len(rows):                                                   # 0. discs around the samples
+            dist, near = idx.tree.query(pts[rows], k=self.DISC_NEIGHBOURS)
+            reachable[rows] = dist[:, 0] <= radius      # beyond it no lane is within the tolerance
+            hit = dist <= self.disc_radius_m[near] + tolerance_m                 # (n, k)
+            on_road[rows] = hit.any(axis=1)
+            if wanted:
+                in_wanted = np.isin(idx.lane[near], np.fromiter(wanted, dtype=np.int64, count=len(wanted)))
+                in_set[rows] = (hit & in_wanted).any(axis=1)
+            rows = unsettled(rows[reachable[rows]])
+            nearest = near[np.searchsorted(np.flatnonzero(finite), rows), 0] if len(rows) else rows
         if len(rows):                                                   # 1. the nearest sample's lane
-            dist, nearest = idx.tree.query(pts[rows])
-            reachable[rows] = dist <= radius            # beyond it no lane is within the tolerance
             for lid, r in _groups(idx.lane[nearest], rows):
                 inside = r[self.paths[lid].contains_points(pts[r])]
                 mark(inside, np.full(len(inside), lid))
