@@ -113,6 +113,7 @@ class FastLaneQuery:
     """``LaneIndex.lane_flags`` (within a tolerance of the union of the lane polygons, and of a lane set),
     the same definition, faster for the many points of S candidates x T steps:
 
+    -1. a grid over the map whose cells are settled in advance by the discs of step 0 (a lookup);
     0. discs: every centerline sample of the index carries the radius of the largest disc around it that
        lies inside its lane's polygon (its distance to the outline, 0 if it lies outside); a point within
        radius + tolerance of one of its ``DISC_NEIGHBOURS`` nearest samples is within the tolerance of that
@@ -130,6 +131,8 @@ class FastLaneQuery:
 
     OUTLINE_PIECE_M = 1.0
     DISC_NEIGHBOURS = 4
+    CELL_M = 0.5
+    CELL_TOLERANCE_M = OFFROAD_TOLERANCE_M
 
     def __init__(self, index: LaneIndex):
         from matplotlib.path import Path as MplPath
@@ -159,6 +162,41 @@ class FastLaneQuery:
             inside = self.paths[lid].contains_points(pts)
             radius[rows] = np.where(inside, _distance_to_outline(pts, lanes[lid].polygon), 0.0)
         self.disc_radius_m = radius
+        self._build_cells()
+
+    def _build_cells(self) -> None:
+        """A grid of ``CELL_M`` cells over the map: a cell gets the (dense) index of a lane when every
+        point of the cell is within ``CELL_TOLERANCE_M`` of that lane by the disc rule (its centre's
+        distance to a sample + half the cell diagonal <= the sample's disc radius + the tolerance),
+        else -1. Looking a point's cell up costs a division and a gather."""
+        idx, c = self.index, self.CELL_M
+        x0, y0, x1, y1 = idx.road_map.extent
+        self.cell_origin = np.array([x0 - 1.0, y0 - 1.0])
+        nx, ny = int(np.ceil((x1 - x0 + 2.0) / c)), int(np.ceil((y1 - y0 + 2.0) / c))
+        self.lane_ids_sorted = np.array(sorted(self.paths), dtype=np.int64)
+        dense = np.searchsorted(self.lane_ids_sorted, idx.lane.astype(np.int64))       # per sample
+        cells = np.full(nx * ny, -1, dtype=np.int32)
+        reach = float(self.disc_radius_m.max()) + self.CELL_TOLERANCE_M
+        gx, gy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+        centres = self.cell_origin + (np.stack([gx.ravel(), gy.ravel()], axis=1) + 0.5) * c
+        dist, near = idx.tree.query(centres, k=self.DISC_NEIGHBOURS, distance_upper_bound=reach)
+        ok = np.isfinite(dist)
+        safe = np.where(ok, near, 0)
+        margin = np.where(ok, self.disc_radius_m[safe] + self.CELL_TOLERANCE_M - dist - 0.5 * np.sqrt(2) * c - 1e-9,
+                          -np.inf)
+        best = np.argmax(margin, axis=1)
+        rows = np.arange(len(centres))
+        good = margin[rows, best] >= 0
+        cells[good] = dense[safe[rows, best]][good]
+        self.cells = cells.reshape(nx, ny)
+
+    def _cell_lanes(self, pts: np.ndarray) -> np.ndarray:
+        """(N,) dense lane index settling each point's cell, -1 where none (or outside the grid)."""
+        ij = np.floor((pts - self.cell_origin) / self.CELL_M).astype(np.int64)
+        inside = (ij[:, 0] >= 0) & (ij[:, 0] < self.cells.shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < self.cells.shape[1])
+        out = np.full(len(pts), -1, dtype=np.int64)
+        out[inside] = self.cells[ij[inside, 0], ij[inside, 1]]
+        return out
 
     def _near_outline(self, pts: np.ndarray, tolerance_m: float) -> tuple[np.ndarray, np.ndarray]:
         """(point row, lane id) pairs, the point within ``tolerance_m`` of that lane's outline."""
@@ -201,16 +239,31 @@ class FastLaneQuery:
         radius = np.hypot(idx.max_half_width + tolerance_m, idx.step_m) + 0.5     # LaneIndex's bound
         rows = np.flatnonzero(finite)
         reachable = np.zeros(n, dtype=bool)
+        if len(rows) and tolerance_m >= self.CELL_TOLERANCE_M:          # -1. the grid of settled cells
+            dense = self._cell_lanes(pts[rows])
+            settled = dense >= 0
+            on_road[rows[settled]] = True
+            if wanted:
+                wanted_dense = np.zeros(len(self.lane_ids_sorted) + 1, dtype=bool)
+                w = np.fromiter(wanted, dtype=np.int64, count=len(wanted))
+                pos = np.searchsorted(self.lane_ids_sorted, w)
+                known = pos < len(self.lane_ids_sorted)
+                known[known] = self.lane_ids_sorted[pos[known]] == w[known]
+                wanted_dense[pos[known]] = True
+                in_set[rows[settled]] = wanted_dense[dense[settled]]
+            reachable[rows[settled]] = True
+            rows = unsettled(rows)
         if len(rows):                                                   # 0. discs around the samples
-            dist, near = idx.tree.query(pts[rows], k=self.DISC_NEIGHBOURS)
-            reachable[rows] = dist[:, 0] <= radius      # beyond it no lane is within the tolerance
+            queried = rows
+            dist, near = idx.tree.query(pts[queried], k=self.DISC_NEIGHBOURS)
+            reachable[queried] = dist[:, 0] <= radius   # beyond it no lane is within the tolerance
             hit = dist <= self.disc_radius_m[near] + tolerance_m                 # (n, k)
-            on_road[rows] = hit.any(axis=1)
+            on_road[queried] |= hit.any(axis=1)
             if wanted:
                 in_wanted = np.isin(idx.lane[near], np.fromiter(wanted, dtype=np.int64, count=len(wanted)))
-                in_set[rows] = (hit & in_wanted).any(axis=1)
-            rows = unsettled(rows[reachable[rows]])
-            nearest = near[np.searchsorted(np.flatnonzero(finite), rows), 0] if len(rows) else rows
+                in_set[queried] |= (hit & in_wanted).any(axis=1)
+            rows = unsettled(queried[reachable[queried]])
+            nearest = near[np.searchsorted(queried, rows), 0] if len(rows) else rows
         if len(rows):                                                   # 1. the nearest sample's lane
             for lid, r in _groups(idx.lane[nearest], rows):
                 inside = r[self.paths[lid].contains_points(pts[r])]
