@@ -25,6 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import onnx
 import onnx.numpy_helper
 import torch
@@ -149,7 +150,7 @@ STEP_OUT = ("new_pose", "new_state", "action", "log_prob", "logits", "means", "l
 @dataclass(frozen=True)
 class ExportedGraphs:
     prepare: onnx.ModelProto
-    step: onnx.ModelProto
+    step: onnx.ModelProto | None    # the traced step graph (step="traced" only)
     model: onnx.ModelProto          # prepare + Loop(step): the whole rollout
 
 
@@ -212,8 +213,11 @@ def example_inputs(policy: Policy, features: FeatureConfig, num_samples: int = 2
     }
 
 
-def export_graphs(policy: Policy, features: FeatureConfig) -> ExportedGraphs:
-    """The prepare and step graphs (traced from the model's own code) and the combined rollout model."""
+def export_graphs(policy: Policy, features: FeatureConfig, step: str = "fused") -> ExportedGraphs:
+    """The prepare graph (traced from the model's own code by torch.export) and the rollout model: prepare +
+    ``Loop`` over the step. ``step="fused"`` (shipped): the step written as ONNX nodes with its constants
+    folded (``export.fused_step``); ``"traced"``: the step traced by torch.export (``StepGraph``; ~2x the
+    nodes, kept for bench/export.py's comparison and as a cross-check)."""
     policy = policy.eval().float()
     x = example_inputs(policy, features)
     static_names, dynamic_names = _cache_names(policy)
@@ -223,7 +227,10 @@ def export_graphs(policy: Policy, features: FeatureConfig) -> ExportedGraphs:
     t_dim = torch.export.Dim("T", min=1, max=MAX_HORIZON_STEPS)
     prep_shapes = {n: ({0: t_dim} if n in STEP_INPUTS else None) for n in (*PACKED_INPUTS, *STEP_INPUTS)}
     prepare = _to_onnx(prep_module, prep_args, [*PACKED_INPUTS, *STEP_INPUTS], prepare_out, prep_shapes)
-
+    if step == "fused":
+        return ExportedGraphs(prepare, None, fused_loop_model(prepare, policy, static_names, dynamic_names))
+    if step != "traced":
+        raise ValueError(f"step must be 'fused' or 'traced', got {step!r}")
     with torch.no_grad():
         prep_vals = dict(zip(prepare_out, prep_module(*prep_args), strict=True))
     s = x["gumbel"].shape[0]
@@ -234,9 +241,123 @@ def export_graphs(policy: Policy, features: FeatureConfig) -> ExportedGraphs:
     s_dim = torch.export.Dim("S", min=1, max=MAX_SAMPLES)
     step_shapes = {"pose": {0: s_dim}, "motion": {0: s_dim}, "state": {0: s_dim}, "size": None,
                    "gumbel": {0: s_dim}, "normal": {0: s_dim}, "caches": tuple(None for _ in step_caches)}
-    step = _to_onnx(StepGraph(policy), step_args, [*STEP_IN, *static_names, *dynamic_names], list(STEP_OUT),
-                    step_shapes)
-    return ExportedGraphs(prepare, step, loop_model(prepare, step, static_names, dynamic_names))
+    step_model = _to_onnx(StepGraph(policy), step_args, [*STEP_IN, *static_names, *dynamic_names],
+                          list(STEP_OUT), step_shapes)
+    return ExportedGraphs(prepare, step_model, loop_model(prepare, step_model, static_names, dynamic_names))
+
+
+def _model_io(prepare: onnx.ModelProto, k: int) -> tuple[list, list]:
+    """The rollout model's declared inputs (prepare's, with T named, + the noise) and outputs."""
+    f32 = TensorProto.FLOAT
+    inputs = []
+    for vi in prepare.graph.input:
+        vi = onnx.ValueInfoProto.FromString(vi.SerializeToString())
+        if vi.name in STEP_INPUTS:
+            vi.type.tensor_type.shape.dim[0].dim_param = "T"
+        inputs.append(vi)
+    inputs += [helper.make_tensor_value_info("gumbel", f32, ["S", "T", k]),
+               helper.make_tensor_value_info("normal", f32, ["S", "T", 3])]
+    outputs = [helper.make_tensor_value_info("poses", f32, ["S", "T+1", 3]),
+               helper.make_tensor_value_info("actions", f32, ["S", "T", 3]),
+               helper.make_tensor_value_info("log_probs", f32, ["S", "T"]),
+               helper.make_tensor_value_info("logits", f32, ["S", "T", k]),
+               helper.make_tensor_value_info("means", f32, ["S", "T", k, 3]),
+               helper.make_tensor_value_info("log_scales", f32, ["S", "T", k, 3])]
+    return inputs, outputs
+
+
+def fused_loop_model(prepare: onnx.ModelProto, policy: Policy, static_names: list[str],
+                     dynamic_names: list[str]) -> onnx.ModelProto:
+    """prepare + per-request constants (ego bias, reordered/transposed keys, noise per step) + ``Loop`` over
+    ``fused_step.step_nodes``: ``MODEL_INPUTS`` -> ``MODEL_OUTPUTS``. Carried: pose (S, 1, 3), motion (S, 3), GRU
+    state (S, Hd); scanned: pose, action, log_prob and the GMM."""
+    from export.fused_step import Builder, cache_nodes, ego_bias_nodes, step_nodes
+
+    enc = policy.encoder
+    k = policy.cfg.num_components
+    hd = policy.cfg.gru_hidden
+    outer = Builder("pre/")
+    blocks = {}
+    names = iter([*static_names, *dynamic_names])
+    for i, g in enumerate(enc.block_groups):
+        if g in STATIC_GROUPS:
+            blocks[i] = (next(names), next(names))
+    for i, g in enumerate(enc.block_groups):
+        if g not in STATIC_GROUPS:
+            blocks[i] = (next(names), next(names))
+    caches = cache_nodes(outer, policy, blocks)
+    ego_bias = ego_bias_nodes(outer, policy, "size")
+    gumbel_t = outer.op("Unsqueeze", [outer.op("Transpose", ["gumbel"], perm=[1, 0, 2]),
+                                      outer.const([3], "ax", np.int64)])                    # (T, S, K, 1)
+    normal_t = outer.op("Unsqueeze", [outer.op("Transpose", ["normal"], perm=[1, 0, 2]),
+                                      outer.const([2], "ax", np.int64)])                    # (T, S, 1, 3)
+    shape = outer.op("Shape", ["normal"])
+    n_samples = outer.op("Gather", [shape, outer.const([0], "i", np.int64)], axis=0)
+    horizon = outer.op("Squeeze", [outer.op("Gather", [shape, outer.const([1], "i", np.int64)], axis=0)])
+    s13 = outer.op("Concat", [n_samples, outer.const([1, 3], "i", np.int64)], axis=0)
+    pose_init = outer.op("Expand", [outer.op("Unsqueeze", ["pose0", outer.const([0], "ax", np.int64)]), s13])
+    motion_init = outer.op("Expand", ["motion0", outer.op("Concat", [n_samples, outer.const([3], "i", np.int64)],
+                                                         axis=0)])
+    state_init = outer.op("Expand", ["state0", outer.op("Concat", [n_samples, outer.const([hd], "i", np.int64)],
+                                                       axis=0)])
+
+    body = Builder("step/")
+    step_caches = {}
+    for i, g in enumerate(enc.block_groups):
+        keys_t, values = caches[i]
+        if g in STATIC_GROUPS:
+            step_caches[i] = (keys_t, values)
+        else:
+            step_caches[i] = (body.op("Gather", [keys_t, "iter"], axis=0), body.op("Gather", [values, "iter"], axis=0))
+    gumbel = body.op("Gather", [gumbel_t, "iter"], axis=0)
+    normal = body.op("Gather", [normal_t, "iter"], axis=0)
+    out = step_nodes(body, policy, "pose_in", "motion_in", "state_in", ego_bias, gumbel, normal, step_caches)
+    # body outputs name the producing values directly; a value both carried and scanned (the pose) or a body
+    # input (cond) needs one Identity
+    body.nodes.append(helper.make_node("Identity", ["cond_in"], ["cond_out"]))
+    body.nodes.append(helper.make_node("Identity", [out["new_pose"]], ["scan_new_pose"]))
+    carried = {"cond_out": "cond_out", "pose_out": out["new_pose"], "motion_out": out["new_motion"],
+               "state_out": out["new_state"]}
+    scanned = {"scan_new_pose": "scan_new_pose", **{f"scan_{n}": out[n] for n in ("action", "log_prob", "logits",
+                                                                                    "means", "log_scales")}}
+    f32 = TensorProto.FLOAT
+    body_graph = helper.make_graph(
+        body.nodes, "rollout_step",
+        [helper.make_tensor_value_info("iter", TensorProto.INT64, []),
+         helper.make_tensor_value_info("cond_in", TensorProto.BOOL, []),
+         *(helper.make_tensor_value_info(n, f32, None) for n in ("pose_in", "motion_in", "state_in"))],
+        [helper.make_tensor_value_info("cond_out", TensorProto.BOOL, []),
+         *(helper.make_tensor_value_info(n, f32, None) for n in (*list(carried.values())[1:], *scanned.values()))],
+        initializer=body.inits)
+
+    post = Builder("post/")
+    true = post.const(True, "true", np.bool_)
+    loop_out = post.op("Loop", [horizon, true, pose_init, motion_init, state_init], "loop", n_out=9, body=body_graph)
+    poses_tsl, actions_tsl, lp_ts1, logits_tsk1, means_tsk, ls_tsk = loop_out[3:]
+    all_poses = post.op("Concat", [post.op("Unsqueeze", [pose_init, post.const([0], "ax", np.int64)]), poses_tsl],
+                        axis=0)                                                             # (T+1, S, 1, 3)
+
+    def to_sample_major(x: str, squeeze: int | None, out_name: str, rank: int = 4) -> None:
+        perm = [1, 0, *range(2, rank)]
+        t = post.op("Transpose", [x], perm=perm)
+        if squeeze is None:
+            post.nodes.append(helper.make_node("Identity", [t], [out_name]))
+        else:
+            post.nodes.append(helper.make_node("Squeeze", [t, post.const([squeeze], "ax", np.int64)], [out_name]))
+
+    to_sample_major(all_poses, 2, "poses")
+    to_sample_major(actions_tsl, 2, "actions")
+    to_sample_major(lp_ts1, 2, "log_probs", rank=3)
+    to_sample_major(logits_tsk1, 3, "logits")
+    to_sample_major(means_tsk, None, "means")
+    to_sample_major(ls_tsk, None, "log_scales")
+
+    inputs, outputs = _model_io(prepare, k)
+    graph = helper.make_graph([*prepare.graph.node, *outer.nodes, *post.nodes], "policy_rollout", inputs, outputs,
+                              initializer=[*prepare.graph.initializer, *outer.inits, *post.inits])
+    model = helper.make_model(graph, opset_imports=list(prepare.opset_import), producer_name="mgail-planner-export")
+    model.ir_version = prepare.ir_version
+    return model
 
 
 def loop_model(prepare: onnx.ModelProto, step: onnx.ModelProto, static_names: list[str],
