@@ -97,9 +97,10 @@ def test_map_that_fails_to_load_stops_the_process(tmp_path):
 @pytest.mark.maps
 def test_healthz_answers_while_loading():
     srv = Server({}, maps="carla_Town03")
+    body = json.loads((ROOT / "examples" / "plan_request.json").read_text())
+    statuses, plans_refused = [], 0
     try:
         with httpx.Client(timeout=5.0) as client:
-            statuses = []
             for _ in range(600):
                 try:
                     h = client.get(srv.url + "/healthz")
@@ -108,16 +109,17 @@ def test_healthz_answers_while_loading():
                     time.sleep(0.05)
                     continue
                 statuses.append((h.status_code, r.status_code))
-                if r.status_code == 503:
-                    body = r.json()["error"]
-                    assert body["code"] == "not_ready"
-                    assert "loading" in body["message"] or "warming" in body["message"]
-                    # endpoints that need the maps say so instead of failing
-                    p = client.post(srv.url + "/plan", json=json.loads((ROOT / "examples" / "plan_request.json")
-                                                                        .read_text()))
-                    assert p.status_code == 503 and p.json()["error"]["code"] == "not_ready"
                 if r.status_code == 200:
                     break
-        assert (200, 503) in statuses and statuses[-1] == (200, 200)
+                err = r.json()["error"]
+                assert err["code"] == "not_ready"
+                assert "loading" in err["message"] or "warming" in err["message"]
+                # endpoints that need the maps say so instead of failing (when /readyz is still 503 after
+                # the answer, the plan was asked before the service was ready)
+                p = client.post(srv.url + "/plan", json=body)
+                if client.get(srv.url + "/readyz").status_code == 503:
+                    assert p.status_code == 503 and p.json()["error"]["code"] == "not_ready"
+                    plans_refused += 1
+        assert (200, 503) in statuses and statuses[-1] == (200, 200) and plans_refused >= 1
     finally:
         srv.stop()
