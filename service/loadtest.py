@@ -28,6 +28,7 @@ import datetime as dt
 import itertools
 import json
 import math
+import os
 import time
 from collections import Counter
 from collections.abc import Sequence
@@ -83,6 +84,7 @@ class LoadResult:
     wall_s: float = 0.0                  # start to the last answer
     rate_hz: float | None = None
     concurrency: int = 1
+    host_loadavg_1m: tuple[float, float] = (math.nan, math.nan)     # this host's, at the start and the end
 
 
 # ---------------------------------------------------------------------------------------------- snapshots
@@ -209,6 +211,12 @@ def snapshot_quality(summary: dict, snap: Snapshot, index) -> dict[str, float | 
         return row
     row.update(expert_errors(sel["t_s"], np.stack([sel["x"], sel["y"]], axis=-1), snap.segment))
     row.update({f"replay_{k}": v for k, v in replay_checks(sel["t_s"], sel, snap.segment, index).items()})
+    # the same replay of the logged expert over the same times: what the log itself scores (its collisions with
+    # logged traffic, its off-road corners), the reference the plan's numbers are read against
+    a, e = snap.segment.agents, snap.segment.ego_index
+    steps = np.clip(CURRENT_STEP + np.rint(sel["t_s"] / DT_S).astype(np.int64), 0, a.num_steps - 1)
+    logged = {"x": a.x[e, steps], "y": a.y[e, steps], "heading": a.heading[e, steps]}
+    row.update({f"expert_replay_{k}": v for k, v in replay_checks(sel["t_s"], logged, snap.segment, index).items()})
     return row
 
 
@@ -241,6 +249,7 @@ async def _run_load(base_url: str, snapshots: Sequence[Snapshot], concurrency: i
     samples: list[Sample] = []
     async with httpx.AsyncClient(timeout=timeout_s, limits=limits) as client:
         model = await _model_info(client, base_url)
+        load_before = os.getloadavg()[0]
         t_ref = time.perf_counter()
 
         if rate_hz is None:                         # closed loop: `concurrency` clients back to back
@@ -267,7 +276,8 @@ async def _run_load(base_url: str, snapshots: Sequence[Snapshot], concurrency: i
             await asyncio.gather(*tasks)
         wall_s = time.perf_counter() - t_ref
     samples.sort(key=lambda s: s.t_s)
-    return LoadResult(base_url, model, samples, duration_s, wall_s, rate_hz, concurrency)
+    return LoadResult(base_url, model, samples, duration_s, wall_s, rate_hz, concurrency,
+                      (load_before, os.getloadavg()[0]))
 
 
 async def _model_info(client, base_url: str) -> dict:
@@ -328,6 +338,8 @@ def load_summary(res: LoadResult) -> dict[str, Any]:
         "latency_all_ms": latency_stats([s.latency_ms for s in res.samples]),
         "errors": dict(sorted(errors.items())),
         "server_timing_ms": {k: float(np.mean(v)) for k, v in stages.items()},
+        "host_cpus": os.cpu_count(),
+        "host_loadavg_1m": list(res.host_loadavg_1m),
     }
 
 
@@ -423,6 +435,8 @@ QUALITY_ROWS = (
     ("fallback", "fallback (%)"), ("diversity_final_m", "diversity: mean pairwise final distance (m)"),
     ("replay_collision", "selected plan collides, logged scene (%)"),
     ("replay_offroad", "selected plan off-road, logged scene (%)"),
+    ("expert_replay_collision", "reference: logged expert collides, same steps (%)"),
+    ("expert_replay_offroad", "reference: logged expert off-road, same steps (%)"),
 )
 
 
@@ -475,6 +489,9 @@ def render_markdown(report: dict) -> str:
         row(f"latency p{p} (ms)", [_fmt(ld["latency_ms"][f"p{p}"]) for ld in loads])
     row("latency mean / max (ms)", [f"{_fmt(ld['latency_ms']['mean'])} / {_fmt(ld['latency_ms']['max'])}"
                                     for ld in loads])
+    row("client host: CPUs, 1-min load average at start / end",
+        [f"{ld['host_cpus']}, {_fmt(ld['host_loadavg_1m'][0], 2)} / {_fmt(ld['host_loadavg_1m'][1], 2)}"
+         for ld in loads])
     row("errors by status", [", ".join(f"{k}: {v}" for k, v in ld["errors"].items()) or "none" for ld in loads])
     stages = sorted({k for ld in loads for k in ld["server_timing_ms"]})
     for st in stages:

@@ -260,6 +260,10 @@ def test_cli_against_a_real_server_and_a_404_path(server, dataset, tmp_path):
     assert row["diversity_final_m"] == (pytest.approx(want) if want is not None else None)
     plan = {key: np.asarray(sel[key]) for key in ("x", "y", "heading")}
     assert row["replay_collision"] == _shapely_collision(t, plan, seg)
+    e, steps = seg.ego_index, CURRENT_STEP + np.rint(t / DT_S).astype(int)
+    logged = {"x": seg.agents.x[e, steps], "y": seg.agents.y[e, steps], "heading": seg.agents.heading[e, steps]}
+    assert row["expert_replay_collision"] == _shapely_collision(t, logged, seg)
+    assert good["load"]["host_cpus"] == os.cpu_count() and len(good["load"]["host_loadavg_1m"]) == 2
 
     # pooled = the mean of the per-snapshot rows
     ades = [r["ade_3s"] for r in good["per_snapshot"] if r["ade_3s"] is not None]
