@@ -168,9 +168,13 @@ def expert_errors(t_s: np.ndarray, xy: np.ndarray, segment: Segment,
 
 def replay_checks(t_s: np.ndarray, traj: dict[str, np.ndarray], segment: Segment, index) -> dict[str, bool]:
     """Collision and off-road of a plan in the logged scene: the AV's box (its logged size) along the plan
-    against every other agent's logged box at the same step (``core.metrics.checks.collision_steps``) and
-    against the drivable surface (``offroad_steps`` with ``index``, a ``LaneIndex`` of the segment's map)."""
-    from core.metrics.checks import collision_steps, offroad_steps
+    against every other agent's logged box at the same step (``core.metrics.checks.ego_overlaps``) and
+    against the drivable surface (``offroad_steps`` with ``index``, a ``LaneIndex`` of the segment's map).
+
+    The logged agents do not react to the plan, so a plan slower than the expert may be hit from behind by
+    a follower that was following the logged AV: ``collision_front`` counts only first contacts with an
+    agent whose centre is ahead of the AV's (positive along its heading), the plan driving into someone."""
+    from core.metrics.checks import ego_overlaps, offroad_steps
 
     t_s = np.asarray(t_s, dtype=np.float64)
     future = t_s > _TIME_EPS_S
@@ -184,7 +188,14 @@ def replay_checks(t_s: np.ndarray, traj: dict[str, np.ndarray], segment: Segment
     others = np.arange(a.num_agents) != e
     other_boxes = a.boxes()[others][:, steps]                                                  # (A, T, 5)
     other_valid = a.valid[others][:, steps]
-    return {"collision": bool(collision_steps(ego, other_boxes, other_valid).any()),
+    hits = ego_overlaps(ego, other_boxes, other_valid)                                         # (A, T)
+    front = False
+    if hits.any():
+        t_first = int(np.flatnonzero(hits.any(axis=0))[0])
+        rel = other_boxes[hits[:, t_first], t_first, :2] - ego[t_first, :2]                   # (hit, 2)
+        h = ego[t_first, 4]
+        front = bool(np.any(rel[:, 0] * np.cos(h) + rel[:, 1] * np.sin(h) > 0.0))
+    return {"collision": bool(hits.any()), "collision_front": front,
             "offroad": bool(offroad_steps(ego, index).any())}
 
 
@@ -434,8 +445,10 @@ QUALITY_ROWS = (
     ("valid_fraction", "valid candidates (%)"), ("selected_valid", "selected plan valid (%)"),
     ("fallback", "fallback (%)"), ("diversity_final_m", "diversity: mean pairwise final distance (m)"),
     ("replay_collision", "selected plan collides, logged scene (%)"),
+    ("replay_collision_front", "selected plan runs into an agent ahead, logged scene (%)"),
     ("replay_offroad", "selected plan off-road, logged scene (%)"),
     ("expert_replay_collision", "reference: logged expert collides, same steps (%)"),
+    ("expert_replay_collision_front", "reference: logged expert runs into an agent ahead (%)"),
     ("expert_replay_offroad", "reference: logged expert off-road, same steps (%)"),
 )
 
@@ -517,7 +530,9 @@ def render_markdown(report: dict) -> str:
         "answers / wall time. ADE/FDE @ H: the selected plan against the logged expert over (0, H] / at H. "
         "Valid candidates: the service's own verdict (num_valid / num_samples), against constant-velocity "
         "futures of the other agents. Replay: the selected plan in the logged scene, every other agent on its "
-        "log (core.metrics.checks: oriented-box overlap; a box corner > 0.5 m off the lanes). Diversity: mean "
+        "log (core.metrics.checks: oriented-box overlap; a box corner > 0.5 m off the lanes); the logged agents "
+        "do not react to the plan, so a plan slower than the expert can be hit from behind by a follower of the "
+        "logged AV: 'ahead' counts first contacts with an agent whose centre is ahead of the AV. Diversity: mean "
         "distance between the final points of all pairs of sampled candidates. Expert = scripted driver on "
         "CARLA towns.",
         "",

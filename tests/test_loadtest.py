@@ -189,6 +189,13 @@ def test_replay_checks_against_shapely(snapshots):
             assert got["collision"]
         if dx:
             assert got["offroad"]          # 40 m sideways of the expert's lane: both references say off-road
+    # 2 m behind another agent's logged path it is ahead of the AV at first contact; 2 m in front of it, behind
+    t, plan = _plan_from_rows(seg, other)
+    for shift_m, ahead in ((-2.0, True), (2.0, False)):
+        moved = {**plan, "x": plan["x"] + shift_m * np.cos(plan["heading"]),
+                 "y": plan["y"] + shift_m * np.sin(plan["heading"])}
+        got = lt.replay_checks(t, moved, seg, index)
+        assert got["collision"] and got["collision_front"] == ahead
 
 
 def test_transport_errors_are_counted(snapshots):
