@@ -159,7 +159,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.include_router(r)
     # add_middleware wraps: the last added runs first. Metrics see every request, 413/415 included.
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
-    app.add_middleware(MetricsMiddleware, metrics=state.metrics)
+    app.add_middleware(MetricsMiddleware, metrics=state.metrics,
+                       known_paths=frozenset(getattr(r, "path", "") for r in app.routes))
     return app
 
 

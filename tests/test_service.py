@@ -484,6 +484,7 @@ def test_metrics_count_requests(client, body):
     b2, _ = _wall_in_front(body)
     assert client.post("/plan", json=b2).json()["fallback"]
     client.post("/plan", content=b"nope", headers={"content-type": "application/json"})
+    client.post("/plan", content=b"nope", headers={"content-type": "text/plain"})        # refused before routing
     after = client.get("/metrics")
     assert after.headers["content-type"].startswith("text/plain")
     text = after.text
@@ -491,6 +492,7 @@ def test_metrics_count_requests(client, body):
     assert n(text, endpoint="/plan", method="POST", status="200") == n(before, endpoint="/plan", method="POST",
                                                                         status="200") + 2
     assert n(text, endpoint="/plan", method="POST", status="400") >= 1
+    assert n(text, endpoint="/plan", method="POST", status="415") >= 1
     assert sample(text, "planner_http_request_duration_seconds_count", endpoint="/plan") >= 2
     assert sample(text, "planner_plan_stage_seconds_count", stage="rollout") >= 2
     assert sample(text, "planner_plan_stage_seconds_count", stage="verify") >= 2

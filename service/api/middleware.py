@@ -87,11 +87,12 @@ class BodyLimitMiddleware:
 
 class MetricsMiddleware:
     """Counts requests and times them per endpoint (the route's path template, so ids in paths do not
-    explode the label set; unmatched paths are 'other')."""
+    explode the label set; unknown paths are 'other')."""
 
-    def __init__(self, app: ASGIApp, metrics):
+    def __init__(self, app: ASGIApp, metrics, known_paths: frozenset[str] = frozenset()):
         self.app = app
         self.metrics = metrics
+        self.known_paths = known_paths        # requests refused before routing (413, 415) keep their path
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -110,7 +111,7 @@ class MetricsMiddleware:
             await self.app(scope, receive, tracking_send)
         finally:
             route = scope.get("route")
-            endpoint = getattr(route, "path", None) or "other"
+            endpoint = getattr(route, "path", None) or (scope["path"] if scope["path"] in self.known_paths else "other")
             method = scope["method"]
             self.metrics.requests.labels(endpoint, method, str(status)).inc()
             self.metrics.latency.labels(endpoint, method).observe(time.perf_counter() - t0)
