@@ -155,12 +155,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                      plan_slots=threading.BoundedSemaphore(settings.max_concurrent_plans))
     app.state.planner = state
     errors.install(app)
-    for r in (plan.router, route.router, maps.router, model.router, health.router, metrics.router):
+    routers = (plan.router, route.router, maps.router, model.router, health.router, metrics.router)
+    for r in routers:
         app.include_router(r)
+    known_paths = frozenset(getattr(x, "path", "") for r in routers for x in r.routes)
     # add_middleware wraps: the last added runs first. Metrics see every request, 413/415 included.
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
-    app.add_middleware(MetricsMiddleware, metrics=state.metrics,
-                       known_paths=frozenset(getattr(r, "path", "") for r in app.routes))
+    app.add_middleware(MetricsMiddleware, metrics=state.metrics, known_paths=known_paths)
     return app
 
 
