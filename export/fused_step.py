@@ -91,9 +91,10 @@ def frame_weight(num_dirs: int = 2) -> np.ndarray:
 def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, ego_bias: str, gumbel: str,
                normal: str, caches: dict[int, tuple[str, str]]) -> dict[str, str]:
     """Emit one step. pose (S, 1, 3), motion (S, 3); state (S, Hd); ego_bias (1, hidden) from ``ego_bias_nodes``;
-    gumbel (S, K, 1); normal (S, 1, 3); caches[block] = (keys^T (H, c, 1 + n) with key columns
-    [W_k h, bias, psi], values (H, 1 + n, dh + P)). Returns names of new_pose, action (S, 1, 3), new_motion
-    (S, 3), new_state (S, Hd), log_prob (S, 1), logits (S, K, 1), means, log_scales (S, K, 3)."""
+    gumbel (S, K, 1); normal (S, 1, 3); caches[block] = (keys^T (H, c, 1 + n) with key columns [W_k h, bias,
+    psi], values (H, 1 + n, dh + P + 1)), both from ``cache_nodes``. Returns names of new_pose, action
+    (S, 1, 3), new_motion (S, 3), new_state (S, Hd), log_prob (S, 1), logits (S, K, 1), means, log_scales
+    (S, K, 3)."""
     enc, cfg = policy.encoder, policy.encoder.cfg
     if cfg.ego_motion != "full":
         raise ValueError("only the policy's encoder (ego_motion='full') is exported")
@@ -131,10 +132,11 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
         eye_q = np.zeros((dh + 1 + nf, dh + 2 + nf))
         eye_q[: dh + 1, : dh + 1] = np.eye(dh + 1)
         mq = b.op("Add", [b.op("Pad", [m, b.const([0, dh + 1, dh + 1, 0, 0, 0], "pad", np.int64)]), b.const(eye_q)])
-        eye_o = np.zeros((dh + nf + 1, dh + nf))
+        eye_o = np.zeros((dh + nf + 2, dh + nf + 1))                             # diag(I_dh, M^T, 1)
         eye_o[:dh, :dh] = np.eye(dh)
+        eye_o[-1, -1] = 1.0
         mt = b.op("Transpose", [m], perm=[0, 2, 1])
-        mo = b.op("Add", [b.op("Pad", [mt, b.const([0, dh, dh, 0, 0, 0], "pad", np.int64)]), b.const(eye_o)])
+        mo = b.op("Add", [b.op("Pad", [mt, b.const([0, dh, dh, 0, 1, 1], "pad", np.int64)]), b.const(eye_o)])
         ext[nd] = (mq, mo)
 
     # -- cross-attention blocks
@@ -151,19 +153,25 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
             wqf += [wh, np.zeros((d, 1)), wh @ gk[h]]
             bqf += [bh, np.ones(1), bh @ gk[h]]
         wo = _np(blk.wo.weight)                                                  # (D, H*dh)
-        wof = np.concatenate([np.concatenate([wo[:, h * dh:(h + 1) * dh].T, (wo[:, h * dh:(h + 1) * dh] @ gv[h]).T])
-                              for h in range(nh)])                               # (H*(dh+F), D)
+        # per head [W_o,h^T; (W_o,h W_v G_h)^T; b_o / H]: the last row meets the values' constant-1 column
+        # (sum of attention weights = 1), so the Gemm adds the bias and the residual z in one node
+        bo = _np(blk.wo.bias)
+        wof = np.concatenate([np.concatenate([wo[:, h * dh:(h + 1) * dh].T, (wo[:, h * dh:(h + 1) * dh] @ gv[h]).T,
+                                              bo[None] / nh]) for h in range(nh)])  # (H*(dh+F+1), D)
         mq, mo = ext[grp.num_dirs]
         keys_t, values = caches[i]
         c = dh + 2 + nf
         qf = b.gemm(b.layer_norm(z, blk.q_norm, f"qn{i}"), np.concatenate(wqf, 1), np.concatenate(bqf), f"q{i}")
         qe = b.op("MatMul", [b.op("Reshape", [qf, b.shape(-1, nl * nh, dh + 1 + nf)]), mq])     # (S, L*H, c)
-        qt = b.op("Transpose", [b.op("Reshape", [qe, b.shape(-1, nh, c)])], perm=[1, 0, 2])    # (H, S*L, c)
+        if nl > 1:
+            qe = b.op("Reshape", [qe, b.shape(-1, nh, c)])                                     # (S*L, H, c)
+        qt = b.op("Transpose", [qe], perm=[1, 0, 2])                                           # (H, S*L, c)
         attn = b.op("Softmax", [b.op("MatMul", [qt, keys_t])], axis=-1)                       # (H, S*L, 1+n)
-        out = b.op("Transpose", [b.op("MatMul", [attn, values])], perm=[1, 0, 2])             # (S*L, H, dh+P)
-        oe = b.op("MatMul", [b.op("Reshape", [out, b.shape(-1, nl * nh, dh + nf + 1)]), mo])   # (S, L*H, dh+F)
-        upd = b.gemm(b.op("Reshape", [oe, b.shape(-1, nh * (dh + nf))]), wof, _np(blk.wo.bias), f"o{i}")
-        z = b.op("Add", [z, upd])                                                # (S*L, D)
+        out = b.op("Transpose", [b.op("MatMul", [attn, values])], perm=[1, 0, 2])             # (S*L, H, dh+P+1)
+        if nl > 1:
+            out = b.op("Reshape", [out, b.shape(-1, nl * nh, dh + nf + 2)])                    # (S, L*H, dh+P+1)
+        oe = b.op("MatMul", [out, mo])                                                         # (S, L*H, dh+F+1)
+        z = b.gemm(b.op("Reshape", [oe, b.shape(-1, nh * (dh + nf + 1))]), wof, z, f"o{i}")    # z + W_o(...) + b_o
         f = b.gemm(b.layer_norm(z, blk.ff_norm, f"fn{i}"), _np(blk.ff.weight).T, _np(blk.ff.bias), f"ff{i}")
         gelu = b.op("Mul", [b.op("Mul", [f, b.op("Add", [b.op("Erf", [b.op("Div", [f, b.const(math.sqrt(2.0))])]),
                                                          b.const(1.0)])]), b.const(0.5)])
@@ -229,8 +237,9 @@ def ego_bias_nodes(b: Builder, policy: Policy, size: str) -> str:
 
 
 def cache_nodes(b: Builder, policy: Policy, name_of: dict[int, tuple[str, str]]) -> dict[int, tuple[str, str]]:
-    """Keys reordered to [W_k h, bias, psi] and transposed to (..., H, c, 1 + n), once per request;
-    name_of[block] = the prepare graph's (keys, values) outputs."""
+    """Keys reordered to [W_k h, bias, psi] and transposed to (..., H, c, 1 + n), values with a constant-1
+    column appended (..., H, 1 + n, dh + P + 1), once per request; name_of[block] = the prepare graph's
+    (keys, values) outputs."""
     enc, cfg = policy.encoder, policy.encoder.cfg
     dh = cfg.head_dim
     out = {}
@@ -240,5 +249,8 @@ def cache_nodes(b: Builder, policy: Policy, name_of: dict[int, tuple[str, str]])
         perm = np.r_[np.arange(dh), dh + p, dh + np.arange(p)]
         axis = 2 if g in STATIC_GROUPS else 3
         reordered = b.op("Gather", [keys, b.const(perm, "perm", np.int64)], axis=axis)
-        out[i] = (b.op("Transpose", [reordered], perm=[0, 2, 1] if axis == 2 else [0, 1, 3, 2]), values)
+        pads = np.zeros(2 * (axis + 1), np.int64)
+        pads[-1] = 1                                                             # a constant-1 value column
+        values1 = b.op("Pad", [values, b.const(pads, "pad", np.int64), b.const(1.0)], mode="constant")
+        out[i] = (b.op("Transpose", [reordered], perm=[0, 2, 1] if axis == 2 else [0, 1, 3, 2]), values1)
     return out
