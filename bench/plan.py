@@ -107,7 +107,7 @@ def load_level(url: str, bodies: list[dict], clients: int, duration_s: float, wa
     with httpx.Client(base_url=url, timeout=120) as c:
         for i in range(warmup):
             assert c.post("/plan", json=bodies[i % len(bodies)]).status_code == 200
-    lat, stages, errors = [], [], []
+    lat, stages, errors, valid_fraction, fallbacks = [], [], [], [], []
     lock = threading.Lock()
     stop_at = time.monotonic() + duration_s
 
@@ -124,6 +124,8 @@ def load_level(url: str, bodies: list[dict], clients: int, duration_s: float, wa
                     if r.status_code == 200:
                         lat.append(ms)
                         stages.append(out["timing_ms"])
+                        valid_fraction.append(out["num_valid"] / out["num_samples"])
+                        fallbacks.append(out["fallback"])
                     else:
                         errors.append(r.status_code)
                 i += clients
@@ -138,6 +140,8 @@ def load_level(url: str, bodies: list[dict], clients: int, duration_s: float, wa
     names = sorted({k for s in stages for k in s})
     return {"clients": clients, "requests": len(lat), "errors": errors, "wall_s": wall,
             "throughput_rps": len(lat) / wall, "latency_ms": percentiles(lat),
+            "valid_fraction_mean": float(np.mean(valid_fraction)) if valid_fraction else None,
+            "fallback_rate": float(np.mean(fallbacks)) if fallbacks else None,
             "stages_ms": {n: {"p50": float(np.median([s[n] for s in stages if n in s])),
                               "mean": float(np.mean([s[n] for s in stages if n in s]))} for n in names}}
 
@@ -289,7 +293,9 @@ def render(out: dict) -> str:
         lines.append(f"| {lv['clients']} | {lv['requests']} | {lv['throughput_rps']:.1f} | {q['p50']:.1f} | "
                      f"{q['p90']:.1f} | {q['p99']:.1f} | {len(lv['errors'])} |")
     one = next((lv for lv in out["levels"] if lv["clients"] == 1), out["levels"][0])
-    lines += ["", f"Per stage, {one['clients']} client (server's timing_ms):", "",
+    lines += ["", f"Candidates (1 client): {100 * one['valid_fraction_mean']:.0f} % of the samples pass every check "
+              f"on average; the fallback is selected in {100 * one['fallback_rate']:.0f} % of the requests.", "",
+              f"Per stage, {one['clients']} client (server's timing_ms):", "",
               "| stage | p50 ms | mean ms |", "|---|---:|---:|"]
     for name, v in one["stages_ms"].items():
         lines.append(f"| {name} | {v['p50']:.2f} | {v['mean']:.2f} |")
