@@ -122,7 +122,8 @@ class FastLaneQuery:
        (matplotlib's C point-in-path test; a point it puts inside, even on the outline, is within any
        tolerance >= 0);
     2. the points this does not settle are tested for being inside every lane whose centerline samples
-       lie within the index's search radius (``LaneIndex``'s bound);
+       lie within the index's search radius (``LaneIndex``'s bound): a k-NN query bounded by the radius,
+       and the exact ball query for the few points with more than k samples inside it;
     3. the points still not settled are within the tolerance of a lane iff some piece of its outline is:
        every outline edge is cut into pieces of at most ``OUTLINE_PIECE_M``, a KD-tree over the pieces'
        midpoints finds those within tolerance + half a piece, and the exact point-to-segment distance
@@ -131,6 +132,7 @@ class FastLaneQuery:
 
     OUTLINE_PIECE_M = 1.0
     DISC_NEIGHBOURS = 4
+    CANDIDATE_NEIGHBOURS = 32
     CELL_M = 0.5
     CELL_TOLERANCE_M = OFFROAD_TOLERANCE_M
 
@@ -189,6 +191,8 @@ class FastLaneQuery:
         good = margin[rows, best] >= 0
         cells[good] = dense[safe[rows, best]][good]
         self.cells = cells.reshape(nx, ny)
+        self.sample_dense = dense
+        self.seg_dense = np.searchsorted(self.lane_ids_sorted, self.seg_lane)
 
     def _cell_lanes(self, pts: np.ndarray) -> np.ndarray:
         """(N,) dense lane index settling each point's cell, -1 where none (or outside the grid)."""
@@ -199,7 +203,7 @@ class FastLaneQuery:
         return out
 
     def _near_outline(self, pts: np.ndarray, tolerance_m: float) -> tuple[np.ndarray, np.ndarray]:
-        """(point row, lane id) pairs, the point within ``tolerance_m`` of that lane's outline."""
+        """(point row, outline piece) pairs, the point within ``tolerance_m`` of that piece."""
         tol = max(tolerance_m, ON_OUTLINE_M)
         cand = self.seg_tree.query_ball_point(pts, tol + self.seg_half_m + 1e-9)
         counts = np.fromiter((len(c) for c in cand), dtype=np.int64, count=len(cand))
@@ -211,7 +215,21 @@ class FastLaneQuery:
         ap = pts[row] - a
         t = np.clip(np.einsum("nk,nk->n", ap, ab) / np.maximum(np.einsum("nk,nk->n", ab, ab), 1e-18), 0.0, 1.0)
         close = np.sum((ap - t[:, None] * ab) ** 2, axis=1) <= tol * tol
-        return row[close], self.seg_lane[seg[close]]
+        return row[close], seg[close]
+
+    def _dense(self, lane_ids: np.ndarray) -> np.ndarray:
+        return np.searchsorted(self.lane_ids_sorted, np.asarray(lane_ids, dtype=np.int64))
+
+    def _wanted_dense(self, wanted: frozenset[int]) -> np.ndarray:
+        """(L + 1,) bool over dense lane indices (the extra last entry: 'no lane')."""
+        out = np.zeros(len(self.lane_ids_sorted) + 1, dtype=bool)
+        if wanted:
+            w = np.fromiter(wanted, dtype=np.int64, count=len(wanted))
+            pos = self._dense(w)
+            known = pos < len(self.lane_ids_sorted)
+            known[known] = self.lane_ids_sorted[pos[known]] == w[known]
+            out[pos[known]] = True
+        return out
 
     def lane_flags(self, points: np.ndarray, tolerance_m: float, lane_ids: frozenset[int] | None = None,
                    need_on_road: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -220,6 +238,7 @@ class FastLaneQuery:
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         n = len(pts)
         wanted = frozenset() if lane_ids is None else lane_ids
+        wanted_dense = self._wanted_dense(wanted)
         on_road = np.zeros(n, dtype=bool)
         in_set = np.zeros(n, dtype=bool)
         finite = np.all(np.isfinite(pts), axis=1)
@@ -229,11 +248,18 @@ class FastLaneQuery:
         def unsettled(rows: np.ndarray) -> np.ndarray:
             return rows[(need_road[rows] & ~on_road[rows]) | (need_set[rows] & ~in_set[rows])]
 
-        def mark(rows: np.ndarray, lanes: np.ndarray) -> None:
+        def mark(rows: np.ndarray, dense_lanes: np.ndarray) -> None:
             on_road[rows] = True
-            if wanted:
-                hit = np.isin(lanes, np.fromiter(wanted, dtype=np.int64, count=len(wanted)))
-                in_set[rows[hit]] = True
+            in_set[rows[wanted_dense[dense_lanes]]] = True
+
+        def inside_by_lane(rows: np.ndarray, dense_lanes: np.ndarray) -> None:
+            """Exact inside tests of (point row, dense lane) pairs, one matplotlib call per lane."""
+            key = np.unique(dense_lanes.astype(np.int64) * n + rows)
+            for d, p in _groups(key // n, key % n):
+                p = unsettled(p)
+                if len(p):
+                    inside = p[self.paths[int(self.lane_ids_sorted[d])].contains_points(pts[p])]
+                    mark(inside, np.full(len(inside), d))
 
         idx = self.index
         radius = np.hypot(idx.max_half_width + tolerance_m, idx.step_m) + 0.5     # LaneIndex's bound
@@ -242,15 +268,7 @@ class FastLaneQuery:
         if len(rows) and tolerance_m >= self.CELL_TOLERANCE_M:          # -1. the grid of settled cells
             dense = self._cell_lanes(pts[rows])
             settled = dense >= 0
-            on_road[rows[settled]] = True
-            if wanted:
-                wanted_dense = np.zeros(len(self.lane_ids_sorted) + 1, dtype=bool)
-                w = np.fromiter(wanted, dtype=np.int64, count=len(wanted))
-                pos = np.searchsorted(self.lane_ids_sorted, w)
-                known = pos < len(self.lane_ids_sorted)
-                known[known] = self.lane_ids_sorted[pos[known]] == w[known]
-                wanted_dense[pos[known]] = True
-                in_set[rows[settled]] = wanted_dense[dense[settled]]
+            mark(rows[settled], dense[settled])
             reachable[rows[settled]] = True
             rows = unsettled(rows)
         if len(rows):                                                   # 0. discs around the samples
@@ -259,31 +277,28 @@ class FastLaneQuery:
             reachable[queried] = dist[:, 0] <= radius   # beyond it no lane is within the tolerance
             hit = dist <= self.disc_radius_m[near] + tolerance_m                 # (n, k)
             on_road[queried] |= hit.any(axis=1)
-            if wanted:
-                in_wanted = np.isin(idx.lane[near], np.fromiter(wanted, dtype=np.int64, count=len(wanted)))
-                in_set[queried] |= (hit & in_wanted).any(axis=1)
+            in_set[queried] |= (hit & wanted_dense[self.sample_dense[near]]).any(axis=1)
             rows = unsettled(queried[reachable[queried]])
-            nearest = near[np.searchsorted(queried, rows), 0] if len(rows) else rows
-        if len(rows):                                                   # 1. the nearest sample's lane
-            for lid, r in _groups(idx.lane[nearest], rows):
-                inside = r[self.paths[lid].contains_points(pts[r])]
-                mark(inside, np.full(len(inside), lid))
+            if len(rows):                                               # 1. the nearest sample's lane
+                inside_by_lane(rows, self.sample_dense[near[np.searchsorted(queried, rows), 0]])
         todo = unsettled(np.flatnonzero(reachable))
         if len(todo):                                                   # 2. inside any nearby lane
-            cand = idx.tree.query_ball_point(pts[todo], radius)
-            counts = np.fromiter((len(c) for c in cand), dtype=np.int64, count=len(cand))
-            if counts.sum():
+            k = min(self.CANDIDATE_NEIGHBOURS, len(idx.xy))
+            dist, near = idx.tree.query(pts[todo], k=k, distance_upper_bound=radius)
+            found = np.isfinite(dist)
+            inside_by_lane(np.broadcast_to(todo[:, None], near.shape)[found], self.sample_dense[near[found]])
+            # points with k samples inside the radius may have more: the exact ball query for those
+            full = todo[found[:, -1]]
+            full = unsettled(full)
+            if len(full):
+                cand = idx.tree.query_ball_point(pts[full], radius)
+                counts = np.fromiter((len(c) for c in cand), dtype=np.int64, count=len(cand))
                 flat = np.fromiter(itertools.chain.from_iterable(cand), dtype=np.int64, count=int(counts.sum()))
-                key = np.unique(idx.lane[flat].astype(np.int64) * n + np.repeat(todo, counts))
-                for lid, p in _groups(key // n, key % n):
-                    p = unsettled(p)
-                    if len(p):
-                        inside = p[self.paths[lid].contains_points(pts[p])]
-                        mark(inside, np.full(len(inside), lid))
+                inside_by_lane(np.repeat(full, counts), self.sample_dense[flat])
             todo = unsettled(todo)
         if len(todo):                                                   # 3. near some outline
-            r, lanes = self._near_outline(pts[todo], tolerance_m)
-            mark(todo[r], lanes)
+            r, seg = self._near_outline(pts[todo], tolerance_m)
+            mark(todo[r], self.seg_dense[seg])
         return on_road, in_set
 
 
