@@ -80,7 +80,8 @@ else
     debootstrap --variant=minbase bookworm "$ROOTFS" http://deb.debian.org/debian >"$WORK/debootstrap.log" 2>&1 \
         || { tail -20 "$WORK/debootstrap.log"; die "debootstrap"; }
     rm -rf "$ROOTFS"/var/cache/apt/archives/*.deb "$ROOTFS"/var/lib/apt/lists/*
-    tar -C "$ROOTFS" -c . | podman import - "$BASE" >/dev/null || die "podman import $BASE"
+    tar -C "$ROOTFS" -c . | podman import - "$BASE" >"$WORK/import.log" 2>&1 \
+        || { tail -20 "$WORK/import.log"; die "podman import $BASE"; }
     rm -rf "$ROOTFS"
     pass "base image $BASE (debootstrapped and imported)"
 fi
