@@ -11,6 +11,7 @@ same inputs with the same noise; each repeat times every variant once, in turn (
 machine's load), and the report gives the median (and p10/p90) per variant and ratios against torch eager
 with the same thread count. Variants:
 * ``ort_loop`` (shipped, ``PolicyRuntime.rollout``): prepare + ``Loop`` over the fused step, one run;
+* ``ort_loop_spinning``: the same model, 2 threads whose idle workers spin (PolicyRuntime: no spinning);
 * ``ort_loop_traced``: the same with the step graph traced by torch.export (``step="traced"``);
 * ``ort_per_step``: the traced prepare graph, then T calls of the traced step graph from Python;
 * ``torch_eager``: ``export.onnx_export.reference_rollout`` (encode_static + encode_dynamic +
@@ -124,6 +125,15 @@ def main(argv: list[str] | None = None) -> int:
     variants = {}
     for n, r in runtimes.items():
         variants[f"ort_loop/{n}"] = lambda r=r: r.rollout(**inputs, num_samples=s, horizon=t, noise=noise).poses
+    # the same session with spinning worker threads (PolicyRuntime turns spinning off: shared cores)
+    import onnxruntime as ort
+
+    spin_opts = session_options(2)
+    spin_opts.add_session_config_entry("session.intra_op.allow_spinning", "1")
+    spinning = ort.InferenceSession(str(args.model / rt.manifest["files"]["model"]["path"]), spin_opts,
+                                    providers=["CPUExecutionProvider"])
+    feeds = rt.feeds(**inputs, gumbel=noise[0], normal=noise[1])
+    variants["ort_loop_spinning/2"] = lambda: spinning.run(["poses"], feeds)[0]
 
     def torch_variant(n: int):
         def run():
@@ -134,14 +144,10 @@ def main(argv: list[str] | None = None) -> int:
     for n in (1, 2):
         variants[f"torch_eager/{n}"] = torch_variant(n)
     if not args.no_alternatives:
-        import onnxruntime as ort
-
         torch.set_num_threads(1)
         graphs = export_graphs(policy, rt.feature_config, step="traced")
         traced = ort.InferenceSession(graphs.model.SerializeToString(), session_options(1),
                                       providers=["CPUExecutionProvider"])
-        feeds = rt.feeds(**{k: v[:t] if k != "packed" else v for k, v in inputs.items()}, gumbel=noise[0],
-                         normal=noise[1])
         variants["ort_loop_traced/1"] = lambda: traced.run(["poses"], feeds)[0]
         variants["ort_per_step/1"] = per_step_runner(graphs, 1, inputs, noise)
 
