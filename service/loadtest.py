@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import asyncio
 import datetime as dt
+import functools
 import itertools
 import json
 import math
@@ -122,13 +123,14 @@ def summarize_answer(answer: dict) -> dict:
     point and validity, the fallback flag and the server's stage timings (the rest is dropped)."""
     cands = answer.get("candidates") or []
     sel = answer.get("selected_index")
-    selected = _trajectory(cands[sel]) if isinstance(sel, int) and 0 <= sel < len(cands) else None
+    chosen = cands[sel] if isinstance(sel, int) and 0 <= sel < len(cands) else None
+    selected = _trajectory(chosen) if chosen is not None else None
     sampled = [c for c in cands if not c.get("fallback")]
     finals = np.array([[c["trajectory"]["x"][-1], c["trajectory"]["y"][-1]] for c in sampled if c["trajectory"]["x"]],
                       dtype=np.float64).reshape(-1, 2)
     return {
         "selected": selected,
-        "selected_valid": bool(cands[sel].get("valid")) if selected is not None else False,
+        "selected_valid": bool(chosen.get("valid")) if chosen is not None else False,
         "finals": finals,
         "num_candidates": len(cands),
         "num_samples": int(answer.get("num_samples", len(sampled))),
@@ -334,6 +336,7 @@ def load_summary(res: LoadResult) -> dict[str, Any]:
     offered = res.rate_hz if res.rate_hz is not None else len(res.samples) / res.duration_s
     stages: dict[str, list[float]] = {}
     for s in ok:
+        assert s.answer is not None
         for k, v in s.answer["timing_ms"].items():
             stages.setdefault(k, []).append(v)
     return {
@@ -358,17 +361,17 @@ def first_answers(res: LoadResult) -> dict[int, dict]:
     """snapshot -> its first successful answer's summary (one judgement per snapshot, not per request)."""
     out: dict[int, dict] = {}
     for s in res.samples:
-        if s.ok and s.snapshot not in out:
+        if s.answer is not None and s.ok and s.snapshot not in out:
             out[s.snapshot] = s.answer
     return out
 
 
-def pool_quality(rows: Sequence[dict[str, float | bool]]) -> dict[str, dict[str, float | int]]:
+def pool_quality(rows: Sequence[dict[str, float | bool]]) -> dict[str, dict[str, float | int | str]]:
     """Mean (rates and boolean metrics in %) and 95 % half-width over the snapshots where a metric is defined."""
     names: list[str] = []
     for r in rows:
         names += [k for k in r if k not in names]
-    out: dict[str, dict[str, float | int]] = {}
+    out: dict[str, dict[str, float | int | str]] = {}
     for name in names:
         vals = np.array([float(r[name]) for r in rows if name in r], dtype=np.float64)
         vals = vals[np.isfinite(vals)]
@@ -540,6 +543,10 @@ def render_markdown(report: dict) -> str:
     return "\n".join(lines)
 
 
+def _write_bytes(data: bytes, f) -> None:
+    f.write(data)
+
+
 def write_report(report: dict, out: str | Path) -> tuple[Path, Path]:
     from core.fileio import atomic_write
 
@@ -548,7 +555,7 @@ def write_report(report: dict, out: str | Path) -> tuple[Path, Path]:
     json_path, md_path = out.with_suffix(".json"), out.with_suffix(".md")
     for path, data in ((json_path, (json.dumps(report, indent=1) + "\n").encode()),
                        (md_path, render_markdown(report).encode())):
-        atomic_write(path, lambda f, d=data: f.write(d))
+        atomic_write(path, functools.partial(_write_bytes, data))
     return json_path, md_path
 
 
