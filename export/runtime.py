@@ -6,9 +6,10 @@ session's input/output names, shapes and dtypes are the manifest's, and raises `
 
 Session settings (chosen, not defaulted): ``intra_op_num_threads = threads`` and one inter-op thread with
 sequential execution (the graph is a chain of small ops; parallel branches would only contend for the
-same cores); full graph optimisation (``ORT_ENABLE_ALL``: fusions such as LayerNorm/GELU/MatMul+Add apply
-inside the ``Loop`` body too); no spinning of idle worker threads, because the service shares its cores
-with request handling (spinning buys little for ops this small: ``bench/export.py``).
+same cores); full graph optimisation (``ORT_ENABLE_ALL``: GELU and MatMul+Transpose fusions apply inside
+the ``Loop`` body too); idle worker threads do not spin, because the service shares its cores with request
+handling and other requests (``bench/export.py`` on the shared 2-core machine: 2 threads spinning were
+slower than 2 threads not spinning, and 1 thread was fastest of all; see bench/results/export.md).
 """
 
 from __future__ import annotations
