@@ -483,7 +483,8 @@ def _run_table(args: argparse.Namespace) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     for path, text in ((args.out.with_suffix(".json"), json.dumps(table, indent=2) + "\n"),
                        (args.out.with_suffix(".md"), md)):
-        atomic_write(path, lambda f, t=text: f.write(t.encode()))
+        data = text.encode()
+        atomic_write(path, lambda f: f.write(data))   # noqa: B023 (called before the next iteration)
         print(path)
     return EXIT_OK
 
