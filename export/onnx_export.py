@@ -9,9 +9,12 @@ split and moves the whole closed loop into the graph:
   the T rollout steps (agents and light states at every step, shared by all samples);
 * *step* (per step, S samples): ``Policy.step`` -> GMM -> ``GaussianMixture.sample`` with the given noise
   -> ``log_prob`` -> ``delta_step``;
-* *model.onnx* = prepare followed by an ONNX ``Loop`` whose body is the step graph (the caches are outer-scope
+* *model.onnx* = prepare followed by an ONNX ``Loop`` whose body is the step (the caches are outer-scope
   values, the per-step agent/light caches and noise are gathered by the loop counter). One ``run`` per request:
-  no per-step Python, no per-step copies of the caches in and out of the session.
+  no per-step Python, no per-step copies of the caches in and out of the session. The shipped body is the step
+  written as fused ONNX nodes (``export.fused_step``, 160 nodes); the step traced from ``StepGraph`` by
+  torch.export (~340 nodes) is kept as ``step="traced"`` for the cross-check test and the benchmark, where it
+  is ~2x slower inside the Loop (bench/results/export.md).
 
 Shapes: the feature sizes are fixed by the ``FeatureConfig``; the number of samples S and the horizon T are
 dynamic (limits in the manifest: ``MAX_SAMPLES``, ``MAX_HORIZON_STEPS``). Batch = one scene, no batch dim.
