@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 import torch
-from onnx import TensorProto, helper, numpy_helper
+from onnx import NodeProto, TensorProto, helper, numpy_helper
 
 from core.scene import DT_S
 from training.gmm import ACTION_DIM
@@ -36,7 +36,9 @@ class Builder:
     """Collects nodes and constant initializers with unique names."""
 
     def __init__(self, prefix: str):
-        self.prefix, self.nodes, self.inits, self._n = prefix, [], [], 0
+        self.prefix, self._n = prefix, 0
+        self.nodes: list[NodeProto] = []
+        self.inits: list[TensorProto] = []
 
     def name(self, hint: str) -> str:
         self._n += 1

@@ -63,7 +63,8 @@ MODEL_OUTPUTS = ("poses", "actions", "log_probs", "logits", "means", "log_scales
 
 def _cache_names(policy: Policy) -> tuple[list[str], list[str]]:
     """Names of the per-block key/value caches: static (roadgraph, route) and dynamic (lights, agents)."""
-    static, dynamic = [], []
+    static: list[str] = []
+    dynamic: list[str] = []
     for i, g in enumerate(policy.encoder.block_groups):
         (static if g in STATIC_GROUPS else dynamic).extend([f"{g}{i}_keys", f"{g}{i}_values"])
     return static, dynamic
@@ -166,6 +167,8 @@ def _to_onnx(module: nn.Module, args: tuple, input_names: list[str], output_name
         program = torch.export.export(module.eval(), args, dynamic_shapes=dynamic_shapes)
         onnx_program = torch.onnx.export(program, args, input_names=input_names, output_names=output_names,
                                          opset_version=OPSET, dynamo=True, optimize=True, verbose=False)
+    if onnx_program is None:
+        raise RuntimeError("torch.onnx.export returned no program")
     return onnx_program.model_proto
 
 
