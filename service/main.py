@@ -62,14 +62,22 @@ def load_model(settings: Settings):
     return runtime
 
 
-def check_map_cache(settings: Settings) -> None:
+def maps_to_serve(settings: Settings) -> tuple[str, ...]:
+    """PLANNER_MAPS, each checked to be in the cache; unset: every town the cache holds (at least one)."""
     from core.maps.fetch import TOWNS, default_cache_dir
 
     cache = Path(settings.map_cache or default_cache_dir())
+    fetched = tuple(t for t in TOWNS if (cache / t / "metadata.json").exists())
+    if settings.maps is None:
+        if not fetched:
+            raise MapLoadError(f"no map is in the cache {cache}; run `planner maps fetch` first "
+                               f"(or set PLANNER_MAP_CACHE)")
+        return fetched
     for map_id in settings.maps:
-        if map_id in TOWNS and not (cache / map_id / "metadata.json").exists():
+        if map_id in TOWNS and map_id not in fetched:
             raise MapLoadError(f"map {map_id} is not in the cache {cache}; run `planner maps fetch` first "
                                f"(or set PLANNER_MAP_CACHE / PLANNER_MAPS)")
+    return settings.maps
 
 
 def warm_up_plan(bundle, runtime) -> None:
@@ -103,8 +111,8 @@ def load_maps(state: AppState) -> None:
 
     settings = state.settings
     try:
-        for i, map_id in enumerate(settings.maps):
-            state.status = f"loading map {i + 1}/{len(settings.maps)} ({map_id})"
+        for i, map_id in enumerate(state.map_ids):
+            state.status = f"loading map {i + 1}/{len(state.map_ids)} ({map_id})"
             t0 = time.perf_counter()
             road_map = load_map(map_id, Path(settings.map_cache) if settings.map_cache else None)
             road_map.validate()
@@ -136,7 +144,7 @@ async def lifespan(app: FastAPI):
     try:
         state.status = "loading model"
         state.runtime = load_model(state.settings)
-        check_map_cache(state.settings)
+        state.map_ids = maps_to_serve(state.settings)
     except (PlannerError, OSError) as exc:
         refuse(str(exc))
     thread = threading.Thread(target=load_maps, args=(state,), name="planner-load", daemon=True)

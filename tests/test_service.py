@@ -37,11 +37,14 @@ def free_port() -> int:
 class Server:
     """A real ``uvicorn service.main:app`` subprocess on a free port; output goes to a temp file."""
 
-    def __init__(self, env: dict[str, str] | None = None, maps: str = "carla_Town03"):
+    def __init__(self, env: dict[str, str] | None = None, maps: str | None = "carla_Town03"):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.log = tempfile.NamedTemporaryFile("w+", suffix=".log", delete=False)
-        full_env = {**os.environ, "PLANNER_MAPS": maps, "PLANNER_ONNX_THREADS": "1", **(env or {})}
+        full_env = {k: v for k, v in os.environ.items() if k != "PLANNER_MAPS"}
+        if maps is not None:                      # None: the service's default (every fetched town)
+            full_env["PLANNER_MAPS"] = maps
+        full_env.update({"PLANNER_ONNX_THREADS": "1", **(env or {})})
         self.proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "service.main:app", "--host", "127.0.0.1",
                                       "--port", str(self.port), "--log-level", "warning"],
                                      cwd=ROOT, env=full_env, stdout=self.log, stderr=subprocess.STDOUT)
@@ -73,8 +76,9 @@ class Server:
         try:
             return self.proc.wait(timeout_s)
         except subprocess.TimeoutExpired:
+            out = self.output()
             self.stop()
-            pytest.fail(f"server did not exit within {timeout_s} s:\n{self.output()}")
+            pytest.fail(f"server did not exit within {timeout_s} s:\n{out}")
 
     def stop(self) -> None:
         if self.proc.poll() is None:

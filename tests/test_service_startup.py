@@ -15,7 +15,7 @@ from tests.test_service import ROOT, Server
 MODEL = ROOT / "models" / "default"
 
 
-def refused(env: dict[str, str], *needles: str, maps: str = "carla_Town03", exit_code: int | None = 3) -> str:
+def refused(env: dict[str, str], *needles: str, maps: str | None = "carla_Town03", exit_code: int | None = 3) -> str:
     """Start a server that must refuse: it exits (``exit_code``; None: any non-zero) saying ``needles``."""
     srv = Server(env, maps=maps)
     try:
@@ -72,6 +72,8 @@ def test_invalid_settings_are_named():
 
 def test_map_missing_from_the_cache(tmp_path):
     refused({"PLANNER_MAP_CACHE": str(tmp_path)}, "refusing to start", "not in the cache", "planner maps fetch")
+    # by default every fetched town is served; none fetched is a refusal too
+    refused({"PLANNER_MAP_CACHE": str(tmp_path)}, "refusing to start", "no map is in the cache", maps=None)
 
 
 @pytest.mark.maps

@@ -21,6 +21,7 @@ class AppState:
     settings: Settings
     metrics: Metrics
     runtime: Any = None
+    map_ids: tuple[str, ...] = ()                       # what the lifespan decided to serve
     maps: dict[str, MapBundle] = field(default_factory=dict)
     ready: bool = False
     status: str = "starting"

@@ -1,7 +1,7 @@
 """Service settings from environment variables (prefix ``PLANNER_``), validated at start-up.
 
     PLANNER_HOST=127.0.0.1 PLANNER_PORT=8000 PLANNER_MODEL_DIR=models/default
-    PLANNER_MAP_CACHE=/tmp/mapcache  PLANNER_MAPS=carla_Town03,carla_Town01   (default: every CARLA town)
+    PLANNER_MAP_CACHE=/tmp/mapcache  PLANNER_MAPS=carla_Town03,carla_Town01   (default: every fetched town)
     PLANNER_MAX_BODY_BYTES  PLANNER_MAX_AGENTS  PLANNER_MAX_HISTORY_STEPS  PLANNER_MAX_SAMPLES
     PLANNER_MAX_HORIZON_S  PLANNER_ONNX_THREADS  PLANNER_MAX_CONCURRENT_PLANS  PLANNER_WORKERS
 
@@ -33,7 +33,8 @@ class Settings(BaseSettings):
     workers: int = Field(1, ge=1, le=16, description="uvicorn worker processes (python -m service)")
     model_dir: Path = Field(Path("models/default"), description="exported model: model.onnx + manifest.json")
     map_cache: Path | None = Field(None, description="CARLA map cache (planner maps fetch); None: core's default")
-    maps: Annotated[tuple[str, ...], NoDecode] = Field(TOWNS, description="maps to serve, comma-separated ids")
+    maps: Annotated[tuple[str, ...] | None, NoDecode] = Field(
+        None, description="maps to serve, comma-separated ids; unset: every town in the map cache")
     max_body_bytes: int = Field(2_000_000, ge=1024, le=MAX_BODY_BYTES_CEILING)
     max_agents: int = Field(128, ge=1, le=1024)
     max_history_steps: int = Field(30, ge=1, le=150, description="states per history, 1/15 s apart")
@@ -47,6 +48,8 @@ class Settings(BaseSettings):
     @field_validator("maps", mode="before")
     @classmethod
     def _split_maps(cls, v):
+        if v is None:
+            return None
         if isinstance(v, str):
             v = [m.strip() for m in v.split(",") if m.strip()]
         v = tuple(v)
