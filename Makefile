@@ -3,6 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-dev
+SERVE_STAMP := $(VENV)/.installed-serve
 
 .PHONY: run test lint bench venv clean
 
@@ -12,12 +13,19 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --disable-pip-version-check --upgrade pip
 	$(BIN)/pip install -q --disable-pip-version-check -e '.[dev]'
+	touch $@ $(SERVE_STAMP)
+
+# the service needs only the serve extra (no torch); a dev venv already has it
+$(SERVE_STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --disable-pip-version-check --upgrade pip
+	$(BIN)/pip install -q --disable-pip-version-check -e '.[serve]'
 	touch $@
 
 # The planning service on 127.0.0.1:8000 (models/default, every fetched town; settings: PLANNER_* env vars,
 # see service/core/config.py). Try it: curl -s -X POST localhost:8000/plan -H 'Content-Type: application/json'
 # --data @examples/plan_request.json
-run: venv
+run: $(SERVE_STAMP)
 	$(BIN)/planner maps fetch
 	$(BIN)/uvicorn service.main:app --host 127.0.0.1 --port 8000
 

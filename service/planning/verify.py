@@ -381,7 +381,7 @@ def lane_checks(boxes: np.ndarray, lanes: FastLaneQuery, road_lanes: frozenset[i
         else:
             corner_on, _ = lanes.lane_flags(corners, OFFROAD_TOLERANCE_M)
             _, centre_in = lanes.lane_flags(centres, ROUTE_TOLERANCE_M, road_lanes, np.zeros(len(centres), bool))
-        off = first_true(~corner_on.reshape(len(off_rows), hi - lo, 4).all(axis=-1), offset=lo + 1)
+        off = first_true(np.asarray(~corner_on.reshape(len(off_rows), hi - lo, 4).all(axis=-1)), offset=lo + 1)
         offroad_step[off_rows] = off
         route_step[route_rows] = first_true(~centre_in.reshape(len(route_rows), hi - lo), offset=lo + 1)
     return offroad_step, route_step
@@ -403,7 +403,7 @@ def verify(poses: np.ndarray, length_m: float, width_m: float, speed0_mps: float
     boxes = ego_boxes(poses[:, 1:], length_m, width_m)                       # (S, T, 5)
 
     hit = collisions(boxes, agent_boxes, agent_valid)                        # (S, A, T)
-    hit_any = hit.any(axis=1)                                                # (S, T)
+    hit_any = np.asarray(hit.any(axis=1))                                    # (S, T)
     collision_step = first_true(hit_any)
     collision_agent = np.full(s, -1, dtype=np.int64)
     ids = np.asarray(agent_ids, dtype=np.int64)
