@@ -471,21 +471,7 @@ def loop_model(prepare: onnx.ModelProto, step: onnx.ModelProto, static_names: li
         helper.make_node("Transpose", ["log_scales_tsk"], ["log_scales"], perm=[1, 0, 2, 3]),
     ]
     consts = [helper.make_tensor(f"idx{i}", TensorProto.INT64, [1], [i]) for i in range(4)]
-    k = _dim(sg, "logits", 1)
-    inputs = []
-    for vi in pg.input:
-        vi = onnx.ValueInfoProto.FromString(vi.SerializeToString())
-        if vi.name in STEP_INPUTS:
-            vi.type.tensor_type.shape.dim[0].dim_param = "T"
-        inputs.append(vi)
-    inputs += [helper.make_tensor_value_info("gumbel", f32, ["S", "T", k]),
-               helper.make_tensor_value_info("normal", f32, ["S", "T", 3])]
-    outputs = [helper.make_tensor_value_info("poses", f32, ["S", "T+1", 3]),
-               helper.make_tensor_value_info("actions", f32, ["S", "T", 3]),
-               helper.make_tensor_value_info("log_probs", f32, ["S", "T"]),
-               helper.make_tensor_value_info("logits", f32, ["S", "T", k]),
-               helper.make_tensor_value_info("means", f32, ["S", "T", k, 3]),
-               helper.make_tensor_value_info("log_scales", f32, ["S", "T", k, 3])]
+    inputs, outputs = _model_io(prepare, _dim(sg, "logits", 1))
     graph = helper.make_graph(main_nodes, "policy_rollout", inputs, outputs,
                               initializer=[*pg.initializer, *outer_inits, *consts])
     model = helper.make_model(graph, opset_imports=list(prepare.opset_import), producer_name="mgail-planner-export")

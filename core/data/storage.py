@@ -75,7 +75,7 @@ from typing import Any
 import numpy as np
 
 from core.errors import PlannerError
-from core.fileio import fsync_dir
+from core.fileio import fsync_dir, sha256_file
 from core.scene import SEGMENT_STEPS, AgentTrajectories, RouteRef, Segment
 
 log = logging.getLogger(__name__)
@@ -226,11 +226,6 @@ class VerifyReport:
 
 def _canonical(obj: Any) -> bytes:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
-
-
-def _sha256_file(path: Path) -> str:
-    with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def _write_bytes_durable(path: Path, data: bytes) -> None:
@@ -422,7 +417,7 @@ def write_shard(shards_dir: str | os.PathLike, segments: Sequence[Segment], shar
             np.save(f, arr, allow_pickle=False)
             f.flush()
             os.fsync(f.fileno())
-        files[path.name] = FileRecord(_sha256_file(path), path.stat().st_size)
+        files[path.name] = FileRecord(sha256_file(path), path.stat().st_size)
     meta_bytes = json.dumps(metas, sort_keys=True, allow_nan=False).encode()
     _write_bytes_durable(tmp / META_FILE, meta_bytes)
     files[META_FILE] = FileRecord(hashlib.sha256(meta_bytes).hexdigest(), len(meta_bytes))
@@ -452,7 +447,7 @@ def _with_shard_json_record(info: ShardInfo, shard_dir: Path) -> ShardInfo:
     """The manifest lists shard.json too (so a tampered shard.json is caught)."""
     p = shard_dir / SHARD_FILE
     files = dict(info.files)
-    files[SHARD_FILE] = FileRecord(_sha256_file(p), p.stat().st_size)
+    files[SHARD_FILE] = FileRecord(sha256_file(p), p.stat().st_size)
     return dataclasses.replace(info, files=files)
 
 
@@ -487,7 +482,7 @@ def _check_sizes(shard_dir: Path, info: ShardInfo) -> None:
 
 def _check_checksums(shard_dir: Path, info: ShardInfo) -> None:
     for fname, rec in info.files.items():
-        digest = _sha256_file(shard_dir / fname)
+        digest = sha256_file(shard_dir / fname)
         if digest != rec.sha256:
             raise DatasetError(f"sha256 mismatch (file {digest[:12]}…, record {rec.sha256[:12]}…)",
                                shard=info.name, file=fname)
