@@ -77,7 +77,7 @@ def segment_example(segment: Segment, road_map: RoadMap, horizon: int, config: F
 
     light_states = np.full((hi - lo, len(packed.lights_mask)), LIGHT_UNKNOWN, np.int64)
     seg_index = {int(i): k for k, i in enumerate(segment.light_ids.tolist())}
-    for slot in np.flatnonzero(packed.lights_mask):
+    for slot in np.flatnonzero(packed.lights_mask).tolist():
         k = seg_index.get(int(packed.light_ids[slot]))
         if k is not None:
             light_states[:, slot] = segment.light_states[k, lo:hi]

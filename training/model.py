@@ -65,6 +65,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -272,9 +273,15 @@ class GroupEncoder(nn.Module):
     def content(self, f: torch.Tensor) -> torch.Tensor:
         return self.norm(self.dense2(F.relu(self.dense1(f))))
 
+    def posed(self) -> tuple[nn.Linear, int]:
+        """The geometry layer and direction count (every group but the AV's own, which has no pose)."""
+        if self.geometry is None or self.num_dirs is None:
+            raise ValueError("a pose-free group has no geometry")
+        return self.geometry, self.num_dirs
+
     def l2(self) -> torch.Tensor:
         weights = [self.dense1.weight, self.dense2.weight] + ([] if self.geometry is None else [self.geometry.weight])
-        return sum(w.square().sum() for w in weights)
+        return cast(torch.Tensor, sum(w.square().sum() for w in weights))
 
 
 class CrossAttentionBlock(nn.Module):
@@ -441,8 +448,14 @@ class SceneEncoder(nn.Module):
     def output_dim(self) -> int:
         return self.cfg.num_latents * self.cfg.latent_dim
 
+    def group(self, name: str) -> GroupEncoder:
+        return cast(GroupEncoder, self.groups[name])
+
+    def block(self, i: int) -> CrossAttentionBlock:
+        return cast(CrossAttentionBlock, self.blocks[i])
+
     def l2_penalty(self) -> torch.Tensor:
-        return sum(g.l2() for g in self.groups.values()) + self.ego.l2()
+        return cast(torch.Tensor, sum(self.group(g).l2() for g in self.groups) + self.ego.l2())
 
     # -- token features ------------------------------------------------------------------------------
     def _static_raw(self, static: StaticInputs, name: str):
@@ -469,7 +482,7 @@ class SceneEncoder(nn.Module):
 
     # -- caches --------------------------------------------------------------------------------------
     def _factored(self, name: str, content: torch.Tensor, psi: torch.Tensor, mask: torch.Tensor) -> GroupCache:
-        kv = {i: self.blocks[i].factored_kv(content, psi, mask) for i, g in enumerate(self.block_groups)
+        kv = {i: self.block(i).factored_kv(content, psi, mask) for i, g in enumerate(self.block_groups)
               if g == name}
         return GroupCache(mask=mask, psi=psi, kv=kv)
 
@@ -484,10 +497,10 @@ class SceneEncoder(nn.Module):
             if naive:
                 groups[name] = GroupCache(mask=mask, raw=(f, xy, dirs))
             else:
-                groups[name] = self._factored(name, self.groups[name].content(f), psi_features(xy, dirs), mask)
+                groups[name] = self._factored(name, self.group(name).content(f), psi_features(xy, dirs), mask)
         lxy = self._sample_dims(static.lights[..., :2] / self.cfg.pos_scale_m, 2)
         ldirs = self._sample_dims(static.lights[..., None, 2:4], 3)
-        geometry_kv = {} if naive else {i: self.blocks[i].geometry_kv(self.groups[g].geometry.weight)
+        geometry_kv = {} if naive else {i: self.block(i).geometry_kv(self.group(g).posed()[0].weight)
                                         for i, g in enumerate(self.block_groups)}
         return StaticCache(groups, lxy, ldirs, psi_features(lxy, ldirs), self._sample_dims(static.lights_mask, 1),
                            naive, geometry_kv)
@@ -501,14 +514,14 @@ class SceneEncoder(nn.Module):
             if cache.naive:
                 groups["agents"] = GroupCache(mask=mask, raw=(f, xy, dirs))
             else:
-                groups["agents"] = self._factored("agents", self.groups["agents"].content(f),
+                groups["agents"] = self._factored("agents", self.group("agents").content(f),
                                                   psi_features(xy, dirs), mask)
         if "lights" in self.groups:
             f = steps.light_states.unsqueeze(1)                                   # (B, 1, T', L, 4)
             if cache.naive:
                 groups["lights"] = GroupCache(mask=cache.lights_mask, raw=(f, cache.light_xy, cache.light_dirs))
             else:
-                groups["lights"] = self._factored("lights", self.groups["lights"].content(f), cache.light_psi,
+                groups["lights"] = self._factored("lights", self.group("lights").content(f), cache.light_psi,
                                                   cache.lights_mask)
         return DynamicCache(groups, steps.agents.shape[1])
 
@@ -536,18 +549,18 @@ class SceneEncoder(nn.Module):
         if cache.naive:
             tokens = {}
             for name in dict.fromkeys(self.block_groups):
-                f, xy, dirs = groups[name].raw
+                f, xy, dirs = cast(tuple[torch.Tensor, torch.Tensor, torch.Tensor], groups[name].raw)
                 phi = phi_features(xy, dirs, scaled.unsqueeze(-2))                 # (B, S, T, n, F)
-                tokens[name] = self.groups[name].content(f) + self.groups[name].geometry(phi)
+                tokens[name] = self.group(name).content(f) + self.group(name).posed()[0](phi)
             for i, name in enumerate(self.block_groups):
-                z = self.blocks[i].attend_naive(z, tokens[name], groups[name].mask)
+                z = self.block(i).attend_naive(z, tokens[name], groups[name].mask)
         else:
             frame = frame_matrix(scaled, num_dirs=2)                               # (B, S, T, 9, 10)
             for i, name in enumerate(self.block_groups):
-                enc = self.groups[name]
-                nf = 5 + 2 * enc.num_dirs
+                enc = self.group(name)
+                nf = 5 + 2 * enc.posed()[1]
                 k, v = groups[name].kv[i]
-                z = self.blocks[i].attend_factored(z, k, v, frame[..., :nf, :nf + 1], *cache.geometry_kv[i])
+                z = self.block(i).attend_factored(z, k, v, frame[..., :nf, :nf + 1], *cache.geometry_kv[i])
         return z.flatten(-2)
 
 
@@ -578,6 +591,10 @@ class Rollout:
 
 class Policy(nn.Module):
     """pi(a | s): encoder -> GRU -> GMM over AV-frame delta actions."""
+
+    action_scale: torch.Tensor          # buffers (registered in __init__)
+    log_scale_min: torch.Tensor
+    log_scale_max: torch.Tensor
 
     def __init__(self, cfg: PolicyConfig | None = None):
         super().__init__()
