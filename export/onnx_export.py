@@ -620,8 +620,10 @@ def export_run(run_dir: str | Path, out_dir: str | Path, name: str | None = None
                      "git_commit": info.get("git_commit"), "command": info.get("command"),
                      "created": info.get("created")},
         "dataset_id": info.get("dataset_id"),
+        # dirty: uncommitted changes to the code, not the files this export has just (re)written
         "export": {"command": command, "git_commit": git("rev-parse", "HEAD"),
-                   "git_dirty": bool(git("status", "--porcelain")), "torch": torch.__version__,
+                   "git_dirty": bool(git("status", "--porcelain", "--", ":/", f":(exclude){out_dir.resolve()}")),
+                   "torch": torch.__version__,
                    "onnx": onnx.__version__, "onnxruntime": md.version("onnxruntime")},
         "evaluation": evaluation,
     }
