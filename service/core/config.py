@@ -42,7 +42,9 @@ class Settings(BaseSettings):
     max_samples: int = Field(64, ge=1, le=1024)
     max_horizon_s: float = Field(9.0, gt=0, le=60.0)
     max_alternatives: int = Field(5, ge=1, le=10)
-    onnx_threads: int = Field(2, ge=1, le=64)
+    # 1: the step's ops are too small to split (bench/results/export.md: 66 ms with 1 thread, 90 with 2);
+    # a 2-core machine is used by running max_concurrent_plans requests side by side instead
+    onnx_threads: int = Field(1, ge=1, le=64)
     max_concurrent_plans: int = Field(2, ge=1, le=64, description="plans computed at once; more requests queue")
 
     @field_validator("maps", mode="before")
