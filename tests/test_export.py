@@ -307,8 +307,7 @@ def test_default_model_loads_and_matches_its_run(scene_inputs):
     res = rt.rollout(**scene_inputs, num_samples=8, horizon=HORIZON, noise=noise)
     assert np.isfinite(res.poses).all() and np.isfinite(res.log_probs).all()
     run = REPO / rt.manifest["training"]["run"]
-    if not (run / "checkpoint.pt").exists():
-        pytest.skip(f"{run} (not committed) is needed for the torch comparison")
+    assert (run / "checkpoint.pt").exists(), f"{run} (committed beside models/default) is missing"
     from training.closed_loop import LearnedPolicy
 
     ref = reference_rollout(LearnedPolicy(run).policy, **scene_inputs, noise=noise)
