@@ -14,12 +14,12 @@ from core.geometry import box_corners
 from core.maps import load_map
 from core.maps.lane_index import LaneIndex
 from core.metrics.checks import collision_steps, offroad_steps, route_failure_steps
+from core.metrics.lane_query import FastLaneQuery
 from core.scene import DT_S
 from service.api.schemas import PlanRequest
 from service.planning import fallback, rank, scene
 from service.planning.verify import (
     NO_FAILURE,
-    FastLaneQuery,
     KinematicLimits,
     collisions,
     first_true,

@@ -20,13 +20,14 @@ from core.errors import PlannerError
 from core.features import from_frame, pack
 from core.maps.lane_index import LaneIndex
 from core.maps.types import RoadMap
+from core.metrics.lane_query import FastLaneQuery
 from core.routing import LaneGraph, Route, Router
 from core.scene import DT_S
 from service.api.schemas import Goal, PlanRequest
 from service.planning import fallback as fallback_mod
 from service.planning import rank as rank_mod
 from service.planning.scene import agent_boxes, agent_futures, light_one_hot, model_futures, scene_arrays
-from service.planning.verify import NO_FAILURE, FastLaneQuery, Verification, verify
+from service.planning.verify import NO_FAILURE, Verification, verify
 
 DIGITS = 3                       # mm, mrad in responses
 
