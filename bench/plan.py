@@ -154,7 +154,7 @@ def rollout_inputs(body: dict):
     from service.planning.pipeline import MapBundle, routes_for
     from service.planning.scene import agent_futures, light_one_hot, model_futures, scene_arrays
 
-    runtime = PolicyRuntime(ROOT / "models" / "default", threads=2)
+    runtime = PolicyRuntime(ROOT / "models" / "default", threads=1)
     req = PlanRequest.model_validate(body)
     bundle = MapBundle.build(load_map(req.map_id))
     sc = scene_arrays(req)

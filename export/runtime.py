@@ -15,6 +15,7 @@ slower than 2 threads not spinning, and 1 thread was fastest of all; see bench/r
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -53,9 +54,16 @@ def session_options(threads: int) -> ort.SessionOptions:
 
 
 class PolicyRuntime:
-    def __init__(self, model_dir: str | Path, threads: int = 2):
+    """``threads``: onnxruntime intra-op threads per run. ``splits``: a rollout's samples are cut into this
+    many groups run side by side on the one session (samples are independent given the scene, so the result
+    is the same; onnxruntime releases the GIL). The step's ops are too small for intra-op threads to pay
+    (bench/results/export.md), but two halves of 32 samples on 2 cores take 33 instead of 51 ms."""
+
+    def __init__(self, model_dir: str | Path, threads: int = 1, splits: int = 1):
         if threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads}")
+        if splits < 1:
+            raise ValueError(f"splits must be >= 1, got {splits}")
         self.model_dir = Path(model_dir)
         self.manifest: dict[str, Any] = read_manifest(self.model_dir)
         m = self.manifest
@@ -87,6 +95,8 @@ class PolicyRuntime:
         self.num_components: int = int(m["num_components"])
         self.uses_route: bool = bool(m["uses_route"])
         self.threads = threads
+        self.splits = splits
+        self._pool = ThreadPoolExecutor(splits - 1, thread_name_prefix="rollout") if splits > 1 else None
         self._input_names = [i["name"] for i in m["inputs"]]
 
     @staticmethod
@@ -161,7 +171,17 @@ class PolicyRuntime:
         feeds = self.feeds(packed, agents_future[:horizon], agents_future_mask[:horizon], light_states[:horizon],
                            gumbel, normal)
         t1 = time.perf_counter()
-        out = self.session.run(["poses", "actions", "log_probs"], feeds)
+        names = ["poses", "actions", "log_probs"]
+        groups = np.array_split(np.arange(num_samples), min(self.splits, num_samples))
+        if len(groups) == 1 or self._pool is None:
+            out = self.session.run(names, feeds)
+        else:                                  # the first group on this thread, the others on the pool
+            def part(rows: np.ndarray) -> list[np.ndarray]:
+                return self.session.run(names, {**feeds, "gumbel": feeds["gumbel"][rows],
+                                                "normal": feeds["normal"][rows]})
+            futures = [self._pool.submit(part, rows) for rows in groups[1:]]
+            parts = [part(groups[0])] + [f.result() for f in futures]
+            out = [np.concatenate([p[i] for p in parts]) for i in range(len(names))]
         t2 = time.perf_counter()
         return RolloutResult(out[0].astype(np.float64), out[1].astype(np.float64), out[2].astype(np.float64),
                              {"prepare": (t1 - t0) * 1e3, "rollout": (t2 - t1) * 1e3})

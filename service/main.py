@@ -51,7 +51,7 @@ def load_model(settings: Settings):
     """The policy runtime, its limits checked against the settings (raises ModelError / PlannerError)."""
     from export.runtime import PolicyRuntime
 
-    runtime = PolicyRuntime(settings.model_dir, threads=settings.onnx_threads)
+    runtime = PolicyRuntime(settings.model_dir, threads=settings.onnx_threads, splits=settings.rollout_splits)
     if settings.max_samples > runtime.max_samples:
         raise PlannerError(f"PLANNER_MAX_SAMPLES={settings.max_samples} exceeds the model's limit of "
                            f"{runtime.max_samples} samples ({Path(settings.model_dir) / 'manifest.json'})")

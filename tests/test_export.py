@@ -213,6 +213,17 @@ def test_same_seed_same_rollout_different_seed_different(runtime, scene_inputs):
     assert g1.dtype == n1.dtype == np.float32 and g1.shape == (4, 8, 8) and n1.shape == (4, 8, 3)
 
 
+@pytest.mark.parametrize("num_samples", [1, 5])
+def test_samples_split_across_runs_give_the_same_rollout(model_dir, runtime, scene_inputs, num_samples):
+    split = PolicyRuntime(model_dir, threads=1, splits=3)
+    a = runtime.rollout(**scene_inputs, num_samples=num_samples, horizon=8, seed=4)
+    b = split.rollout(**scene_inputs, num_samples=num_samples, horizon=8, seed=4)
+    # float32 GEMMs over fewer rows may round differently: 1e-5 m, log-probs (~ -5..5) to 1e-4
+    for x, y, atol in ((a.poses, b.poses, 1e-5), (a.actions, b.actions, 1e-5), (a.log_probs, b.log_probs, 1e-4)):
+        assert x.shape == y.shape
+        np.testing.assert_allclose(x, y, rtol=0, atol=atol)
+
+
 def test_runtime_limits_and_shapes_are_checked(runtime, scene_inputs):
     with pytest.raises(ValueError, match="num_samples"):
         runtime.rollout(**scene_inputs, num_samples=runtime.max_samples + 1, horizon=4)

@@ -45,6 +45,7 @@ class Settings(BaseSettings):
     # 1: the step's ops are too small to split (bench/results/export.md: 66 ms with 1 thread, 90 with 2);
     # a 2-core machine is used by running max_concurrent_plans requests side by side instead
     onnx_threads: int = Field(1, ge=1, le=64)
+    rollout_splits: int = Field(2, ge=1, le=16, description="a plan's samples run in this many groups side by side")
     max_concurrent_plans: int = Field(2, ge=1, le=64, description="plans computed at once; more requests queue")
 
     @field_validator("maps", mode="before")
