@@ -73,7 +73,7 @@ class Route:
 
 class Router:
     def __init__(self, graph: LaneGraph, cost: str | CostModel = "time", lane_changes: bool = True,
-                 num_landmarks: int = 16, seed: int = 0):
+                 num_landmarks: int = 16, seed: int = 0, lane_index: LaneIndex | None = None):
         self.graph = graph
         self.cost_name = cost if isinstance(cost, str) else getattr(cost, "__name__", "custom")
         e = graph.edges
@@ -94,7 +94,7 @@ class Router:
         chord = np.linalg.norm(graph.xy[self._edge_dst] - graph.xy[self._edge_src], axis=1)
         ratio = np.where(chord > 1e-9, self._edge_w / np.maximum(chord, 1e-9), np.inf)
         self.euclid_scale = float(min(ratio.min(), 1.0 if self.cost_name == "distance" else np.inf))
-        self._lane_index: LaneIndex | None = None
+        self._lane_index = lane_index        # built on first use unless the caller shares one
 
     # ------------------------------------------------------------------ node-level search
     def shortest_path(self, s: int, t: int, method: str = "bidirectional_alt",

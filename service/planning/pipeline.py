@@ -48,9 +48,8 @@ class MapBundle:
     @classmethod
     def build(cls, road_map: RoadMap) -> MapBundle:
         graph = LaneGraph(road_map)
-        router = Router(graph)
-        index = LaneIndex(road_map)
-        router._lane_index = index          # one index per map, shared with the router's own queries
+        index = LaneIndex(road_map)             # one index per map: the router's road-route tests and ours
+        router = Router(graph, lane_index=index)
         bundle = cls(road_map, graph, router, FastLaneQuery(index))
         bundle.warm_up()
         return bundle
