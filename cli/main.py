@@ -412,7 +412,8 @@ def _configure_eval(p: argparse.ArgumentParser) -> None:
                         "directory (planner train --out)")
     p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (planner gen-data)")
     p.add_argument("--test-set", required=True,
-                   choices=("unbiased", "route_generalization", "interactive", "unseen_town"))
+                   choices=("unbiased", "route_generalization", "interactive", "unseen_town", "validation"),
+                   help="the paper's test sets, unseen_town, or validation (val split: model selection only)")
     p.add_argument("--route", choices=("logged", "novel"), default="logged", help="goal route (default logged)")
     p.add_argument("--limit", type=_positive_int, metavar="N", help="at most N segments (seeded random draw)")
     p.add_argument("--seed", type=int, default=0, help="seed of the draw (default 0)")
@@ -420,6 +421,11 @@ def _configure_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--encoder", choices=("efficient", "naive"), default="efficient",
                    help="a trained run's encoder form: the cached 'efficient' one (default) or the 'naive' "
                         "re-encoding of every group at every step (same parameters; the ablation)")
+    p.add_argument("--actions", choices=("sample", "mode"), default="sample",
+                   help="a trained run's actions: sampled from the mixture as in the paper (default) or the mean "
+                        "of its most likely component (a deterministic reference)")
+    p.add_argument("--checkpoint-file", choices=("best", "last"), default="best",
+                   help="a trained run's best.pt (closed-loop validation; default) or checkpoint.pt (last step)")
     p.add_argument("--out", type=Path, metavar="reports/NAME", help="write NAME.json and NAME.md")
 
 
@@ -434,17 +440,22 @@ def _run_eval(args: argparse.Namespace) -> int:
     if Path(args.policy).is_dir():          # a trained run (planner train): torch, imported only here
         from training.closed_loop import LearnedPolicy
 
-        batch_policy = LearnedPolicy(args.policy, seed=args.seed, naive=args.encoder == "naive")
+        batch_policy = LearnedPolicy(args.policy, seed=args.seed, naive=args.encoder == "naive",
+                                     checkpoint=args.checkpoint_file, actions=args.actions)
         name = f"{batch_policy.name} (step {batch_policy.step})"
         if batch_policy.naive:
             name += ", naive encoder"
-    elif args.encoder != "efficient":
-        raise PlannerError("--encoder applies to trained runs only")
+        if batch_policy.actions == "mode":
+            name += ", mode actions"
+    elif args.encoder != "efficient" or args.actions != "sample":
+        raise PlannerError("--encoder and --actions apply to trained runs only")
     report = evaluate(DatasetReader(args.data), name, args.test_set, route=args.route, limit=args.limit,
                       seed=args.seed, workers=args.workers, batch_policy=batch_policy)
     if batch_policy is not None:            # what trained the policy, so the report can be reproduced
         info = batch_policy.run_info
-        report["policy_run"] = {"dir": str(args.policy), "step": batch_policy.step, "config": info.get("config"),
+        report["policy_run"] = {"dir": str(args.policy), "step": batch_policy.step,
+                                "checkpoint_file": batch_policy.checkpoint_file, "actions": batch_policy.actions,
+                                "config": info.get("config"),
                                 "dataset_id": info.get("dataset_id"), "git_commit": info.get("git_commit"),
                                 "command": info.get("command")}
     print(f"{args.policy} on {args.test_set} ({args.route} route), {report['n_segments']} segments, "
@@ -547,15 +558,18 @@ def _run_loadtest(args: argparse.Namespace) -> int:
 
 
 # Kept literal so `planner --help` needs no torch; tests/test_train.py checks them against training.train.
-TRAIN_VARIANTS = ("bc", "bc_route", "mgail", "mgail_route", "mgail_bc", "mgail_bc_route")
-TRAIN_DEFAULTS = {"steps": 1000, "batch_size": 8, "horizon": 30, "seed": 0, "eval_every": 100, "workers": 0}
+TRAIN_VARIANTS = ("bc", "bc_route", "mgail", "mgail_route", "mgail_bc", "mgail_bc_route", "bc_traj_route",
+                  "mgail_bc_traj_route")
+TRAIN_DEFAULTS = {"steps": 1000, "batch_size": 8, "horizon": 30, "seed": 0, "eval_every": 100, "workers": 0,
+                  "lr": 3e-4, "perturb": 0.0, "curriculum_steps": 0, "val_closed_loop": 0}
 
 
 def _configure_train(p: argparse.ArgumentParser) -> None:
     d = TRAIN_DEFAULTS
     p.add_argument("--variant", required=True, choices=TRAIN_VARIANTS,
                    help="losses: bc (BC only), mgail (adversarial only), mgail_bc (adversarial : BC = 2 : 1); "
-                        "_route: with the route features")
+                        "_route: with the route features; _traj: + the closed-loop trajectory term (not in the "
+                        "paper)")
     p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (planner gen-data)")
     p.add_argument("--out", required=True, type=Path, metavar="runs/NAME", help="run directory")
     p.add_argument("--steps", type=_positive_int, default=d["steps"], metavar="N",
@@ -573,6 +587,19 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
                    help=f"validation, checkpoint and curves every K steps (default {d['eval_every']})")
     p.add_argument("--workers", type=int, default=d["workers"], metavar="N",
                    help=f"data-loader worker processes, 0 builds batches inline (default {d['workers']})")
+    p.add_argument("--lr", type=float, default=d["lr"], help=f"Adam learning rate (default {d['lr']})")
+    p.add_argument("--perturb", type=float, default=d["perturb"], metavar="P",
+                   help="share of training examples made recovery demonstrations (training/augment.py; "
+                        f"default {d['perturb']})")
+    p.add_argument("--balance-bc", action="store_true",
+                   help="scale the BC gradient to the closed-loop terms' norm times the weight ratio")
+    p.add_argument("--curriculum-steps", type=int, default=d["curriculum_steps"], metavar="N",
+                   help="rollouts grow from 1 s to --horizon over the first N steps (default: off)")
+    p.add_argument("--val-closed-loop", type=int, default=d["val_closed_loop"], metavar="N",
+                   help="closed-loop validation on N val segments every --eval-every steps; keeps best.pt "
+                        "by success (default: off)")
+    p.add_argument("--init-from", type=Path, metavar="runs/NAME",
+                   help="start a fresh run from another run's policy weights (best.pt, else checkpoint.pt)")
 
 
 def _run_train(args: argparse.Namespace) -> int:
@@ -581,7 +608,10 @@ def _run_train(args: argparse.Namespace) -> int:
         raise PlannerError(f"--workers must be >= 0, got {args.workers}")
     cfg = TrainConfig(variant=args.variant, data=str(args.data), out=str(args.out), steps=args.steps,
                       batch_size=args.batch_size, horizon=args.horizon, bptt_window=args.bptt_window,
-                      seed=args.seed, eval_every=args.eval_every, workers=args.workers, resume=args.resume)
+                      seed=args.seed, eval_every=args.eval_every, workers=args.workers, resume=args.resume,
+                      lr=args.lr, perturb=args.perturb, balance_bc=args.balance_bc,
+                      curriculum_steps=args.curriculum_steps, val_closed_loop=args.val_closed_loop,
+                      init_from=str(args.init_from) if args.init_from else None)
     last = train(cfg, ["planner", *sys.argv[1:]])
     if os.environ.get("RANK", "0") != "0":                          # under torchrun, rank 0 speaks
         return EXIT_OK
@@ -619,6 +649,35 @@ def _run_export(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# ---------------------------------------------------------------------------------------------- diagnose
+def _configure_diagnose(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy", required=True, type=Path, metavar="runs/NAME", help="trained run directory")
+    p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (planner gen-data)")
+    p.add_argument("--test-set", default="validation",
+                   choices=("validation", "unbiased", "route_generalization", "interactive", "unseen_town"),
+                   help="segments to diagnose on (default validation: the val split)")
+    p.add_argument("--limit", type=_positive_int, default=256, metavar="N", help="segments (default 256)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the draw and the noise (default 0)")
+    p.add_argument("--checkpoint-file", choices=("best", "last"), default="best",
+                   help="best.pt (closed-loop validation; default) or checkpoint.pt")
+    p.add_argument("--out", type=Path, metavar="reports/NAME",
+                   help="write NAME.json and NAME.md (default reports/diagnosis_<run name>)")
+
+
+def _run_diagnose(args: argparse.Namespace) -> int:
+    import shlex
+
+    from training import diagnose as dg  # torch: imported only here
+
+    if not args.policy.is_dir():
+        raise PlannerError(f"--policy {args.policy}: not a trained run directory")
+    report = dg.diagnose(args.policy, args.data, args.test_set, args.limit, args.seed, args.checkpoint_file)
+    out = args.out or Path("reports") / f"diagnosis_{args.policy.name}"
+    for path in dg.write(report, out, shlex.join(["planner", *sys.argv[1:]])):
+        print(path)
+    return EXIT_OK
+
+
 # ---------------------------------------------------------------------------------------------- wiring
 COMMANDS: tuple[Command, ...] = (
     Command(("maps", "fetch"), "fetch the CARLA town maps into the cache (idempotent)",
@@ -639,6 +698,8 @@ COMMANDS: tuple[Command, ...] = (
             _configure_table, _run_table),
     Command(("train",), "train a policy variant (BC / MGAIL / MGAIL + BC, with or without route)",
             _configure_train, _run_train),
+    Command(("diagnose",), "measure why a trained policy fails in closed loop (copycat, steering, recovery)",
+            _configure_diagnose, _run_diagnose),
     Command(("loadtest",), "replay test-set snapshots against POST /plan: latency, errors, plan quality",
             _configure_loadtest, _run_loadtest),
     Command(("export",), "export a trained run to ONNX (model.onnx + manifest.json) for the service",

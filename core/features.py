@@ -8,9 +8,14 @@ current frame at every rollout step, so training and serving cannot disagree on 
 Groups (F = feature width):
 * ego (H, 7): AV history, oldest first, current last: [x, y, cos h, sin h, speed, length, width].
 * agents (N, H, 7): the N nearest other road users at the packing step, same features.
-* roadgraph (R, 7): [x, y, dx, dy, is_centerline, is_boundary, is_stop_line], the R points nearest the
-  AV within the radius (points behind it count double distance; coincident bounds of neighbouring lanes
-  once); (dx, dy) the unit direction of travel (along the boundary for boundaries).
+* roadgraph (R, 7): [x, y, dx, dy, is_centerline, is_boundary, is_stop_line]; (dx, dy) the unit direction
+  of travel (along the boundary for boundaries); coincident bounds of neighbouring lanes once. Which R
+  points: with ``roadgraph_corridor_m`` > 0 (the default) half of them are the points nearest the AV
+  (points behind it count double distance) and the rest the points nearest the *route ahead* (within the
+  corridor, by distance to the route polyline), so the context still covers where the AV will be after
+  9 s (a radius alone ran out: 87.5 % of scenes filled 512 points within ~66 m, and by 9 s 30 % of AVs
+  had no packed point within 20 m); with 0, the R nearest the AV within the radius (the packing the
+  first models were trained with).
 * lights (L, 8): [x, y, dx, dy, unknown, red, yellow, green] for the L nearest controlled stop lines.
 * route (P, 4): [x, y, dx, dy], P points every ``route_step_m`` along the goal route from the AV onwards.
 Every group has a boolean mask of its leading shape: True where real, False where padding.
@@ -41,6 +46,8 @@ class FeatureConfig:
     roadgraph_points: int = 512
     roadgraph_radius_m: float = 80.0
     roadgraph_step_m: float = 3.0
+    roadgraph_corridor_m: float = 20.0  # 0: radius only (legacy); > 0: half the points along the route ahead
+    corridor_fraction: float = 0.5      # share of the roadgraph points kept for the route corridor
     max_lights: int = 12
     light_radius_m: float = 80.0
     route_points: int = 40
@@ -173,12 +180,7 @@ def pack(road_map: RoadMap, ego_hist: np.ndarray, others_hist: np.ndarray, other
     ctx = static_context(road_map, config.roadgraph_step_m)
     roadgraph = np.zeros((config.roadgraph_points, ROADGRAPH_FEATURES), np.float32)
     rg_mask = np.zeros(config.roadgraph_points, bool)
-    d = np.hypot(ctx.xy[:, 0] - cur[0], ctx.xy[:, 1] - cur[1])
-    cand = np.flatnonzero(d <= config.roadgraph_radius_m)
-    local = to_frame(ctx.xy[cand], frame)
-    # What lies ahead matters more than what is behind: points behind the AV count twice their distance.
-    score = np.where(local[:, 0] >= 0, d[cand], 2.0 * d[cand])
-    cand = cand[_nearest_first(score, local)][: config.roadgraph_points]
+    cand = _roadgraph_selection(ctx, cur, frame, np.asarray(route_polyline, dtype=np.float64), config)
     if len(cand):
         n = len(cand)
         roadgraph[:n, :2] = to_frame(ctx.xy[cand], frame)
@@ -235,6 +237,33 @@ def pack_segment(segment: Segment, road_map: RoadMap, config: FeatureConfig, ste
     route = segment.logged_route.polyline if route_polyline is None else route_polyline
     return pack(road_map, ego_hist.astype(np.float64), others.astype(np.float64), t.valid[rows, lo:step + 1],
                 segment.agent_ids[rows], segment.light_ids, segment.light_states[:, step], route, config)
+
+
+def _roadgraph_selection(ctx: StaticContext, cur: np.ndarray, frame: np.ndarray, route_polyline: np.ndarray,
+                         config: FeatureConfig) -> np.ndarray:
+    """Indices into ``ctx.xy`` of the packed roadgraph points, in packing order (see the module docstring)."""
+    d = np.hypot(ctx.xy[:, 0] - cur[0], ctx.xy[:, 1] - cur[1])
+    cand = np.flatnonzero(d <= config.roadgraph_radius_m)
+    local = to_frame(ctx.xy[cand], frame)
+    # What lies ahead matters more than what is behind: points behind the AV count twice their distance.
+    score = np.where(local[:, 0] >= 0, d[cand], 2.0 * d[cand])
+    near = cand[_nearest_first(score, local)]
+    budget = config.roadgraph_points
+    if config.roadgraph_corridor_m <= 0 or len(route_polyline) < 2 or len(near) <= budget:
+        return near[:budget]
+    # the route ahead of the AV, as far as the route group reaches, sampled every 2 m
+    arc = polyline_arclength(route_polyline)
+    s0 = float(project_to_polyline(cur[None, :2], route_polyline)[0][0])
+    s_end = min(arc[-1], s0 + config.route_points * config.route_step_m)
+    ahead, _ = interpolate_polyline(route_polyline, np.arange(s0, s_end + 1e-9, 2.0))
+    d_route, _ = cKDTree(ahead).query(ctx.xy, distance_upper_bound=config.roadgraph_corridor_m)
+    n_near = budget - round(budget * config.corridor_fraction)
+    taken = near[:n_near]
+    rest = np.setdiff1d(np.flatnonzero(np.isfinite(d_route)), taken)
+    corridor = rest[_nearest_first(d_route[rest], to_frame(ctx.xy[rest], frame))][: budget - n_near]
+    fill = near[n_near:]                                       # a short corridor leaves budget: nearest first
+    fill = fill[~np.isin(fill, corridor)][: budget - n_near - len(corridor)]
+    return np.concatenate([taken, corridor, fill]).astype(np.int64)
 
 
 def _nearest_first(d: np.ndarray, local_xy: np.ndarray) -> np.ndarray:

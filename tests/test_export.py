@@ -62,7 +62,8 @@ def run_dir(tmp_path_factory) -> Path:
     run.mkdir()
     policy = tiny_policy()
     info = {"config": {"variant": "bc_route", "data": "tiny"}, "dataset_id": "tiny0000", "git_commit": None,
-            "command": "test", "model": {"policy": dataclasses.asdict(TINY_POLICY)}}
+            "command": "test", "model": {"policy": dataclasses.asdict(TINY_POLICY)},
+            "features": dataclasses.asdict(FeatureConfig())}
     (run / "config.json").write_text(json.dumps(info))
     torch.save({"policy": policy.state_dict(), "step": 7}, run / "checkpoint.pt")
     return run

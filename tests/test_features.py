@@ -62,7 +62,7 @@ def test_scene_frame_round_trip_and_ego_at_origin(segment):
 
 
 def test_masks_padding_and_nearest_agents_first(segment):
-    cfg = FeatureConfig(max_agents=4, roadgraph_points=50)
+    cfg = FeatureConfig(max_agents=4, roadgraph_points=50, roadgraph_corridor_m=0.0)
     f = pack_segment(segment, load_map("synthetic_grid"), cfg)
     assert f.agents.shape == (4, cfg.history, 7) and f.roadgraph.shape == (50, 7)
     assert np.all(f.agents[~f.agents_mask] == 0)
@@ -76,3 +76,53 @@ def test_masks_padding_and_nearest_agents_first(segment):
     assert ego_id not in set(f.agent_ids[f.agent_ids >= 0].tolist())
     assert set(f.agent_ids[f.agent_ids >= 0].tolist()) <= set(segment.agent_ids.tolist())
     assert set(f.light_ids[f.lights_mask].tolist()) <= set(segment.light_ids.tolist())
+
+
+def _brute_force_radius_selection(segment, road_map, cfg):
+    """Reference for the radius-only packing: every map point within the radius, behind-the-AV points at
+    twice their distance, the R smallest (ties do not matter for a set comparison away from the cut)."""
+    from core.features import static_context
+
+    ctx = static_context(road_map, cfg.roadgraph_step_m)
+    f = pack_segment(segment, road_map, cfg)
+    local = to_frame(ctx.xy, f.frame)
+    d = np.hypot(*(ctx.xy - f.frame[:2]).T)
+    score = np.where(local[:, 0] >= 0, d, 2 * d)
+    score[d > cfg.roadgraph_radius_m] = np.inf
+    return local, np.sort(score)[: cfg.roadgraph_points], f
+
+
+def test_radius_packing_is_the_nearest_points_by_the_weighted_distance(segment):
+    m = load_map("synthetic_grid")
+    cfg = FeatureConfig(roadgraph_points=200, roadgraph_corridor_m=0.0)
+    _, best, f = _brute_force_radius_selection(segment, m, cfg)
+    packed = f.roadgraph[f.roadgraph_mask, :2].astype(np.float64)
+    d = np.hypot(packed[:, 0], packed[:, 1])
+    score = np.where(packed[:, 0] >= 0, d, 2 * d)
+    np.testing.assert_allclose(np.sort(score), best[np.isfinite(best)], atol=2e-3)
+
+
+@pytest.mark.parametrize("corridor_m", [0.0, 20.0])
+def test_corridor_packing_covers_the_route_ahead(segment, corridor_m):
+    """With the corridor, every route point ahead (up to the route group's reach) has a packed roadgraph
+    point within 3 m, however far it is; the radius-only packing runs out. Half the budget stays nearest the AV."""
+    from core.geometry import interpolate_polyline, polyline_arclength, project_to_polyline
+
+    m = load_map("synthetic_grid")
+    cfg = FeatureConfig(roadgraph_points=128, roadgraph_corridor_m=corridor_m)
+    f = pack_segment(segment, m, cfg)
+    poly = segment.logged_route.polyline
+    s0 = project_to_polyline(f.frame[None, :2], poly)[0][0]
+    s = np.arange(s0, min(polyline_arclength(poly)[-1], s0 + cfg.route_points * cfg.route_step_m), 5.0)
+    route_local = to_frame(interpolate_polyline(poly, s)[0], f.frame)
+    packed = f.roadgraph[f.roadgraph_mask, :2]
+    gap = np.hypot(*(route_local[:, None] - packed[None]).transpose(2, 0, 1)).min(axis=1)
+    assert f.roadgraph_mask.sum() == cfg.roadgraph_points
+    if corridor_m:
+        assert gap.max() <= 3.0, gap.max()
+        _, best, _ = _brute_force_radius_selection(segment, m, dataclasses.replace(cfg, roadgraph_points=64))
+        first = f.roadgraph[:64, :2].astype(np.float64)                    # the near half comes first
+        d = np.hypot(first[:, 0], first[:, 1])
+        np.testing.assert_allclose(np.sort(np.where(first[:, 0] >= 0, d, 2 * d)), best, atol=2e-3)
+    else:
+        assert gap.max() > 3.0                 # 128 points within the radius do not reach the route's end

@@ -71,7 +71,11 @@ def test_variant_weights_and_route():
         assert w[v].bc == 0.0 and w[v].mgail > 0 and w[v].discriminator > 0
     for v in ("mgail_bc", "mgail_bc_route"):
         assert math.isclose(w[v].mgail / w[v].bc, 2.0) and w[v].discriminator > 0
-    assert [TrainConfig(v, "d", "o").route for v in VARIANTS] == [False, True] * 3
+    assert [TrainConfig(v, "d", "o").route for v in VARIANTS] == [False, True] * 3 + [True, True]
+    assert w["bc_traj_route"].trajectory > 0 and w["bc_traj_route"].mgail == 0
+    traj = w["mgail_bc_traj_route"]
+    assert traj.trajectory > 0 and math.isclose(traj.mgail / traj.bc, 2.0)
+    assert all(w[v].trajectory == 0 for v in VARIANTS if "_traj" not in v)      # the paper's six keep theirs
     with pytest.raises(PlannerError, match="variant"):
         TrainConfig("gail", "d", "o")
     with pytest.raises(PlannerError, match="horizon"):
@@ -116,6 +120,8 @@ def test_every_variant_trains_from_the_command_line(dataset, tmp_path):
         expected = {"loss", "grad_norm_policy", "seconds"} | ({"bc"} if "bc" in v else set())
         if v.startswith("mgail"):
             expected |= {"discriminator", "mgail", "grad_norm_discriminator"}
+        if "_traj" in v:
+            expected |= {"trajectory"}
         for r in records[1:]:
             assert expected <= set(r), (v, r)
             assert all(math.isfinite(r[k]) for k in expected), (v, r)
@@ -269,3 +275,64 @@ def test_cli_eval_of_a_trained_run_records_how_it_was_trained(dataset, tmp_path)
     bad = subprocess.run([sys.executable, "-m", "cli.main", "eval", "--policy", str(tmp_path), "--data", str(dataset),
                           "--test-set", "unbiased"], capture_output=True, text=True, timeout=300, env=subprocess_env())
     assert bad.returncode == 2 and "not a trained run" in bad.stderr
+
+
+def test_closed_loop_validation_keeps_the_best_checkpoint(dataset, tmp_path):
+    """Recovery perturbations, a rollout curriculum, the balanced BC gradient and closed-loop validation:
+    best.pt holds the step with the highest validation success (the first of equals), and a run resumes
+    exactly with all of them on."""
+    out = tmp_path / "traj"
+    cfg = TrainConfig("mgail_bc_traj_route", str(dataset), str(out), steps=4, batch_size=2, horizon=20, eval_every=1,
+                      val_segments=2, perturb=0.5, balance_bc=True, curriculum_steps=4, val_closed_loop=3)
+    train(cfg)
+    records = train_mod.read_metrics(out / "metrics.jsonl")
+    val = [(r["step"], r["val_success"]) for r in records if "val_success" in r]
+    assert [s for s, _ in val] == [0, 1, 2, 3, 4]
+    best_step = max(val, key=lambda sv: (sv[1], -sv[0]))[0]
+    best = load_checkpoint(out / "best.pt")
+    assert best["step"] == best_step and best["validation"]["test_set"] == "validation"
+    assert all(r["grad_norm_bc_raw"] > 0 and r["grad_norm_closed_loop_raw"] > 0 for r in records[1:])
+    assert [cfg.rollout_steps(k) for k in range(5)] == [15, 15, 15, 15, 20]
+    config = json.loads((out / "config.json").read_text())
+    assert config["features"]["roadgraph_corridor_m"] > 0 and config["config"]["perturb"] == 0.5
+
+    half = tmp_path / "half"
+    train(dataclasses.replace(cfg, out=str(half), steps=2))
+    train(dataclasses.replace(cfg, out=str(half), resume=True))
+    a, b = load_checkpoint(out / "checkpoint.pt"), load_checkpoint(half / "checkpoint.pt")
+    for k, v in a["policy"].items():
+        torch.testing.assert_close(b["policy"][k], v, rtol=1e-4, atol=1e-5, msg=k)
+
+
+def test_diagnose_reports_every_probe(dataset, tmp_path):
+    from training import diagnose
+
+    out = tmp_path / "bc"
+    train(TrainConfig("bc_route", str(dataset), str(out), steps=2, batch_size=2, horizon=4, eval_every=2,
+                      val_segments=2))
+    report = diagnose.diagnose(out, dataset, "unbiased", limit=6)
+    ol = report["open_loop"]
+    assert all(math.isfinite(v) for v in ol.values())
+    assert 0.0 < ol["top_component_weight"] <= 1.0 and 0.0 <= ol["junk_component_mass"] < 1.0
+    for kind in ("sampled", "mode"):
+        cl = report["closed_loop"][kind]
+        any_fail = [cl["failed_by_s"]["any"][str(t)] for t in diagnose.TIMES_S]
+        assert any_fail == sorted(any_fail)                             # cumulative
+        for name in ("offroad", "collision", "route_failure"):
+            assert all(cl["failed_by_s"][name][str(t)] <= cl["failed_by_s"]["any"][str(t)] for t in diagnose.TIMES_S)
+        assert math.isclose(cl["success_pct"], 100.0 - cl["failed_by_s"]["any"]["9"], abs_tol=1e-6)
+    json_path, md_path = diagnose.write(report, tmp_path / "diagnosis_bc", "planner diagnose ...")
+    assert "Recovery" in md_path.read_text() and json.loads(json_path.read_text())["n_segments"] == 6
+
+
+def test_path_distance_matches_shapely():
+    import shapely
+
+    from training.diagnose import _path_distance
+
+    rng = np.random.default_rng(0)
+    path = np.cumsum(rng.normal(size=(30, 2)), axis=0)
+    pts = rng.normal(size=(50, 2)) * 5
+    line = shapely.LineString(path)
+    ref = np.array([line.distance(shapely.Point(p)) for p in pts])
+    np.testing.assert_allclose(_path_distance(pts, path), ref, atol=1e-9)

@@ -1,9 +1,13 @@
 """A trained run as a closed-loop policy for ``core.evaluation``: batched rollouts of the AV over whole
 segments, other agents on log playback (the paper's Table 1 setting).
 
-``LearnedPolicy(run_dir)`` loads ``config.json`` + ``checkpoint.pt`` written by ``planner train``; calling
-it on lists of segments and goal routes returns the segments with the AV's future replaced by one sampled
-closed-loop rollout each (seeded noise, so an evaluation is reproducible).
+``LearnedPolicy(run_dir)`` loads ``config.json`` + ``best.pt`` (the checkpoint chosen by closed-loop
+validation; ``checkpoint="last"``: ``checkpoint.pt``, the latest step; a run without ``best.pt`` uses
+``checkpoint.pt``) written by ``planner train``; ``LearnedPolicy.live(policy, features)`` wraps a model that
+is being trained (the trainer's closed-loop validation). Calling it on lists of segments and goal routes
+returns the segments with the AV's future replaced by one sampled closed-loop rollout each (seeded noise,
+so an evaluation is reproducible). The feature packing is the run's own (``config.json`` "features";
+runs made before it was recorded used the radius-only packing).
 """
 
 from __future__ import annotations
@@ -30,24 +34,45 @@ HORIZON = SEGMENT_STEPS - CURRENT_STEP - 1          # the whole 9 s future
 class LearnedPolicy:
     batch_size = 32
 
-    def __init__(self, run_dir: str | Path, seed: int = 0, naive: bool = False):
+    def __init__(self, run_dir: str | Path, seed: int = 0, naive: bool = False, checkpoint: str = "best",
+                 actions: str = "sample"):
         run = Path(run_dir)
+        if checkpoint not in ("best", "last"):
+            raise PlannerError(f"checkpoint must be best or last, got {checkpoint!r}")
         config_path, ckpt_path = run / "config.json", run / "checkpoint.pt"
+        if checkpoint == "best" and (run / "best.pt").exists():
+            ckpt_path = run / "best.pt"
         if not config_path.exists() or not ckpt_path.exists():
             raise PlannerError(f"{run} is not a trained run (needs config.json and checkpoint.pt from planner train)")
         info = json.loads(config_path.read_text())
-        self.name = run.name
-        self.naive = naive          # the naive re-encoding encoder form (same parameters; the ablation row)
-        self.run_info = info
         cfg = _tuples(info["model"]["policy"])
         cfg["encoder"] = EncoderConfig(**_tuples(cfg["encoder"]))
-        self.policy = Policy(PolicyConfig(**cfg))
+        policy = Policy(PolicyConfig(**cfg))
         state = torch.load(ckpt_path, map_location="cpu", weights_only=True)
-        self.policy.load_state_dict(state["policy"])
-        self.policy.eval()
+        policy.load_state_dict(state["policy"])
+        self._setup(run.name, policy, run_features(info), seed, naive, actions)
+        self.run_info = info
         self.step = int(state.get("step", 0))
+        self.checkpoint_file = ckpt_path.name
+
+    @classmethod
+    def live(cls, policy: Policy, features: FeatureConfig, seed: int = 0, name: str = "validation") -> LearnedPolicy:
+        """A policy object (e.g. the one being trained) as an evaluation policy; call under ``torch.no_grad``."""
+        self = cls.__new__(cls)
+        self._setup(name, policy, features, seed, False, "sample")
+        self.run_info, self.step, self.checkpoint_file = {}, 0, ""
+        return self
+
+    def _setup(self, name: str, policy: Policy, features: FeatureConfig, seed: int, naive: bool,
+               actions: str) -> None:
+        if actions not in ("sample", "mode"):
+            raise PlannerError(f"actions must be sample or mode, got {actions!r}")
+        self.name = name
+        self.actions = actions      # sample: the paper's evaluation; mode: the best component's mean
+        self.naive = naive          # the naive re-encoding encoder form (same parameters; the ablation row)
+        self.policy = policy.eval()
         self.generator = torch.Generator().manual_seed(seed)
-        self.features = FeatureConfig()
+        self.features = features
 
     def __call__(self, segments: list[Segment], routes: list[RouteRef]) -> list[Segment]:
         examples = []
@@ -57,7 +82,7 @@ class LearnedPolicy:
         batch = collate(examples)
         noise = draw_noise((len(examples), 1, HORIZON), self.policy.cfg.num_components, self.generator)
         with torch.no_grad():
-            rollout = policy_rollout(self.policy, batch, noise, naive=self.naive)
+            rollout = policy_rollout(self.policy, batch, noise, naive=self.naive, mode=self.actions == "mode")
         poses = rollout.poses[:, 0].double().numpy()                                     # (B, T + 1, 3)
         return [_with_av_future(seg, ex.packed.frame, p) for seg, ex, p in zip(segments, examples, poses,
                                                                                    strict=True)]
@@ -75,6 +100,14 @@ def _with_av_future(seg: Segment, frame: np.ndarray, poses: np.ndarray) -> Segme
     prev = np.vstack([[x[e, CURRENT_STEP], y[e, CURRENT_STEP]], xy[:-1]])
     v[e, CURRENT_STEP + 1:] = np.linalg.norm(xy - prev, axis=1) / DT_S
     return dataclasses.replace(seg, agents=dataclasses.replace(t, x=x, y=y, heading=h, speed=v))
+
+
+LEGACY_FEATURES = {"roadgraph_corridor_m": 0.0}     # runs made before config.json recorded "features"
+
+
+def run_features(info: dict) -> FeatureConfig:
+    """The feature packing a run was trained with (its config.json)."""
+    return FeatureConfig(**_tuples(info.get("features", LEGACY_FEATURES)))
 
 
 def _tuples(d: dict) -> dict:

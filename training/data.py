@@ -5,7 +5,8 @@ train pool every epoch (every segment once per epoch, no replacement within one)
 
 * a resumed run reads exactly the batches an uninterrupted one would, with no sampler state to save;
 * a ``torch.utils.data.DataLoader`` may build batches ahead (workers, prefetch) without changing them;
-* data-parallel ranks take contiguous slices of the same global batch (``StepBatches(rank=, world=)``).
+* data-parallel ranks take contiguous slices of the same global batch (``StepBatches(rank=, world=)``);
+* recovery perturbations (``training.augment``) are drawn from (seed, step, rank) the same way.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from core.data.storage import DatasetReader
 from core.features import FeatureConfig
 from core.maps import load_map
 from core.maps.types import RoadMap
+from training.augment import Perturbation, perturb_example
 from training.batch import SceneBatch, SceneExample, collate, segment_example
 
 
@@ -86,11 +88,12 @@ class StepBatches(torch.utils.data.Dataset):
     examples)."""
 
     def __init__(self, examples: SegmentExamples, pool: np.ndarray, batch_size: int, seed: int, steps: int,
-                 rank: int = 0, world: int = 1):
+                 rank: int = 0, world: int = 1, perturbation: Perturbation | None = None):
         if batch_size % world:
             raise ValueError(f"batch size {batch_size} is not divisible by the world size {world}")
         self.examples, self.pool, self.batch_size, self.seed, self.steps = examples, pool, batch_size, seed, steps
         self.rank, self.world = rank, world
+        self.perturbation = perturbation
 
     def __len__(self) -> int:
         return self.steps
@@ -101,7 +104,12 @@ class StepBatches(torch.utils.data.Dataset):
                                                                             (self.rank + 1) * per_rank]
 
     def __getitem__(self, step: int) -> SceneBatch:
-        return self.examples.batch(self.indices(int(step)))
+        indices = self.indices(int(step))
+        if self.perturbation is None or self.perturbation.probability <= 0:
+            return self.examples.batch(indices)
+        # a pure function of (seed, step, rank) like the indices, so resume and workers see the same batch
+        rng = np.random.default_rng([self.seed, int(step), self.rank, 0x5EED])
+        return collate([perturb_example(self.examples[int(i)], rng, self.perturbation) for i in indices])
 
 
 def step_loader(batches: StepBatches, start: int, workers: int) -> torch.utils.data.DataLoader:

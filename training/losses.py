@@ -16,6 +16,10 @@ lambda_P dL_P/dtheta + lambda_BC dL_BC/dtheta (+ L2) on the policy; step the two
 (Adam, lr 3e-4, each clipped to an L2 norm of 10, as in the paper), or one optimizer over both groups:
 Adam is per parameter, so the two are the same.
 
+* L_traj (an extra, named variant ``*_traj*``; not in the paper): smooth-L1 between the closed-loop
+  rollout's poses and the logged (or recovery) future, through the same delta dynamics and BPTT: a
+  direct closed-loop imitation signal where the discriminator gives little (it sits near chance here).
+
 Default weights: adversarial : BC = 2 : 1 (lambda_P = 2/3, lambda_BC = 1/3 of the policy's loss, the
 paper's "relative MGAIL loss weight" 2/3), lambda_D = 1.
 """
@@ -40,6 +44,7 @@ class LossWeights:
     mgail: float = 2.0 / 3.0
     bc: float = 1.0 / 3.0
     l2: float = 0.01                 # on the group dense layers of both models (paper)
+    trajectory: float = 0.0          # L_traj (the *_traj variants only)
 
     @classmethod
     def from_relative_mgail(cls, relative: float, discriminator: float = 1.0) -> LossWeights:
@@ -93,14 +98,28 @@ def discriminator_logits(disc: Discriminator, batch: SceneBatch, poses: torch.Te
 
 
 def policy_rollout(policy: Policy, batch: SceneBatch, noise: tuple[torch.Tensor, torch.Tensor],
-                   bptt_window: int | None = None, naive: bool = False) -> Rollout:
+                   bptt_window: int | None = None, naive: bool = False, mode: bool = False) -> Rollout:
     """Closed-loop rollout from the batch's current step; T = noise[1].shape[2] <= batch.horizon."""
     t = noise[1].shape[2]
     if t > batch.horizon:
         raise ValueError(f"rollout of {t} steps exceeds the batch horizon {batch.horizon}")
     cache = policy.encode_static(batch.static, naive=naive)
     dynamic = policy.encode_dynamic(cache, batch.steps.steps(0, batch.history - 1 + t))
-    return policy.rollout(cache, dynamic, batch.history_track, noise, bptt_window)
+    return policy.rollout(cache, dynamic, batch.history_track, noise, bptt_window, mode=mode)
+
+
+HEADING_WEIGHT_M_PER_RAD = 5.0      # 0.1 rad of heading error costs like 0.5 m of position error
+
+
+def trajectory_loss(rollout: Rollout, batch: SceneBatch, beta_m: float = 0.5) -> torch.Tensor:
+    """Mean smooth-L1 (metres; quadratic below ``beta_m``) between rollout poses (B, S, T + 1, 3) and the
+    batch's expert poses at the same steps, heading error wrapped and weighted ``HEADING_WEIGHT_M_PER_RAD``."""
+    t, h = rollout.poses.shape[2] - 1, batch.history
+    target = batch.expert.pose[:, None, h:h + t]
+    pred = rollout.poses[:, :, 1:]
+    dh = torch.atan2(torch.sin(pred[..., 2] - target[..., 2]), torch.cos(pred[..., 2] - target[..., 2]))
+    err = torch.cat([pred[..., :2] - target[..., :2], (HEADING_WEIGHT_M_PER_RAD * dh)[..., None]], -1)
+    return F.smooth_l1_loss(err, torch.zeros_like(err), beta=beta_m, reduction="none").sum(-1).mean()
 
 
 @dataclass
@@ -109,6 +128,7 @@ class Losses:
     discriminator: torch.Tensor
     mgail: torch.Tensor
     bc: torch.Tensor
+    trajectory: torch.Tensor
     l2_policy: torch.Tensor
     l2_discriminator: torch.Tensor
     expert_logits: torch.Tensor
@@ -116,16 +136,24 @@ class Losses:
     rollout: Rollout
 
 
-def mgail_bc_losses(policy: Policy, disc: Discriminator, batch: SceneBatch,
+def mgail_bc_losses(policy: Policy, disc: Discriminator | None, batch: SceneBatch,
                     noise: tuple[torch.Tensor, torch.Tensor], weights: LossWeights | None = None,
                     bptt_window: int | None = None) -> Losses:
-    """All three terms and the total (see the module docstring for the gradient routing)."""
+    """All terms and the total (see the module docstring for the gradient routing); ``disc`` None: no
+    adversarial terms (a BC + trajectory run)."""
     w = weights or LossWeights()
     bc = bc_loss(policy, batch) if w.bc else batch.expert.pose.new_zeros(())
     rollout = policy_rollout(policy, batch, noise, bptt_window)
     t = rollout.actions.shape[2]
     h = batch.history
     states, motions = rollout.poses[:, :, 1:], rollout.motions[:, :, 1:]
+    zero = batch.expert.pose.new_zeros(())
+    traj = trajectory_loss(rollout, batch) if w.trajectory else zero
+    l2_p = policy.l2_penalty(w.l2)
+    if disc is None:
+        total = w.bc * bc + w.trajectory * traj + l2_p
+        empty = zero.new_zeros((0,))
+        return Losses(total, zero, zero, bc, traj, l2_p, zero, empty, empty, rollout)
 
     # expert (1 "sample") and detached policy states (S samples) through D in one pass
     both = discriminator_logits(disc, batch, torch.cat([batch.expert.pose[:, None, h:h + t], states.detach()], 1),
@@ -136,6 +164,6 @@ def mgail_bc_losses(policy: Policy, disc: Discriminator, batch: SceneBatch,
         policy_logits = discriminator_logits(disc, batch, states, motions)
     l_p = mgail_policy_loss(policy_logits)
 
-    l2_p, l2_d = policy.l2_penalty(w.l2), disc.l2_penalty(w.l2)
-    total = w.discriminator * l_d + w.mgail * l_p + w.bc * bc + l2_p + l2_d
-    return Losses(total, l_d, l_p, bc, l2_p, l2_d, expert_logits.detach(), policy_logits.detach(), rollout)
+    l2_d = disc.l2_penalty(w.l2)
+    total = w.discriminator * l_d + w.mgail * l_p + w.bc * bc + w.trajectory * traj + l2_p + l2_d
+    return Losses(total, l_d, l_p, bc, traj, l2_p, l2_d, expert_logits.detach(), policy_logits.detach(), rollout)

@@ -668,12 +668,14 @@ class Policy(nn.Module):
 
     def rollout(self, cache: StaticCache, dynamic: DynamicCache, history: AVTrack,
                 noise: tuple[torch.Tensor, torch.Tensor], bptt_window: int | None = None, tau: float = 1.0,
-                straight_through: bool = True) -> Rollout:
+                straight_through: bool = True, mode: bool = False) -> Rollout:
         """Closed loop: S samples x T steps with delta dynamics from the last pose of ``history`` (B, H, ...).
 
         ``dynamic`` covers steps [0, H - 1 + T) of the sequence that starts with the history (agents follow
         their logs); noise = (gumbel (B, S, T, K), normal (B, S, T, 3)) fixes the samples. Differentiable
-        end to end; with ``bptt_window`` W the pose, motion and GRU state are detached every W steps."""
+        end to end; with ``bptt_window`` W the pose, motion and GRU state are detached every W steps.
+        ``mode``: every action is the mean of the most likely component (deterministic; diagnosis and the
+        reference column of the evaluation), the noise only fixes the shapes."""
         gumbel, normal = noise
         b, s, horizon = normal.shape[:3]
         h_len = history.pose.shape[1]
@@ -690,7 +692,8 @@ class Policy(nn.Module):
                 pose, motion, state = pose.detach(), motion.detach(), state.detach()
             step_dyn = dynamic.steps(h_len - 1 + k, h_len + k)
             gmm, state = self.step(cache, step_dyn, pose, motion, history.size, state)
-            action = gmm.sample(gumbel[:, :, k], normal[:, :, k], tau, straight_through)
+            action = (gmm.mode_of_best_component() if mode
+                      else gmm.sample(gumbel[:, :, k], normal[:, :, k], tau, straight_through))
             log_probs.append(gmm.log_prob(action))
             actions.append(action)
             pose = delta_step(pose, action)

@@ -57,21 +57,29 @@ import torch
 
 from core.data.storage import DatasetReader, code_version
 from core.errors import PlannerError
+from core.evaluation import evaluate
+from core.features import FeatureConfig
 from core.fileio import atomic_write
 from core.scene import CURRENT_STEP, SEGMENT_STEPS
+from training.augment import Perturbation
+from training.closed_loop import LearnedPolicy
 from training.data import SegmentExamples, StepBatches, step_loader
 from training.gmm import draw_noise
 from training.losses import LossWeights, bc_loss, mgail_bc_losses
 from training.model import Discriminator, DiscriminatorConfig, Policy, PolicyConfig, with_route
 
-VARIANTS = ("bc", "bc_route", "mgail", "mgail_route", "mgail_bc", "mgail_bc_route")
+PAPER_VARIANTS = ("bc", "bc_route", "mgail", "mgail_route", "mgail_bc", "mgail_bc_route")
+# extra, clearly named: + the closed-loop trajectory term (training.losses.trajectory_loss); not in the paper
+TRAJ_VARIANTS = ("bc_traj_route", "mgail_bc_traj_route")
+VARIANTS = PAPER_VARIANTS + TRAJ_VARIANTS
 MAX_HORIZON = SEGMENT_STEPS - CURRENT_STEP - 1          # future steps a segment holds after the current one
 CHECKPOINT_FILE = "checkpoint.pt"
+BEST_FILE = "best.pt"                                 # the policy with the best closed-loop validation success
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
 CURVES_FILE = "curves.png"
 # may change between a run and its resume: they do not change what the steps compute
-RESUMABLE_CHANGES = ("data", "out", "steps", "eval_every", "workers", "resume", "val_segments")
+RESUMABLE_CHANGES = ("data", "out", "steps", "eval_every", "workers", "resume", "val_segments", "val_closed_loop")
 
 
 @dataclass(frozen=True)
@@ -92,7 +100,15 @@ class TrainConfig:
     workers: int = 0                     # DataLoader worker processes (0: batches built inline)
     resume: bool = False                 # continue from out/checkpoint.pt (a fresh start if there is none)
     weights: LossWeights | None = None   # None: from the variant (bc*: BC only; mgail*: adversarial only;
-    #                                      mgail_bc*: LossWeights(), adversarial : BC = 2 : 1)
+    #                                      mgail_bc*: LossWeights(), adversarial : BC = 2 : 1; *_traj*: + L_traj)
+    perturb: float = 0.0                 # share of training examples turned into recovery demonstrations
+    #                                      (training.augment; 0: the logged tracks only)
+    balance_bc: bool = False             # rescale the BC gradient to the closed-loop terms' (EMA) norm times
+    #                                      the weight ratio, so the weights mean what they say
+    curriculum_steps: int = 0            # rollouts grow from 15 steps to ``horizon`` over these steps (0: off)
+    init_from: str | None = None         # a fresh run starts from this run's policy (best.pt, else checkpoint.pt)
+    val_closed_loop: int = 0             # closed-loop validation on this many val segments (sampled actions,
+    #                                      other agents on log) every eval_every steps; best.pt by success
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -106,6 +122,8 @@ class TrainConfig:
             raise PlannerError(f"bptt_window must be >= 1, got {self.bptt_window}")
         if self.workers < 0 or not (self.lr > 0 and self.grad_clip > 0):
             raise PlannerError("workers must be >= 0 and lr, grad_clip > 0")
+        if not 0.0 <= self.perturb <= 1.0 or self.curriculum_steps < 0 or self.val_closed_loop < 0:
+            raise PlannerError("perturb must be in [0, 1]; curriculum_steps, val_closed_loop >= 0")
 
     @property
     def route(self) -> bool:
@@ -115,9 +133,30 @@ class TrainConfig:
     def adversarial(self) -> bool:
         return self.variant.startswith("mgail")
 
+    @property
+    def closed_loop(self) -> bool:
+        """Whether a step rolls the policy out (adversarial or trajectory terms)."""
+        return self.adversarial or "_traj" in self.variant
+
+    def features(self) -> FeatureConfig:
+        """Route variants pack the roadgraph along the route corridor too; the others never see the route,
+        not even through which roadgraph points are packed."""
+        return FeatureConfig() if self.route else FeatureConfig(roadgraph_corridor_m=0.0)
+
+    def rollout_steps(self, step: int) -> int:
+        """Rollout length at 0-based ``step``: the curriculum's multiple of 15 steps (1 s), up to horizon."""
+        if not self.curriculum_steps or step >= self.curriculum_steps:
+            return self.horizon
+        grown = 15 + (self.horizon - 15) * step / self.curriculum_steps
+        return max(1, min(self.horizon, 15 * int(grown // 15)))
+
     def loss_weights(self) -> LossWeights:
         if self.weights is not None:
             return self.weights
+        if self.variant == "mgail_bc_traj_route":
+            return LossWeights(trajectory=1.0)
+        if self.variant == "bc_traj_route":
+            return LossWeights(discriminator=0.0, mgail=0.0, bc=1.0, trajectory=1.0)
         if self.variant.startswith("mgail_bc"):
             return LossWeights()
         if self.adversarial:
@@ -196,12 +235,16 @@ def plot_curves(records: list[dict[str, Any]], path: Path, title: str) -> None:
         return ([p[0] for p in pts], [p[1] for p in pts]) if pts else None
 
     panels = [("BC NLL (nats/step)", ("bc", "val_bc")), ("adversarial", ("discriminator", "mgail")),
-              ("total loss", ("loss",)), ("grad norm (pre-clip)", ("grad_norm_policy", "grad_norm_discriminator"))]
-    fig, axes = plt.subplots(2, 2, figsize=(10, 7), constrained_layout=True)
+              ("total loss / trajectory (m)", ("loss", "trajectory")),
+              ("grad norm (pre-clip)", ("grad_norm_policy", "grad_norm_discriminator", "grad_norm_bc_raw",
+                                        "grad_norm_closed_loop_raw")),
+              ("closed-loop validation (%)", ("val_success", "val_offroad", "val_collision", "val_route_failure")),
+              ("discriminator accuracy", ("d_expert_acc", "d_policy_acc"))]
+    fig, axes = plt.subplots(2, 3, figsize=(14, 7), constrained_layout=True)
     for ax, (name, keys) in zip(axes.flat, panels, strict=True):
         for key in keys:
             if (s := series(key)) is not None:
-                ax.plot(*s, marker="o" if key == "val_bc" else None, ms=3, lw=1, label=key)
+                ax.plot(*s, marker="o" if key.startswith("val_") else None, ms=3, lw=1, label=key)
         if name.startswith("grad") and ax.lines:
             ax.set_yscale("log")
         ax.set_title(name)
@@ -278,8 +321,10 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
     train_pool = reader.split_indices("train")
     if len(train_pool) == 0:
         raise PlannerError(f"{cfg.data}: no train segments")
-    examples = SegmentExamples(cfg.data, cfg.horizon)
-    batches = StepBatches(examples, train_pool, cfg.batch_size, cfg.seed, cfg.steps, rank, world)
+    features = cfg.features()
+    examples = SegmentExamples(cfg.data, cfg.horizon, features)
+    perturbation = Perturbation(probability=cfg.perturb) if cfg.perturb else None
+    batches = StepBatches(examples, train_pool, cfg.batch_size, cfg.seed, cfg.steps, rank, world, perturbation)
     val_pool = reader.split_indices("val")[:cfg.val_segments]
     val_batches = ([examples.batch(val_pool[i:i + cfg.batch_size]) for i in range(0, len(val_pool), cfg.batch_size)]
                    if main_proc else [])
@@ -294,10 +339,13 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
     # ---- run directory: fresh, or resume from the checkpoint
     ckpt_path, config_path, metrics_path = out / CHECKPOINT_FILE, out / CONFIG_FILE, out / METRICS_FILE
     start = 0
+    best: dict[str, Any] | None = None          # {"step", "success", ...} of best.pt
+    grad_ema: dict[str, float] = {}             # EMA gradient norms of the BC and closed-loop terms
     run_info: dict[str, Any] = {
         "config": cfg.to_json(), "dataset_id": reader.dataset_id, "dataset_root": str(Path(cfg.data).resolve()),
         "git_commit": git_commit(), "code_version": code_version(), "command": command, "world_size": world,
         "torch": torch.__version__, "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "features": dataclasses.asdict(features),
         "model": {"policy": dataclasses.asdict(policy.cfg),
                   "discriminator": dataclasses.asdict(disc.cfg) if disc is not None else None},
         "resumes": []}
@@ -313,13 +361,19 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
             opt_disc.load_state_dict(ckpt["opt_discriminator"])
         restore_rng_states(ckpt["rng"], noise_gen)
         start = int(ckpt["step"])
+        best, grad_ema = ckpt.get("best"), ckpt.get("grad_ema", grad_ema)
         if config_path.exists():
             previous = json.loads(config_path.read_text())
             run_info = {**previous, "config": cfg.to_json(),
                         "resumes": [*previous.get("resumes", []),
                                     {"step": start, "command": command, "git_commit": run_info["git_commit"],
                                      "world_size": world, "created": run_info["created"]}]}
-    elif world > 1:
+    elif cfg.init_from:
+        src = Path(cfg.init_from)
+        src_ckpt = src / BEST_FILE if (src / BEST_FILE).exists() else src / CHECKPOINT_FILE
+        policy.load_state_dict(load_checkpoint(src_ckpt)["policy"])
+        run_info["init_from"] = {"run": str(src), "checkpoint": src_ckpt.name}
+    if not ckpt_path.exists() and world > 1:
         import torch.distributed as dist
 
         for p in params:                                    # the same seed gives the same init; make sure
@@ -342,13 +396,34 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
                  "policy": policy.state_dict(), "opt_policy": opt_policy.state_dict(),
                  "discriminator": disc.state_dict() if disc is not None else None,
                  "opt_discriminator": opt_disc.state_dict() if opt_disc is not None else None,
-                 "rng": rng_states(noise_gen)}
+                 "rng": rng_states(noise_gen), "best": best, "grad_ema": grad_ema}
         save_checkpoint(ckpt_path, state)
         plot_curves(read_metrics(metrics_path), out / CURVES_FILE,
                     f"{cfg.variant}: {Path(cfg.out).name} (batch {cfg.batch_size}, horizon {cfg.horizon})")
 
-    if main_proc and start == 0 and (val := validation_bc(policy, val_batches)) is not None:
-        log({"step": 0, "examples": 0, "val_bc": val})
+    def closed_loop_validation(step: int) -> dict[str, float]:
+        """Sampled closed-loop rollouts on the first val segments; writes best.pt when success improves."""
+        nonlocal best
+        with torch.no_grad():
+            report = evaluate(reader, "validation", "validation", limit=cfg.val_closed_loop, seed=cfg.seed,
+                              batch_policy=LearnedPolicy.live(policy, features, seed=cfg.seed))
+        policy.train()
+        m = report["metrics"]
+        val = {f"val_{k}": m[k]["mean"] for k in ("success", "offroad", "collision", "route_failure",
+                                                   "progress_ratio")}
+        if best is None or (val["val_success"] or 0.0) > best["success"]:
+            best = {"step": step, "success": val["val_success"] or 0.0, "metrics": val}
+            save_checkpoint(out / BEST_FILE, {"step": step, "config": cfg.to_json(), "dataset_id": reader.dataset_id,
+                                              "policy": policy.state_dict(), "validation": report})
+        return val
+
+    if main_proc and start == 0:
+        first: dict[str, Any] = {"step": 0, "examples": 0}
+        if (val := validation_bc(policy, val_batches)) is not None:
+            first["val_bc"] = val
+        if cfg.val_closed_loop:
+            first.update(closed_loop_validation(0))
+        log(first)
 
     # ---- the loop
     from tqdm import tqdm
@@ -359,28 +434,57 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
     for step, batch in enumerate(step_loader(batches, start, cfg.workers), start=start):
         t0 = time.perf_counter()
         values: dict[str, torch.Tensor] = {}
-        if disc is not None:
+        bc_part: torch.Tensor | None = None
+        if cfg.closed_loop:
             gumbel, normal = draw_noise((cfg.batch_size, cfg.samples, cfg.horizon), policy.cfg.num_components,
                                         noise_gen)
+            t_roll = cfg.rollout_steps(step)
             rows = slice(rank * (cfg.batch_size // world), (rank + 1) * (cfg.batch_size // world))
-            losses = mgail_bc_losses(policy, disc, batch, (gumbel[rows], normal[rows]), weights, cfg.bptt_window)
+            losses = mgail_bc_losses(policy, disc, batch, (gumbel[rows, :, :t_roll], normal[rows, :, :t_roll]),
+                                     weights, cfg.bptt_window)
             total = losses.total
-            values.update(discriminator=losses.discriminator, mgail=losses.mgail,
-                          l2_discriminator=losses.l2_discriminator,
-                          d_expert_acc=(losses.expert_logits > 0).float().mean(),
-                          d_policy_acc=(losses.policy_logits < 0).float().mean(), l2_policy=losses.l2_policy)
+            values.update(l2_policy=losses.l2_policy)
+            if disc is not None:
+                values.update(discriminator=losses.discriminator, mgail=losses.mgail,
+                              l2_discriminator=losses.l2_discriminator,
+                              d_expert_acc=(losses.expert_logits > 0).float().mean(),
+                              d_policy_acc=(losses.policy_logits < 0).float().mean())
+            if weights.trajectory:
+                values["trajectory"] = losses.trajectory
             if weights.bc:
                 values["bc"] = losses.bc
+                if cfg.balance_bc:
+                    bc_part = weights.bc * losses.bc
+                    total = total - bc_part
         else:
             bc, l2 = bc_loss(policy, batch), policy.l2_penalty(weights.l2)
             total = weights.bc * bc + l2
             values.update(bc=bc, l2_policy=l2)
-        values = {"loss": total, **values}
+        values = {"loss": total + bc_part if bc_part is not None else total, **values}
 
         opt_policy.zero_grad(set_to_none=True)
         if opt_disc is not None:
             opt_disc.zero_grad(set_to_none=True)
-        total.backward()
+        if bc_part is not None:
+            # BC's gradient (~1e3, tight GMM scales) would drown the closed-loop terms' (~1-10): give it the
+            # closed-loop terms' EMA norm times the weight ratio, so "adversarial : BC = 2 : 1" holds in norm
+            pp = [p for p in policy.parameters()]
+            g_bc = torch.autograd.grad(bc_part, pp, retain_graph=True, allow_unused=True)
+            total.backward()
+            g_cl = [p.grad if p.grad is not None else torch.zeros_like(p) for p in pp]
+            n_bc = float(torch.sqrt(sum((g.square().sum() for g in g_bc if g is not None), torch.zeros(()))))
+            n_cl = float(torch.sqrt(sum((g.square().sum() for g in g_cl), torch.zeros(()))))
+            for key, n in (("bc", n_bc), ("closed_loop", n_cl)):
+                grad_ema[key] = n if key not in grad_ema else 0.98 * grad_ema[key] + 0.02 * n
+            ratio = (weights.bc / max(weights.mgail * cfg.adversarial + weights.trajectory, 1e-12)
+                     * grad_ema["closed_loop"] / max(grad_ema["bc"], 1e-12))
+            for p, g in zip(pp, g_bc, strict=True):
+                if g is not None:
+                    p.grad = (p.grad if p.grad is not None else torch.zeros_like(p)) + ratio * g
+            values["grad_norm_bc_raw"] = torch.tensor(n_bc)
+            values["grad_norm_closed_loop_raw"] = torch.tensor(n_cl)
+        else:
+            total.backward()
         all_reduce_mean([p.grad for p in params if p.grad is not None], world)
         grad_norms = {"grad_norm_policy": torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)}
         opt_policy.step()
@@ -400,6 +504,9 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
         if main_proc:
             if at_eval and (val := validation_bc(policy, val_batches)) is not None:
                 record["val_bc"] = val
+            if at_eval and cfg.val_closed_loop:
+                record.update(closed_loop_validation(done))
+                record["best_step"] = best["step"] if best else None
             log(record)
             if at_eval:
                 checkpoint(done)

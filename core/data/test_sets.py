@@ -7,6 +7,8 @@
   the AV's logged trajectory (minimum distance over the segment) are marked for replacement by
   interactive agents.
 * unseen_town: segments of the held-out town (Town10HD), never in train or val. Not in the paper.
+* validation: random val-split segments: checkpoint selection during training (``planner train``), never a
+  reported test result.
 """
 
 from __future__ import annotations
@@ -19,7 +21,8 @@ from core.data.storage import DatasetReader
 from core.errors import PlannerError
 from core.scene import RouteRef, Segment
 
-TEST_SETS = ("unbiased", "route_generalization", "interactive", "unseen_town")
+TEST_SETS = ("unbiased", "route_generalization", "interactive", "unseen_town", "validation")
+SPLIT_OF = {"unseen_town": "unseen_town", "validation": "val"}       # the rest draw from "test"
 ROUTE_CHOICES = ("logged", "novel")
 INTERACTIVE_AGENTS = 8
 
@@ -34,13 +37,13 @@ def select(reader: DatasetReader, test_set: str, limit: int | None = None, seed:
     """The cases of ``test_set`` in a seeded random order, at most ``limit`` of them."""
     if test_set not in TEST_SETS:
         raise PlannerError(f"unknown test set {test_set!r}; known: {', '.join(TEST_SETS)}")
-    split = "unseen_town" if test_set == "unseen_town" else "test"
+    split = SPLIT_OF.get(test_set, "test")
     order = np.random.default_rng(seed).permutation(reader.split_indices(split))
     cases: list[TestCase] = []
     for i in order.tolist():
         if limit is not None and len(cases) >= limit:
             break
-        if test_set in ("unbiased", "unseen_town"):
+        if test_set in ("unbiased", "unseen_town", "validation"):
             cases.append(TestCase(i))
             continue
         seg = reader[i]
