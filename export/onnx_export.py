@@ -547,8 +547,8 @@ def checked_bytes(model: onnx.ModelProto) -> bytes:
 
 def export_run(run_dir: str | Path, out_dir: str | Path, name: str | None = None, version: str | None = None,
                eval_report: str | Path | None = None, command: str | None = None) -> dict:
-    """Export ``run_dir`` (config.json + checkpoint.pt of ``planner train``) to ``out_dir``; returns the
-    manifest. The evaluation summary comes from ``eval_report`` or else reports/<run name>_unbiased.json."""
+    """Export ``run_dir`` (config.json + best.pt, else checkpoint.pt, of ``planner train``) to ``out_dir``;
+    returns the manifest. The evaluation summary comes from ``eval_report`` or else reports/<run name>_unbiased.json."""
     import dataclasses
     import datetime
     import json
@@ -615,7 +615,8 @@ def export_run(run_dir: str | Path, out_dir: str | Path, name: str | None = None
         "feature_config": dataclasses.asdict(features),
         "rollout": {"graph": "prepare + Loop(step)", "noise": "gumbel (S, T, K) + normal (S, T, 3) inputs",
                     "frame": "scene frame of core.features.pack (the AV's current pose)"},
-        "training": {"run": str(run_dir), "step": learned.step, "config": info.get("config"),
+        "training": {"run": str(run_dir), "step": learned.step, "checkpoint_file": learned.checkpoint_file,
+                     "config": info.get("config"), "features": info.get("features"), "init_from": info.get("init_from"),
                      "model": info.get("model"), "dataset_id": info.get("dataset_id"),
                      "git_commit": info.get("git_commit"), "command": info.get("command"),
                      "created": info.get("created")},

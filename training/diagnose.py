@@ -189,6 +189,22 @@ def recovery_test(policy, examples: list[SceneExample], mode: bool, seed: int) -
     return out
 
 
+def context_coverage(examples: list[SceneExample]) -> dict[str, dict[str, float]]:
+    """Share of segments (%) whose logged AV position at t s has a packed roadgraph point within 2 / 5 m."""
+    out: dict[str, dict[str, float]] = {}
+    for t in (3, 6, 9):
+        near2, near5 = [], []
+        for ex in examples:
+            k = min(ex.history - 1 + round(t / DT_S), len(ex.av_pose) - 1)
+            pts = ex.packed.roadgraph[ex.packed.roadgraph_mask, :2]
+            d = float(np.hypot(*(pts - ex.av_pose[k, :2]).T).min()) if len(pts) else np.inf
+            near2.append(d <= 2.0)
+            near5.append(d <= 5.0)
+        out[f"{t}s"] = {"within_2m_pct": round(100.0 * float(np.mean(near2)), 2),
+                        "within_5m_pct": round(100.0 * float(np.mean(near5)), 2)}
+    return out
+
+
 def diagnose(run_dir: str | Path, data: str | Path, test_set: str = "validation", limit: int = 256,
              seed: int = 0, checkpoint: str = "best") -> dict[str, Any]:
     t0 = time.perf_counter()
@@ -207,6 +223,15 @@ def diagnose(run_dir: str | Path, data: str | Path, test_set: str = "validation"
             "test_set": test_set, "n_segments": len(cases), "seed": seed,
             "dataset": {"root": str(reader.root), "dataset_id": reader.dataset_id},
             "open_loop": open_loop,
+            "features": dataclasses.asdict(learned.features),
+            "context_coverage": {
+                "this_run": context_coverage(examples),
+                "radius_only": context_coverage(
+                    [SegmentExamples(data, HORIZON, dataclasses.replace(learned.features, roadgraph_corridor_m=0.0),
+                                     cache_size=0)[c.index] for c in cases]),
+                "route_corridor": context_coverage(
+                    [SegmentExamples(data, HORIZON, dataclasses.replace(learned.features, roadgraph_corridor_m=20.0),
+                                     cache_size=0)[c.index] for c in cases])},
             "closed_loop": {"sampled": closed_loop_timeline(policy, reader, cases, examples, False, seed),
                             "mode": closed_loop_timeline(policy, reader, cases, examples, True, seed)},
             "recovery": {"sampled": recovery_test(policy, examples, False, seed),
@@ -245,6 +270,13 @@ def markdown(report: dict[str, Any], command: str) -> str:
         lines.append("| median distance to the logged path (m) | "
                      + " | ".join(f"{cl['median_path_distance_m_at_s'][str(t)]:.2f}" for t in TIMES_S) + " |")
         lines.append("")
+    cov = report["context_coverage"]
+    lines += ["## Context that lasts the horizon: logged AV positions with a packed roadgraph point nearby", "",
+              "| packing | within 2 m at 3 s | 6 s | 9 s | within 5 m at 9 s |", "|---|---:|---:|---:|---:|"]
+    for name, row in cov.items():
+        lines.append(f"| {name} | {row['3s']['within_2m_pct']} | {row['6s']['within_2m_pct']} | "
+                     f"{row['9s']['within_2m_pct']} | {row['9s']['within_5m_pct']} |")
+    lines.append("")
     lines += ["## Recovery: history shifted sideways, share back within 0.2 m of the logged path within 3 s", "",
               "| segments | offset | n | sampled: returned % | median distance at 3 s (m) | mode: returned % |"
               " median distance at 3 s (m) |", "|---|---:|---:|---:|---:|---:|---:|"]
