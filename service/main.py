@@ -30,7 +30,7 @@ from core.errors import MapLoadError, PlannerError
 from service.api import errors
 from service.api.deps import AppState
 from service.api.middleware import BodyLimitMiddleware, MetricsMiddleware
-from service.api.routes import health, maps, metrics, model, plan, route
+from service.api.routes import health, maps, metrics, model, plan, route, viewer
 from service.core.config import Settings, get_settings
 from service.core.metrics import Metrics
 
@@ -163,7 +163,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                      plan_slots=threading.BoundedSemaphore(settings.max_concurrent_plans))
     app.state.planner = state
     errors.install(app)
-    routers = (plan.router, route.router, maps.router, model.router, health.router, metrics.router)
+    routers = (plan.router, route.router, maps.router, model.router, health.router, metrics.router, viewer.router)
     for r in routers:
         app.include_router(r)
     known_paths = frozenset(getattr(x, "path", "") for r in routers for x in r.routes)

@@ -41,7 +41,8 @@ def list_maps(state: ReadyState) -> JSONResponse:
 def get_map(map_id: str, state: ReadyState,
             geometry: Literal["centerlines", "outlines", "both"] = Query("centerlines")) -> JSONResponse:
     """Summary plus a GeoJSON FeatureCollection: lane centerlines (LineString, in the direction of travel)
-    and/or lane outlines (Polygon), and stop lines (Point)."""
+    and/or lane outlines (Polygon), and stop lines (Point; ``heading`` of the traffic they control, ``width_m``
+    across it)."""
     bundle = map_bundle(state, map_id)
     feats = []
     for lane in bundle.road_map.lanes.values():
@@ -58,5 +59,5 @@ def get_map(map_id: str, state: ReadyState,
     for s in bundle.road_map.stop_lines:
         feats.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": [round(s.x, 3), round(s.y, 3)]},
                       "properties": {"stop_line_id": s.id, "kind": s.kind, "heading": round(s.heading, 4),
-                                     "lane_ids": list(s.lane_ids)}})
+                                     "width_m": round(s.width_m, 3), "lane_ids": list(s.lane_ids)}})
     return JSONResponse({**summary(bundle), "geojson": {"type": "FeatureCollection", "features": feats}})
