@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cli import render_plan as _render_plan
 from core.errors import NoRouteError, PlannerError
 
 EXIT_OK = 0
@@ -631,6 +632,8 @@ COMMANDS: tuple[Command, ...] = (
             _configure_render_map, _run_render_map),
     Command(("render",), "draw a dataset segment (agents, lights, routes, failures) to a PNG, optionally a GIF",
             _configure_render, _run_render),
+    Command(("render-plan",), "draw a /plan request and its answer (candidates by validity, checks) to a PNG",
+            _render_plan.configure, _render_plan.run),
     Command(("gen-data",), "generate expert demonstration segments (resumable, parallel)",
             _configure_gen_data, _run_gen_data),
     Command(("eval",), "score a policy in closed loop on a test set with the paper's metrics",

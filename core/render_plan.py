@@ -271,7 +271,8 @@ def _legend(counts: Mapping[str, int], response: Mapping[str, Any], colors: Mapp
                       label=f"{colors['status_labels'][s]}: {counts[s]}") for s in colors["status_order"]]
     handles.append(Line2D([], [], color=colors["route"], linewidth=6, alpha=0.3, label="route"))
     if response.get("fallback"):
-        handles.append(Line2D([], [], color=colors["fallback"], linewidth=3, linestyle="--", label="fallback (selected)"))
+        handles.append(Line2D([], [], color=colors["fallback"], linewidth=3, linestyle="--",
+                              label="fallback (selected)"))
     else:
         handles.append(Line2D([], [], color=colors["selected_edge"], linewidth=3, label="selected plan"))
     return handles

@@ -62,6 +62,8 @@ COPY --from=builder /opt/maps /opt/maps
 # Writable by the service user: numba recompiles (and re-caches) when the CPU differs from the build's.
 COPY --from=builder --chown=planner:planner /opt/numba-cache /opt/numba-cache
 COPY --chown=planner:planner models/default /app/models/default
+# The plan viewer's bundled example (GET /viewer/example.json looks under the working directory).
+COPY --chown=planner:planner examples/plan_request.json /app/examples/plan_request.json
 WORKDIR /app
 USER planner
 EXPOSE 8000

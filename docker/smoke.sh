@@ -196,6 +196,20 @@ print(("PASS" if ok else "FAIL") + f" /plan {status} in {ms:.0f} ms: {len(cands)
 sys.exit(0 if ok else 1)
 PY
 
+python3 - "$URL" <<'PY' || fail "/viewer"
+import sys, urllib.request
+url, bad = sys.argv[1], []
+for path in ("/viewer", "/viewer/viewer.js", "/viewer/colors.json", "/viewer/example.json"):
+    try:
+        with urllib.request.urlopen(url + path, timeout=30) as r:
+            if r.status != 200 or not r.read():
+                bad.append(f"{path} {r.status}")
+    except OSError as e:
+        bad.append(f"{path} {e}")
+print(("FAIL" if bad else "PASS") + " the plan viewer's files are served" + (f": {bad}" if bad else ""))
+sys.exit(1 if bad else 0)
+PY
+
 # The image's own HEALTHCHECK command, run in the container against the live server.
 if buildah run --isolation chroot --env "PLANNER_PORT=$PORT" "$CTR" -- "${HC_CMD[@]}" >"$WORK/hc.log" 2>&1; then
     pass "HEALTHCHECK command exits 0 against the running server"

@@ -150,8 +150,9 @@ function drawPlan(ctx, view, s, C) {
     if (sel.fallback) label(ctx, view, sel.trajectory.x[n], sel.trajectory.y[n], "FALLBACK", C.fallback, -12, true);
   }
   if (shown && shown !== sel) {
+    // the inspected one: a white halo (the selected plan has the dark edge)
     const p = polyline(shown.trajectory.x, shown.trajectory.y);
-    strokeWorld(ctx, view, p, C.selected_edge, 6);
+    strokeWorld(ctx, view, p, "#ffffff", 7);
     strokeWorld(ctx, view, p, C.status[candidateStatus(shown)], 3.5);
   }
 }

@@ -23,6 +23,7 @@ const pub = {
   message: null, timeStep: 0, frames: 0, plannerOptions: null,
 };
 window.viewerState = pub;
+window.viewerDebug = { view, get response() { return s.response; }, get request() { return s.request; } };
 
 // ------------------------------------------------------------------------------------------- messages
 function showMessage(kind, text, details) {
@@ -52,7 +53,7 @@ function showMessage(kind, text, details) {
 
 function clearMessage() { $("message").hidden = true; pub.message = null; }
 
-window.addEventListener("error", (e) => showMessage("error", `viewer error: ${e.message}`));
+window.addEventListener("error", (e) => showMessage("error", `viewer error: ${e.message} (${e.filename?.split("/").pop()}:${e.lineno})`));
 window.addEventListener("unhandledrejection", (e) => showMessage("error", `viewer error: ${e.reason?.message ?? e.reason}`));
 
 // An HTTP answer that is not 2xx -> "422 validation_error: ..." (the service's {"error": {...}} body).
@@ -127,7 +128,7 @@ async function loadRequest(req, source) {
   s.selectedIndex = s.inspected = s.hovered = null;
   setOptionsFrom(req.options);
   const cur = currentState(req.ego.history);
-  view.fit(cur.x, cur.y, 45);
+  view.fit(cur.x, cur.y, 35);
   Object.assign(pub, { numAgents: (req.agents ?? []).length, goal: s.goal, numCandidates: 0, counts: null,
                        numValid: null, fallback: false, selectedIndex: null, inspected: null, ready: true,
                        status: `scene loaded (${source})` });
@@ -297,7 +298,8 @@ function setHorizon(steps) {
   setTime(Math.min(s.timeStep, steps));
 }
 
-function setTime(k) {
+function setTime(step) {
+  const k = Math.max(0, Math.min(s.horizonSteps, Math.round(step) || 0));
   s.timeStep = k;
   pub.timeStep = k;
   $("time").value = String(k);
@@ -311,7 +313,8 @@ function togglePlay() {
   $("play").textContent = "⏸";
   const t0 = performance.now() - s.timeStep * DT_S * 1000;
   const tick = (now) => {
-    const k = Math.floor((now - t0) / 1000 / DT_S) % (s.horizonSteps + 1);
+    // a frame's timestamp may precede t0 (it is the frame's start): never a negative step
+    const k = Math.floor(Math.max(0, now - t0) / 1000 / DT_S) % (s.horizonSteps + 1);
     if (k !== s.timeStep) setTime(k);
     playing = requestAnimationFrame(tick);
   };
