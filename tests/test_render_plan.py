@@ -123,8 +123,9 @@ def _scene() -> tuple[dict, dict]:
         c.update(rank=rank, sample_index=rank, trajectory=traj, log_prob=-1.0, score=1.0 - rank)
         cands.append(c)
     route = {"polyline": [[-1.75, 60.0], [-1.75, 0.0]], "length_m": 60.0, "eta_s": 6.0}
+    alternative = {"polyline": [[-1.75, 60.0], [-1.75, 45.0], [15.0, 45.0]], "length_m": 32.0, "eta_s": 4.0}
     resp = {"model": {"name": "m", "version": "v", "sha256": "0" * 64}, "map_id": "synthetic_grid", "route": route,
-            "alternatives": [], "candidates": cands, "selected_index": 0, "fallback": False, "num_samples": 5,
+            "alternatives": [alternative], "candidates": cands, "selected_index": 0, "fallback": False, "num_samples": 5,
             "num_valid": 1, "timing_ms": {"total": 12.0}}
     return req, resp
 

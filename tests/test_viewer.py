@@ -200,7 +200,11 @@ def test_clicking_a_candidate_shows_its_checks(page):
         "return window.viewerDebug.view.toScreen(c.x.at(-1), c.y.at(-1));", invalid[-1])
     size = canvas.size
     ActionChains(page).move_to_element_with_offset(canvas, int(end[0] - size["width"] / 2),
-                                                   int(end[1] - size["height"] / 2)).click().perform()
+                                                   int(end[1] - size["height"] / 2)).perform()
+    st = wait_for(page, "a candidate under the pointer", lambda s: s["hovered"] is not None)
+    hovered = cands[st["hovered"]]
+    assert f"rank {hovered['rank']}" in page.find_element("id", "details").text     # hover shows, click pins
+    ActionChains(page).click().perform()
     st = wait_for(page, "a candidate picked on the map", lambda s: s["inspected"] not in (None, i))
     gap_px = page.execute_script(
         "const c = window.viewerDebug.response.candidates[arguments[0]].trajectory, v = window.viewerDebug.view;"
@@ -304,7 +308,7 @@ def test_a_wall_ahead_shows_collisions_the_agent_hit_and_the_flagged_fallback(pa
     page.find_element("id", "plan").click()
     st = wait_for(page, "the plan", lambda s: s["planResponses"] > n or s["message"] is not None)
     assert st["message"] is None and st["fallback"] and st["numValid"] == 0
-    assert st["counts"]["collision"] == st["numCandidates"] == 32
+    assert st["counts"]["collision"] == st["numCandidates"] == 32 and st["counts"]["valid"] == 0
     assert "FALLBACK selected" in page.find_element("id", "summary").text
     cands = page.execute_script("return window.viewerDebug.response.candidates")
     assert cands[st["selectedIndex"]]["fallback"]
@@ -315,6 +319,22 @@ def test_a_wall_ahead_shows_collisions_the_agent_hit_and_the_flagged_fallback(pa
     wait_for(page, "the colliding candidate", lambda s: s["inspected"] == i)
     hit = cands[i]["checks"]["collision"]["agent_id"]
     assert hit in ids and f"agent {hit}" in page.find_element("id", "details").text
+    assert console_errors(page) == []
+
+
+def test_alternatives_are_drawn_and_counted(page, client):
+    """The README's Town03 route (start -76.3,-169.5 heading 1.86 -> goal 82.6,164.9) has alternatives."""
+    body = {"map_id": "carla_Town03", "goal": {"x": 82.6, "y": 164.9}, "options": {"alternatives": 3},
+            "ego": {"history": {"x": [-76.3], "y": [-169.5], "heading": [1.86], "speed_mps": [5.0]}}}
+    paste(page, json.dumps(body))
+    wait_for(page, "the pasted scene", lambda s: s["numAgents"] == 0 and s["numCandidates"] == 0)
+    n = state(page)["planResponses"]
+    page.find_element("id", "plan").click()
+    st = wait_for(page, "the plan", lambda s: s["planResponses"] > n or s["message"] is not None)
+    assert st["message"] is None, st["message"]
+    answer = client.post("/plan", json=json.loads(st["lastRequestBody"])).json()
+    assert st["numAlternatives"] == len(answer["alternatives"]) >= 1
+    assert f"{len(answer['alternatives'])} alternative(s)" in page.find_element("id", "summary").text
     assert console_errors(page) == []
 
 

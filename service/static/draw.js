@@ -138,8 +138,10 @@ function drawPlan(ctx, view, s, C) {
     if (c.fallback || i === s.selectedIndex || c === shown) return;
     const st = candidateStatus(c);
     if (s.hidden.has(st)) return;
+    ctx.globalAlpha = shown && shown !== r.candidates[s.selectedIndex] && i !== s.hovered ? 0.3 : 1;
     strokeWorld(ctx, view, polyline(c.trajectory.x, c.trajectory.y), C.status[st], i === s.hovered ? 4 : 2);
   });
+  ctx.globalAlpha = 1;
   const sel = s.selectedIndex === null ? null : r.candidates[s.selectedIndex];
   if (sel) {
     const p = polyline(sel.trajectory.x, sel.trajectory.y);

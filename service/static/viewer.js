@@ -20,7 +20,7 @@ const pub = {
   ready: false, status: "starting", mapId: null, lanesDrawn: 0, numAgents: 0, goal: null, options: null,
   planRequests: 0, planResponses: 0, lastStatus: null, lastRequestBody: null, model: null,
   numCandidates: 0, numValid: null, counts: null, fallback: false, selectedIndex: null, inspected: null,
-  message: null, timeStep: 0, frames: 0, plannerOptions: null,
+  hovered: null, numAlternatives: 0, message: null, timeStep: 0, frames: 0, plannerOptions: null,
 };
 window.viewerState = pub;
 window.viewerDebug = { view, get response() { return s.response; }, get request() { return s.request; } };
@@ -130,7 +130,8 @@ async function loadRequest(req, source) {
   const cur = currentState(req.ego.history);
   view.fit(cur.x, cur.y, 35);
   Object.assign(pub, { numAgents: (req.agents ?? []).length, goal: s.goal, numCandidates: 0, counts: null,
-                       numValid: null, fallback: false, selectedIndex: null, inspected: null, ready: true,
+                       numValid: null, fallback: false, selectedIndex: null, inspected: null, hovered: null,
+                       numAlternatives: 0, ready: true,
                        status: `scene loaded (${source})` });
   setHorizon(Math.round(Number($("opt-horizon").value) / DT_S) || 90);
   renderPanels();
@@ -190,7 +191,7 @@ async function plan() {
     showMessage("error", `POST /plan: ${e.text}`, e.details);
     s.response = null;
     Object.assign(pub, { numCandidates: 0, counts: null, numValid: null, fallback: false, selectedIndex: null,
-                         status: `plan refused (${resp.status})` });
+                         inspected: null, numAlternatives: 0, status: `plan refused (${resp.status})` });
     renderPanels();
     redraw();
     return;
@@ -199,12 +200,13 @@ async function plan() {
   clearMessage();
   s.response = r;
   s.selectedIndex = r.selected_index;
-  s.inspected = s.hovered = null;
+  s.inspected = s.hovered = pub.hovered = null;
   const sampled = r.candidates.filter((c) => !c.fallback);
   Object.assign(pub, {
     planResponses: pub.planResponses + 1, numCandidates: sampled.length, numValid: r.num_valid,
     counts: statusCounts(r.candidates, s.colors.status_order), fallback: r.fallback,
     selectedIndex: r.selected_index, inspected: null, model: r.model, status: "planned",
+    numAlternatives: r.alternatives.length,
   });
   setHorizon(Math.max(...r.candidates.map((c) => c.trajectory.t_s.length - 1)));
   renderPanels();
@@ -369,9 +371,11 @@ canvas.addEventListener("mousemove", (e) => {
   const h = candidateAt(e.offsetX, e.offsetY);
   const [wx, wy] = view.toWorld(e.offsetX, e.offsetY);
   $("hint").textContent = `x ${wx.toFixed(1)}  y ${wy.toFixed(1)}`;
-  if (h !== s.hovered) { s.hovered = h; renderDetails(); redraw(); }
+  if (h !== s.hovered) { s.hovered = pub.hovered = h; renderDetails(); redraw(); }
 });
-canvas.addEventListener("mouseleave", () => { if (s.hovered !== null) { s.hovered = null; renderDetails(); redraw(); } });
+canvas.addEventListener("mouseleave", () => {
+  if (s.hovered !== null) { s.hovered = pub.hovered = null; renderDetails(); redraw(); }
+});
 window.addEventListener("mouseup", (e) => {
   const d = drag;
   drag = null;
