@@ -199,7 +199,7 @@ PY
 python3 - "$URL" <<'PY' || fail "/viewer"
 import sys, urllib.request
 url, bad = sys.argv[1], []
-for path in ("/viewer", "/viewer/viewer.js", "/viewer/colors.json", "/viewer/example.json"):
+for path in ("/viewer", "/viewer/viewer.js", "/viewer/panels.js", "/viewer/colors.json", "/viewer/example.json"):
     try:
         with urllib.request.urlopen(url + path, timeout=30) as r:
             if r.status != 200 or not r.read():

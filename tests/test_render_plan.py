@@ -43,7 +43,7 @@ def test_colour_table_equals_core_render_for_the_shared_layers():
 
 def test_the_viewer_reads_the_table_instead_of_copying_it():
     sources = {p.name: p.read_text() for p in STATIC.iterdir() if p.suffix in (".js", ".css", ".html")}
-    assert {"viewer.html", "viewer.js", "draw.js", "scene.js", "viewer.css"} <= set(sources)
+    assert {"viewer.html", "viewer.js", "draw.js", "scene.js", "panels.js", "viewer.css"} <= set(sources)
     for name, text in sources.items():
         for status, color in plan_colors()["status"].items():
             assert color.lower() not in text.lower(), f"{name} hard-codes the {status} colour"
@@ -125,8 +125,8 @@ def _scene() -> tuple[dict, dict]:
     route = {"polyline": [[-1.75, 60.0], [-1.75, 0.0]], "length_m": 60.0, "eta_s": 6.0}
     alternative = {"polyline": [[-1.75, 60.0], [-1.75, 45.0], [15.0, 45.0]], "length_m": 32.0, "eta_s": 4.0}
     resp = {"model": {"name": "m", "version": "v", "sha256": "0" * 64}, "map_id": "synthetic_grid", "route": route,
-            "alternatives": [alternative], "candidates": cands, "selected_index": 0, "fallback": False, "num_samples": 5,
-            "num_valid": 1, "timing_ms": {"total": 12.0}}
+            "alternatives": [alternative], "candidates": cands, "selected_index": 0, "fallback": False,
+            "num_samples": 5, "num_valid": 1, "timing_ms": {"total": 12.0}}
     return req, resp
 
 
@@ -156,3 +156,31 @@ def test_render_plan_refuses_a_mismatched_map(tmp_path):
     req["map_id"] = "carla_Town03"
     with pytest.raises(ValueError, match="request is for map"):
         render_plan(req, resp, tmp_path / "x.png", road_map=load_map("synthetic_grid"))
+
+
+def test_render_plan_cli_and_its_refusals(tmp_path):
+    import subprocess
+    import sys
+
+    req, resp = _scene()
+    (tmp_path / "r.json").write_text(json.dumps(req))
+    (tmp_path / "p.json").write_text(json.dumps(resp))
+    (tmp_path / "bad.json").write_text("{ nope")
+    (tmp_path / "other.json").write_text(json.dumps({**req, "map_id": "carla_Town03"}))
+
+    def planner(request: str, response: str, out: str = "plan.png") -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "cli.main", "render-plan", "--request", str(tmp_path / request),
+                               "--response", str(tmp_path / response), "--out", str(tmp_path / out)],
+                              cwd=ROOT, capture_output=True, text=True, timeout=300)
+
+    done = planner("r.json", "p.json")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == str(tmp_path / "plan.png")
+    img = read_png(tmp_path / "plan.png")
+    for status, color in plan_colors()["status"].items():
+        assert color_mask(img, color).sum() > 10, status
+    for args, message in ((("bad.json", "p.json"), "not JSON"), (("r.json", "r.json"), "not a /plan answer"),
+                          (("other.json", "p.json"), "the request is for carla_Town03"),
+                          (("r.json", "p.json", "plan.jpg"), "must be a .png")):
+        bad = planner(*args)
+        assert bad.returncode == 2 and message in bad.stderr, (args, bad.stderr)

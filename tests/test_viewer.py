@@ -253,6 +253,23 @@ def test_click_sets_the_goal_for_the_next_plan(page, client):
     assert st["numCandidates"] == 32
 
 
+def test_shift_click_picks_the_lane_there_as_goal(page):
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.keys import Keys
+
+    route = page.execute_script("return window.viewerDebug.response.route")
+    start = route["polyline"][0]                               # 10 m along the route: in view
+    target = next(p for p in route["polyline"] if np.hypot(p[0] - start[0], p[1] - start[1]) > 10.0)
+    sx, sy = page.execute_script("return window.viewerDebug.view.toScreen(arguments[0], arguments[1])", *target)
+    canvas = page.find_element("id", "map")
+    size = canvas.size
+    page.find_element("id", "set-goal").click()
+    (ActionChains(page).move_to_element_with_offset(canvas, int(sx - size["width"] / 2), int(sy - size["height"] / 2))
+     .key_down(Keys.SHIFT).click().key_up(Keys.SHIFT).perform())
+    st = wait_for(page, "a lane goal", lambda s: "lane_id" in (s["goal"] or {}))
+    assert st["goal"]["lane_id"] in {*route["lane_ids"], *route["road_lane_ids"]}
+
+
 def test_a_422_is_shown_as_a_message_not_a_blank_page(page):
     page.get_log("browser")                                   # drop what came before
     field = page.find_element("id", "opt-samples")

@@ -27,6 +27,7 @@ ASSETS = {
     "viewer.js": (STATIC / "viewer.js", "text/javascript"),
     "draw.js": (STATIC / "draw.js", "text/javascript"),
     "scene.js": (STATIC / "scene.js", "text/javascript"),
+    "panels.js": (STATIC / "panels.js", "text/javascript"),
     "viewer.css": (STATIC / "viewer.css", "text/css"),
     "colors.json": (COLORS_PATH, "application/json"),
 }
