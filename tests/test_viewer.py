@@ -140,6 +140,21 @@ def test_page_loads_the_example_scene_without_console_errors(page, client):
     assert color_mask(img, colors["av"]).sum() > 50, "no AV box on the page"
     assert color_mask(img, colors["map"]["lane_face"]).sum() > 10_000, "no lanes on the page"
     assert color_mask(img, colors["agents"]["vehicle"]).sum() > 50, "no agent boxes on the page"
+    # Zoomed out (the wheel), the traffic lights show in their request states; zoomed back in after.
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.actions.wheel_input import ScrollOrigin
+
+    canvas = ScrollOrigin.from_element(page.find_element("id", "map"))
+    scale = page.execute_script("return window.viewerDebug.view.scale")
+    ActionChains(page).scroll_from_origin(canvas, 0, 1000).perform()
+    wait_for(page, "zoomed out", lambda s: page.execute_script("return window.viewerDebug.view.scale") < scale / 3)
+    img = screenshot(page)
+    shown = {state: int(color_mask(img, colors["lights"][state]).sum()) for state in ("red", "yellow", "green")}
+    states = set(example["traffic_lights"].values())
+    assert all(shown[s] > 10 for s in states & set(shown)), shown
+    ActionChains(page).scroll_from_origin(canvas, 0, -1000).perform()
+    wait_for(page, "zoomed back", lambda s: abs(page.execute_script("return window.viewerDebug.view.scale") - scale)
+             < 1e-3 * scale)
     assert console_errors(page) == []
 
 
