@@ -319,6 +319,9 @@ def test_pasted_requests_that_are_wrong_are_messages(page):
 
     assert "not JSON" in paste_error("{ nope")["message"]["text"]
     body = json.loads(EXAMPLE.read_text())
+    body["agents"][0]["history"]["y"] = body["agents"][0]["history"]["y"][:-1]
+    assert "agents[0].history.y" in paste_error(json.dumps(body))["message"]["text"]
+    body = json.loads(EXAMPLE.read_text())
     body["map_id"] = "carla_Town99"
     st = paste_error(json.dumps(body))
     assert "404" in st["message"]["text"] and "carla_Town99" in st["message"]["text"]

@@ -73,8 +73,12 @@ function redraw() {
   pending = true;
   requestAnimationFrame(() => {
     pending = false;
-    if (s.colors) drawFrame(ctx, view, s, s.colors);
-    pub.frames += 1;
+    try {
+      if (s.colors) drawFrame(ctx, view, s, s.colors);
+      pub.frames += 1;
+    } catch (e) {
+      if (pub.message?.text?.startsWith("cannot draw") !== true) showMessage("error", `cannot draw this scene: ${e.message}`);
+    }
   });
 }
 
@@ -116,9 +120,32 @@ function setOptionsFrom(options) {
   if (o.planner !== undefined && pub.plannerOptions) $("opt-planner").value = o.planner;
 }
 
+// What keeps a request from being drawn (the service checks the rest when it is planned), or null.
+function sceneProblem(req) {
+  if (req === null || typeof req !== "object" || Array.isArray(req)) return "not a JSON object";
+  if (typeof req.map_id !== "string") return "no map_id";
+  const track = (t, name) => {
+    if (!t || !Array.isArray(t.x) || !t.x.length) return `${name}: no states`;
+    for (const k of ["y", "heading", "speed_mps"]) {
+      if (!Array.isArray(t[k]) || t[k].length !== t.x.length) return `${name}.${k}: not ${t.x.length} numbers`;
+    }
+    if (t.valid !== undefined && t.valid !== null && !t.valid.some(Boolean)) return `${name}: no valid state`;
+    return null;
+  };
+  const ego = track(req.ego?.history, "ego.history");
+  if (ego) return ego;
+  for (const [i, a] of (Array.isArray(req.agents) ? req.agents : []).entries()) {
+    const p = track(a?.history, `agents[${i}].history`) ?? (a.future ? track(a.future, `agents[${i}].future`) : null);
+    if (p) return p;
+    if (!(a.length_m > 0 && a.width_m > 0)) return `agents[${i}]: no length_m / width_m`;
+  }
+  return null;
+}
+
 async function loadRequest(req, source) {
-  if (req === null || typeof req !== "object" || Array.isArray(req) || typeof req.map_id !== "string" || !req.ego?.history) {
-    showMessage("error", `${source}: not a /plan request (needs map_id, ego.history, goal)`);
+  const problem = sceneProblem(req);
+  if (problem) {
+    showMessage("error", `${source}: not a /plan request that can be drawn (${problem})`);
     return;
   }
   clearMessage();
