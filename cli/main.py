@@ -600,7 +600,8 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
                    help="closed-loop validation on N val segments every --eval-every steps; keeps best.pt "
                         "by success (default: off)")
     p.add_argument("--init-from", type=Path, metavar="runs/NAME",
-                   help="start a fresh run from another run's policy weights (best.pt, else checkpoint.pt)")
+                   help="start a fresh run from another policy: a run directory (best.pt, else checkpoint.pt) "
+                        "or a .pt file")
 
 
 def _run_train(args: argparse.Namespace) -> int:

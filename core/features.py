@@ -54,6 +54,20 @@ class FeatureConfig:
     route_step_m: float = 4.0          # 160 m of route ahead: more than a 9 s horizon at 15 m/s
 
 
+# What a feature config recorded before a field existed meant: packing made before the route corridor was
+# radius-only. Readers of stored configs (run directories, model manifests) fill missing fields from here.
+LEGACY_FEATURES = {"roadgraph_corridor_m": 0.0}
+
+
+def feature_config_from_dict(d: dict) -> FeatureConfig:
+    """A stored ``FeatureConfig`` (JSON: lists for tuples, unknown keys ignored, missing ones legacy)."""
+    from dataclasses import fields
+
+    known = {f.name for f in fields(FeatureConfig)}
+    given = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in known}
+    return FeatureConfig(**{**LEGACY_FEATURES, **given})
+
+
 @dataclass(frozen=True)
 class PackedFeatures:
     """One scene's model inputs (float32 features, bool masks); ``frame`` = (x, y, heading) of the scene

@@ -16,14 +16,14 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import onnxruntime as ort
 
-from core.features import FeatureConfig, PackedFeatures
+from core.features import PackedFeatures, feature_config_from_dict
 from export.manifest import ModelError, io_spec, read_manifest, sha256_bytes
 
 __all__ = ["ModelError", "PolicyRuntime", "RolloutResult"]
@@ -84,8 +84,7 @@ class PolicyRuntime:
                              ("outputs", io_spec(self.session.get_outputs()))):
             if actual != m[kind]:
                 raise ModelError(f"{path}: {kind} {_spec_diff(m[kind], actual)} (manifest vs session)")
-        known = {f.name for f in fields(FeatureConfig)}
-        self.feature_config = FeatureConfig(**{k: v for k, v in m["feature_config"].items() if k in known})
+        self.feature_config = feature_config_from_dict(m["feature_config"])
         self.name: str = m["name"]
         self.version: str = m["version"]
         self.sha256: str = digest

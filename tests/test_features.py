@@ -126,3 +126,12 @@ def test_corridor_packing_covers_the_route_ahead(segment, corridor_m):
         np.testing.assert_allclose(np.sort(np.where(first[:, 0] >= 0, d, 2 * d)), best, atol=2e-3)
     else:
         assert gap.max() > 3.0                 # 128 points within the radius do not reach the route's end
+
+
+def test_stored_configs_without_the_corridor_field_mean_the_legacy_packing():
+    from core.features import feature_config_from_dict
+
+    legacy = {k: v for k, v in dataclasses.asdict(FeatureConfig()).items() if k != "roadgraph_corridor_m"}
+    assert feature_config_from_dict(legacy).roadgraph_corridor_m == 0.0       # models/runs made before it
+    assert feature_config_from_dict(dataclasses.asdict(FeatureConfig())) == FeatureConfig()
+    assert feature_config_from_dict({**legacy, "unknown_future_field": 1}).roadgraph_points == 512

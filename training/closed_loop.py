@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from core.errors import PlannerError
-from core.features import FeatureConfig, from_frame
+from core.features import FeatureConfig, feature_config_from_dict, from_frame
 from core.maps import load_map
 from core.scene import CURRENT_STEP, DT_S, SEGMENT_STEPS, RouteRef, Segment
 from training.batch import collate, segment_example
@@ -102,12 +102,10 @@ def _with_av_future(seg: Segment, frame: np.ndarray, poses: np.ndarray) -> Segme
     return dataclasses.replace(seg, agents=dataclasses.replace(t, x=x, y=y, heading=h, speed=v))
 
 
-LEGACY_FEATURES = {"roadgraph_corridor_m": 0.0}     # runs made before config.json recorded "features"
-
-
 def run_features(info: dict) -> FeatureConfig:
-    """The feature packing a run was trained with (its config.json)."""
-    return FeatureConfig(**_tuples(info.get("features", LEGACY_FEATURES)))
+    """The feature packing a run was trained with (its config.json; runs made before it was recorded used
+    the legacy radius-only packing)."""
+    return feature_config_from_dict(info.get("features", {}))
 
 
 def _tuples(d: dict) -> dict:

@@ -49,11 +49,11 @@ class SegmentExamples:
     the default packing is ~60 kB, so 2048 cost ~120 MB per process)."""
 
     def __init__(self, root: str | Path, horizon: int, features: FeatureConfig | None = None,
-                 cache_size: int = 2048):
+                 cache_size: int = 2048, reader: DatasetReader | None = None):
         self.root, self.horizon = Path(root), horizon
         self.features = features or FeatureConfig()
         self.cache_size = cache_size
-        self._reader: DatasetReader | None = None
+        self._reader: DatasetReader | None = reader      # an open reader to share (opening maps every shard)
         self._maps: dict[str, RoadMap] = {}
         self._cache: OrderedDict[int, SceneExample] = OrderedDict()
 

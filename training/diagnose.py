@@ -212,8 +212,13 @@ def diagnose(run_dir: str | Path, data: str | Path, test_set: str = "validation"
     policy = learned.policy
     reader = DatasetReader(data)
     cases = select(reader, test_set, limit=limit, seed=seed)
-    source = SegmentExamples(data, HORIZON, learned.features, cache_size=0)
+    source = SegmentExamples(data, HORIZON, learned.features, cache_size=0, reader=reader)
     examples = [source[c.index] for c in cases]
+
+    def repacked(corridor_m: float) -> list[SceneExample]:
+        other = SegmentExamples(data, HORIZON, dataclasses.replace(learned.features, roadgraph_corridor_m=corridor_m),
+                                cache_size=0, reader=reader)
+        return [other[c.index] for c in cases]
     with torch.no_grad():
         probes = [open_loop_probes(policy, collate(examples[k:k + 32])) for k in range(0, len(examples), 32)]
         sizes = [len(examples[k:k + 32]) for k in range(0, len(examples), 32)]
@@ -224,14 +229,9 @@ def diagnose(run_dir: str | Path, data: str | Path, test_set: str = "validation"
             "dataset": {"root": str(reader.root), "dataset_id": reader.dataset_id},
             "open_loop": open_loop,
             "features": dataclasses.asdict(learned.features),
-            "context_coverage": {
-                "this_run": context_coverage(examples),
-                "radius_only": context_coverage(
-                    [SegmentExamples(data, HORIZON, dataclasses.replace(learned.features, roadgraph_corridor_m=0.0),
-                                     cache_size=0)[c.index] for c in cases]),
-                "route_corridor": context_coverage(
-                    [SegmentExamples(data, HORIZON, dataclasses.replace(learned.features, roadgraph_corridor_m=20.0),
-                                     cache_size=0)[c.index] for c in cases])},
+            "context_coverage": {"this_run": context_coverage(examples),
+                                 **{name: context_coverage(repacked(corridor_m))
+                                    for name, corridor_m in (("radius_only", 0.0), ("route_corridor", 20.0))}},
             "closed_loop": {"sampled": closed_loop_timeline(policy, reader, cases, examples, False, seed),
                             "mode": closed_loop_timeline(policy, reader, cases, examples, True, seed)},
             "recovery": {"sampled": recovery_test(policy, examples, False, seed),

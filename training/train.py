@@ -106,7 +106,8 @@ class TrainConfig:
     balance_bc: bool = False             # rescale the BC gradient to the closed-loop terms' (EMA) norm times
     #                                      the weight ratio, so the weights mean what they say
     curriculum_steps: int = 0            # rollouts grow from 15 steps to ``horizon`` over these steps (0: off)
-    init_from: str | None = None         # a fresh run starts from this run's policy (best.pt, else checkpoint.pt)
+    init_from: str | None = None         # a fresh run starts from this policy: a run dir (best.pt, else
+    #                                      checkpoint.pt) or a checkpoint file
     val_closed_loop: int = 0             # closed-loop validation on this many val segments (sampled actions,
     #                                      other agents on log) every eval_every steps; best.pt by success
 
@@ -369,10 +370,15 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
                                     {"step": start, "command": command, "git_commit": run_info["git_commit"],
                                      "world_size": world, "created": run_info["created"]}]}
     elif cfg.init_from:
-        src = Path(cfg.init_from)
-        src_ckpt = src / BEST_FILE if (src / BEST_FILE).exists() else src / CHECKPOINT_FILE
-        policy.load_state_dict(load_checkpoint(src_ckpt)["policy"])
-        run_info["init_from"] = {"run": str(src), "checkpoint": src_ckpt.name}
+        src = Path(cfg.init_from)               # a run directory (its best.pt, else checkpoint.pt) or a .pt file
+        src_ckpt = src if src.is_file() else src / BEST_FILE if (src / BEST_FILE).exists() else src / CHECKPOINT_FILE
+        init = load_checkpoint(src_ckpt)
+        policy.load_state_dict(init["policy"])
+        from core.fileio import sha256_file
+
+        # enough to rebuild the start: the source run's step (its batches are a function of the step)
+        run_info["init_from"] = {"path": str(src_ckpt), "step": init.get("step"), "sha256": sha256_file(src_ckpt),
+                                 "config": init.get("config")}
     if not ckpt_path.exists() and world > 1:
         import torch.distributed as dist
 
