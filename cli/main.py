@@ -599,6 +599,8 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-closed-loop", type=int, default=d["val_closed_loop"], metavar="N",
                    help="closed-loop validation on N val segments every --eval-every steps; keeps best.pt "
                         "by success (default: off)")
+    p.add_argument("--residual-actions", action="store_true",
+                   help="the policy's mixture means are the previous action plus a learned change")
     p.add_argument("--init-from", type=Path, metavar="runs/NAME",
                    help="start a fresh run from another policy: a run directory (best.pt, else checkpoint.pt) "
                         "or a .pt file")
@@ -613,6 +615,7 @@ def _run_train(args: argparse.Namespace) -> int:
                       seed=args.seed, eval_every=args.eval_every, workers=args.workers, resume=args.resume,
                       lr=args.lr, perturb=args.perturb, balance_bc=args.balance_bc,
                       curriculum_steps=args.curriculum_steps, val_closed_loop=args.val_closed_loop,
+                      residual_actions=args.residual_actions,
                       init_from=str(args.init_from) if args.init_from else None)
     last = train(cfg, ["planner", *sys.argv[1:]])
     if os.environ.get("RANK", "0") != "0":                          # under torchrun, rank 0 speaks

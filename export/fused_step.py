@@ -13,8 +13,8 @@ What is folded (all exact up to float rounding):
   to the residual in one matmul;
 * M itself: bilinear in r = [1, cos h, sin h] and q = [1, x, y], so M = ((r x q) x (r x q)) @ W with one
   constant W (81, 90) built from ``training.model._frame_bases``;
-* GMM head: action_scale into the mean columns; sampling takes the hard Gumbel-max choice (the forward
-  value of torch's straight-through estimator).
+* GMM head: action_scale into the mean columns (residual actions: + the previous action); sampling takes
+  the hard Gumbel-max choice (the forward value of torch's straight-through estimator).
 """
 
 from __future__ import annotations
@@ -206,6 +206,8 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
     raw = b.op("Reshape", [b.gemm(new_state, wh, bh, "head"), b.shape(-1, k, 1 + 2 * ACTION_DIM)])
     logits, means, ls_raw = b.op("Split", [raw, b.const([1, ACTION_DIM, ACTION_DIM], "split", np.int64)], "gmm",
                                  n_out=3, axis=2)
+    if policy.cfg.residual_actions:                                              # means += previous action
+        means = b.op("Add", [means, b.op("Reshape", [motion, b.shape(-1, 1, ACTION_DIM)])])
     lo, hi = _np(policy.log_scale_min), _np(policy.log_scale_max)
     log_scales = b.op("Add", [b.op("Mul", [b.op("Sigmoid", [ls_raw]), b.const(hi - lo)]), b.const(lo)])
     scores = b.op("Add", [logits, gumbel])                                       # (S, K, 1)

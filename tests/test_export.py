@@ -325,3 +325,30 @@ def test_default_model_loads_and_matches_its_run(scene_inputs):
     ref = reference_rollout(LearnedPolicy(run).policy, **scene_inputs, noise=noise)
     np.testing.assert_allclose(res.poses, ref.poses[0].numpy(), atol=1e-4, rtol=0)
     np.testing.assert_allclose(res.log_probs, ref.log_probs[0].numpy(), atol=1e-3, rtol=1e-4)
+
+
+@pytest.mark.parametrize("step", ["fused", pytest.param("traced", marks=pytest.mark.slow)])
+def test_residual_action_policy_exports_with_parity(step):
+    """Residual actions (means = previous action + the head's change) survive export: the one-graph rollout
+    equals Policy.rollout, and its means follow the previous action."""
+    torch.manual_seed(3)
+    policy = Policy(dataclasses.replace(TINY_POLICY, residual_actions=True)).eval()
+    with torch.no_grad():
+        policy.head.weight.mul_(5.0)
+    model = export_graphs(policy, FeatureConfig(), step=step).model
+    x = example_inputs(policy, FeatureConfig(), num_samples=SAMPLES, horizon=HORIZON, seed=7)
+    out = run_onnx(model, x)
+    inputs = {"packed": _Packed(x), "agents_future": x["agents_future"].numpy(),
+              "agents_future_mask": x["agents_future_mask"].numpy(), "light_states": x["light_states"].numpy()}
+    ref = reference_rollout(policy, **inputs, noise=(x["gumbel"].numpy(), x["normal"].numpy()))
+    np.testing.assert_allclose(out["poses"], ref.poses[0].numpy(), atol=1e-4, rtol=0)
+    np.testing.assert_allclose(out["actions"], ref.actions[0].numpy(), atol=1e-5, rtol=0)
+    motions = np.concatenate([np.broadcast_to(ref.motions[0, :, :1].numpy(), (SAMPLES, 1, 3)), out["actions"]], 1)
+    _, means, _ = torch_gmm_along(policy, inputs, out["poses"], motions)
+    assert_relative(out["means"], means)
+    absolute = dataclasses.replace(TINY_POLICY, residual_actions=False)
+    plain = Policy(absolute).eval()
+    plain.load_state_dict(policy.state_dict())
+    plain.action_scale.copy_(policy.action_scale)
+    _, plain_means, _ = torch_gmm_along(plain, inputs, out["poses"], motions)
+    np.testing.assert_allclose(means - plain_means, np.broadcast_to(motions[:, :-1, None, :], means.shape), atol=1e-5)

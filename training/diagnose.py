@@ -15,8 +15,8 @@ Measured on held-out segments (default: the validation split; other agents on lo
   that have failed (off-road / collision / route / any) by 1, 2, 3, 4, 6 and 9 s, the median distance to
   the logged path then, success and the route progress ratio.
 * **recovery test**: the history shifted 0.5 m and 1.0 m sideways (both sides), on straight and on curved
-  segments (logged heading change over the first 3 s below 0.05 rad / above 0.2 rad); the share whose
-  distance to the logged path falls below 0.2 m within 3 s.
+  segments (logged heading change over the first 3 s below 0.05 rad / above 0.2 rad); the share that is
+  back within 0.2 m of the logged path at 3 s (a drifting policy that merely crosses the path does not count).
 """
 
 from __future__ import annotations
@@ -180,7 +180,7 @@ def recovery_test(policy, examples: list[SceneExample], mode: bool, seed: int) -
                     poses = _rollout_poses(policy, collate(chunk), steps, mode, seed + k)
                     for ex, p in zip(group[k:k + 32], poses, strict=True):
                         d = _path_distance(p[1:, :2], ex.av_pose[ex.history - 1:, :2])
-                        returned.append(bool((d <= RECOVERY_TOL_M).any()))
+                        returned.append(bool(d[-1] <= RECOVERY_TOL_M))      # back, not just crossing the path
                         final.append(float(d[-1]))
             out[f"{kind}_{offset:g}m"] = {
                 "n": len(returned),
@@ -277,7 +277,7 @@ def markdown(report: dict[str, Any], command: str) -> str:
         lines.append(f"| {name} | {row['3s']['within_2m_pct']} | {row['6s']['within_2m_pct']} | "
                      f"{row['9s']['within_2m_pct']} | {row['9s']['within_5m_pct']} |")
     lines.append("")
-    lines += ["## Recovery: history shifted sideways, share back within 0.2 m of the logged path within 3 s", "",
+    lines += ["## Recovery: history shifted sideways, share back within 0.2 m of the logged path at 3 s", "",
               "| segments | offset | n | sampled: returned % | median distance at 3 s (m) | mode: returned % |"
               " median distance at 3 s (m) |", "|---|---:|---:|---:|---:|---:|---:|"]
     for key, row in report["recovery"]["sampled"].items():

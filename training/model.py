@@ -572,6 +572,12 @@ class PolicyConfig:
     action_scale: tuple[float, float, float] = (1.0, 0.1, 0.05)        # m, m, rad per step: output units
     log_scale_min: tuple[float, float, float] = (math.log(1e-3), math.log(1e-3), math.log(1e-4))
     log_scale_max: tuple[float, float, float] = (math.log(1.0), math.log(0.3), math.log(0.1))
+    # residual actions: the component means are the previous action plus the head's output in units of
+    # residual_scale (m, m, rad per step: 0.05 m/step of dx change is 11 m/s^2 at 15 Hz), so "repeat the last
+    # action" is the zero output and the head only learns the change. Without (the first models): absolute
+    # means in units of action_scale, where a 1 mm/step bias in dx, integrated over 135 steps, is 2 m/s.
+    residual_actions: bool = False
+    residual_scale: tuple[float, float, float] = (0.05, 0.02, 0.01)
 
 
 @dataclass
@@ -602,7 +608,8 @@ class Policy(nn.Module):
         self.encoder = SceneEncoder(cfg.encoder)
         self.gru = nn.GRU(self.encoder.output_dim, cfg.gru_hidden, batch_first=True)
         self.head = nn.Linear(cfg.gru_hidden, cfg.num_components * (1 + 2 * ACTION_DIM))
-        self.register_buffer("action_scale", torch.tensor(cfg.action_scale))
+        self.register_buffer("action_scale", torch.tensor(cfg.residual_scale if cfg.residual_actions
+                                                          else cfg.action_scale))
         self.register_buffer("log_scale_min", torch.tensor(cfg.log_scale_min))
         self.register_buffer("log_scale_max", torch.tensor(cfg.log_scale_max))
 
@@ -619,10 +626,12 @@ class Policy(nn.Module):
     def initial_state(self, batch: int, samples: int, like: torch.Tensor) -> torch.Tensor:
         return like.new_zeros((batch, samples, self.cfg.gru_hidden))
 
-    def gmm(self, hidden: torch.Tensor) -> GaussianMixture:
-        """GMM parameters from GRU outputs (..., hidden)."""
+    def gmm(self, hidden: torch.Tensor, motion: torch.Tensor) -> GaussianMixture:
+        """GMM parameters from GRU outputs (..., hidden) and the previous action (..., 3) (residual actions)."""
         raw = self.head(hidden).unflatten(-1, (self.cfg.num_components, 1 + 2 * ACTION_DIM))
         means = raw[..., 1:1 + ACTION_DIM] * self.action_scale
+        if self.cfg.residual_actions:
+            means = means + motion.unsqueeze(-2)
         log_scales = squash_log_scales(raw[..., 1 + ACTION_DIM:], self.log_scale_min, self.log_scale_max)
         return GaussianMixture(raw[..., 0], means, log_scales)
 
@@ -638,7 +647,7 @@ class Policy(nn.Module):
         Returns the GMM (B, S, K, ...) and the new GRU state."""
         x = self.encoder(cache, dynamic, pose.unsqueeze(2), motion.unsqueeze(2), size).squeeze(2)
         state = self._gru_step(x, state)
-        return self.gmm(state), state
+        return self.gmm(state, motion), state
 
     def warm_up(self, cache: StaticCache, dynamic: DynamicCache, track: AVTrack) -> torch.Tensor:
         """Teacher-forced GRU state (B, 1, Hd) after the T steps of ``track`` (invalid steps skipped);
@@ -664,7 +673,7 @@ class Policy(nn.Module):
                 state = torch.where(track.valid[:, t, None, None], new, state)
                 outs.append(state[:, 0])
             out = torch.stack(outs, dim=1)
-        return self.gmm(out)
+        return self.gmm(out, track.motion)
 
     def rollout(self, cache: StaticCache, dynamic: DynamicCache, history: AVTrack,
                 noise: tuple[torch.Tensor, torch.Tensor], bptt_window: int | None = None, tau: float = 1.0,

@@ -106,6 +106,7 @@ class TrainConfig:
     balance_bc: bool = False             # rescale the BC gradient to the closed-loop terms' (EMA) norm times
     #                                      the weight ratio, so the weights mean what they say
     curriculum_steps: int = 0            # rollouts grow from 15 steps to ``horizon`` over these steps (0: off)
+    residual_actions: bool = False       # the policy predicts the change of the action (PolicyConfig)
     init_from: str | None = None         # a fresh run starts from this policy: a run dir (best.pt, else
     #                                      checkpoint.pt) or a checkpoint file
     val_closed_loop: int = 0             # closed-loop validation on this many val segments (sampled actions,
@@ -331,7 +332,7 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
                    if main_proc else [])
 
     # ---- models and optimizers
-    policy = Policy(with_route(PolicyConfig(), cfg.route))
+    policy = Policy(with_route(PolicyConfig(residual_actions=cfg.residual_actions), cfg.route))
     disc = Discriminator(with_route(DiscriminatorConfig(), cfg.route)) if cfg.adversarial else None
     opt_policy = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
     opt_disc = torch.optim.Adam(disc.parameters(), lr=cfg.lr) if disc is not None else None
