@@ -1,5 +1,7 @@
 """Benchmark the policy: parameters, FLOPs per closed-loop step for both encoder forms, and training
-throughput (segments/s) for a BC step and an MGAIL + BC step.
+throughput (segments/s) for a BC step and an MGAIL + BC step; then the closed-loop training step at the
+evaluated horizon (``--long-horizon``, default 90) for today's path (batch 8, eager) against a larger batch
+and a ``torch.compile``-d rollout step, in the same run (ratios).
 
     python bench/train.py --out bench/results/train.json [--batch-size 8] [--horizon 30] [--repeats 5]
 
@@ -42,6 +44,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--horizon", type=int, default=30)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--long-horizon", type=int, default=90)
+    p.add_argument("--long-batches", type=int, nargs="+", default=[8, 32])
     args = p.parse_args(argv)
 
     import torch
@@ -65,6 +69,8 @@ def main(argv: list[str] | None = None) -> int:
         reader = DatasetReader(tmp)
         road_map = load_map("synthetic_grid")
         examples = [segment_example(reader[i], road_map, args.horizon) for i in range(args.batch_size)]
+        n_long = max(args.long_batches)
+        long_examples = [segment_example(reader[i % len(reader)], road_map, args.long_horizon) for i in range(n_long)]
     batch = collate(examples)
     policy, disc = Policy(PolicyConfig()), Discriminator(DiscriminatorConfig())
     n_policy = sum(p.numel() for p in policy.parameters())
@@ -110,6 +116,34 @@ def main(argv: list[str] | None = None) -> int:
 
     bc_s = median_time(bc_step, args.repeats)
     mgail_s = median_time(mgail_step, args.repeats)
+
+    # ---- the closed-loop step at the evaluated horizon: MGAIL + BC + trajectory term, eager vs compiled
+    weights = LossWeights(trajectory=1.0)
+    long_rows = []
+    for compiled in (False, True):
+        lp = Policy(PolicyConfig(residual_actions=True))
+        if compiled:
+            lp.step = torch.compile(lp.step, dynamic=False)  # type: ignore[method-assign]
+        for b in args.long_batches:
+            if compiled and b != max(args.long_batches):
+                continue
+            long_batch = collate(long_examples[:b])
+
+            def long_step(lp=lp, long_batch=long_batch, b=b):
+                lp.zero_grad(set_to_none=True)
+                disc.zero_grad(set_to_none=True)
+                noise = draw_noise((b, 1, args.long_horizon), lp.cfg.num_components, noise_gen)
+                mgail_bc_losses(lp, disc, long_batch, noise, weights).total.backward()
+
+            t0 = time.perf_counter()
+            long_step()                                      # the first call compiles (not timed below)
+            first_s = time.perf_counter() - t0
+            sec = median_time(long_step, max(2, args.repeats // 2))
+            long_rows.append({"batch": b, "compiled": compiled, "s_per_step": sec, "segments_per_s": b / sec,
+                              "first_call_s": first_s})
+    base_long = long_rows[0]["segments_per_s"]
+    for r in long_rows:
+        r["vs_batch8_eager"] = r["segments_per_s"] / base_long
     out = {
         "command": shlex.join([Path(sys.executable).name, *sys.argv]),
         "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
@@ -123,6 +157,8 @@ def main(argv: list[str] | None = None) -> int:
             "time": forms["naive"]["ms_per_step_32_samples"] / forms["efficient"]["ms_per_step_32_samples"]},
         "train_step": {"bc_s": bc_s, "bc_segments_per_s": args.batch_size / bc_s,
                        "mgail_bc_s": mgail_s, "mgail_bc_segments_per_s": args.batch_size / mgail_s},
+        "closed_loop_long_horizon": {"horizon": args.long_horizon, "loss": "MGAIL + BC + trajectory, full BPTT",
+                                     "rows": long_rows},
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=2) + "\n")
@@ -140,7 +176,12 @@ def main(argv: list[str] | None = None) -> int:
           f"{out['efficient_over_naive']['time']:.1f}x faster.\n\n"
           f"Training (batch {args.batch_size}, horizon {args.horizon}, forward + backward): BC "
           f"{out['train_step']['bc_segments_per_s']:.1f} segments/s, MGAIL + BC "
-          f"{out['train_step']['mgail_bc_segments_per_s']:.1f} segments/s.\n")
+          f"{out['train_step']['mgail_bc_segments_per_s']:.1f} segments/s.\n\n"
+          f"Closed-loop training step at horizon {args.long_horizon} (MGAIL + BC + trajectory, full BPTT, "
+          f"{args.threads} thread(s)):\n\n| batch | rollout step | segments/s | vs batch {args.long_batches[0]} eager "
+          "| first call s |\n|---:|---|---:|---:|---:|\n"
+          + "".join(f"| {r['batch']} | {'torch.compile' if r['compiled'] else 'eager'} | {r['segments_per_s']:.1f} | "
+                    f"{r['vs_batch8_eager']:.2f}x | {r['first_call_s']:.0f} |\n" for r in long_rows))
     args.out.with_suffix(".md").write_text(md)
     print(md)
     return 0

@@ -601,6 +601,11 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
                         "by success (default: off)")
     p.add_argument("--residual-actions", action="store_true",
                    help="the policy's mixture means are the previous action plus a learned change")
+    p.add_argument("--route-frame", action="store_true",
+                   help="route variants: the AV's lateral offset and heading error against the route join its "
+                        "own features")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the rollout step (faster closed-loop steps after ~1-2 min of compiling)")
     p.add_argument("--init-from", type=Path, metavar="runs/NAME",
                    help="start a fresh run from another policy: a run directory (best.pt, else checkpoint.pt) "
                         "or a .pt file")
@@ -615,7 +620,7 @@ def _run_train(args: argparse.Namespace) -> int:
                       seed=args.seed, eval_every=args.eval_every, workers=args.workers, resume=args.resume,
                       lr=args.lr, perturb=args.perturb, balance_bc=args.balance_bc,
                       curriculum_steps=args.curriculum_steps, val_closed_loop=args.val_closed_loop,
-                      residual_actions=args.residual_actions,
+                      residual_actions=args.residual_actions, route_frame=args.route_frame, compile=args.compile,
                       init_from=str(args.init_from) if args.init_from else None)
     last = train(cfg, ["planner", *sys.argv[1:]])
     if os.environ.get("RANK", "0") != "0":                          # under torchrun, rank 0 speaks

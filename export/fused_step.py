@@ -27,7 +27,7 @@ from onnx import NodeProto, TensorProto, helper, numpy_helper
 
 from core.scene import DT_S
 from training.gmm import ACTION_DIM
-from training.model import STATIC_GROUPS, Policy, _frame_bases
+from training.model import ROUTE_FRAME_FEATURES, ROUTE_OFFSET_SCALE_M, STATIC_GROUPS, Policy, _frame_bases
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -106,7 +106,11 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
     # -- ego: pose-free AV state -> latents z (S*L, D); activations stay 2-D so every dense layer is one Gemm
     w1 = _np(enc.ego.dense1.weight)
     kin = np.array([1 / (DT_S * cfg.speed_scale_mps), 1 / (DT_S * cfg.speed_scale_mps), 1 / DT_S])
-    h1 = b.op("Relu", [b.gemm(motion, kin[:, None] * w1[:, :3].T, ego_bias, "ego1")])
+    pre1 = b.gemm(motion, kin[:, None] * w1[:, :3].T, ego_bias, "ego1")
+    if enc.route_frame:                                                          # + the route-frame features
+        pre1 = b.op("Add", [pre1, b.linear(route_frame_nodes(b, pose), w1[:, 5:5 + ROUTE_FRAME_FEATURES].T, None,
+                                           "ego_rf")])
+    h1 = b.op("Relu", [pre1])
     e = b.layer_norm(b.gemm(h1, _np(enc.ego.dense2.weight).T, _np(enc.ego.dense2.bias), "ego2"), enc.ego.norm,
                      "ego_ln")
     latents = _np(enc.latents)                                                   # (L, D)
@@ -231,6 +235,38 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
     new_motion = b.op("Reshape", [action, b.shape(-1, ACTION_DIM)])
     return {"new_pose": new_pose, "action": action, "new_motion": new_motion, "new_state": new_state,
             "log_prob": log_prob, "logits": logits, "means": means, "log_scales": log_scales}
+
+
+def route_frame_nodes(b: Builder, pose: str) -> str:
+    """``training.model.route_frame_features`` for pose (S, 1, 3) against the outer-scope model inputs
+    ``route`` (P, 4) and ``route_mask`` (P,): (S, 3)."""
+    xy = b.op("Slice", ["route", b.const([0], "st", np.int64), b.const([2], "en", np.int64),
+                        b.const([1], "ax", np.int64)])                             # (P, 2)
+    dirs = b.op("Slice", ["route", b.const([2], "st", np.int64), b.const([4], "en", np.int64),
+                          b.const([1], "ax", np.int64)])
+    maskf = b.op("Cast", ["route_mask"], to=TensorProto.FLOAT)
+    penalty = b.op("Mul", [b.op("Sub", [b.const(1.0), maskf]), b.const(1e12)])   # (P,)
+    pxy = b.op("Slice", [pose, b.const([0], "st", np.int64), b.const([2], "en", np.int64),
+                         b.const([2], "ax", np.int64)])                            # (S, 1, 2)
+    diff = b.op("Sub", [xy, pxy])                                                  # (S, P, 2)
+    d2 = b.op("Add", [b.op("ReduceSum", [b.op("Mul", [diff, diff]), b.const([2], "ax", np.int64)], keepdims=0),
+                      penalty])                                                    # (S, P)
+    k = b.op("ArgMin", [d2], axis=1, keepdims=0)                                   # (S,)
+    p = b.op("Unsqueeze", [b.op("Gather", [xy, k], axis=0), b.const([1], "ax", np.int64)])      # (S, 1, 2)
+    e = b.op("Unsqueeze", [b.op("Gather", [dirs, k], axis=0), b.const([1], "ax", np.int64)])
+    w = b.op("Sub", [pxy, p])
+    wx, wy = b.op("Split", [w, b.const([1, 1], "split", np.int64)], "w", n_out=2, axis=2)
+    ex, ey = b.op("Split", [e, b.const([1, 1], "split", np.int64)], "e", n_out=2, axis=2)
+    heading = b.op("Slice", [pose, b.const([2], "st", np.int64), b.const([3], "en", np.int64),
+                             b.const([2], "ax", np.int64)])                        # (S, 1, 1)
+    c, sn = b.op("Cos", [heading]), b.op("Sin", [heading])
+    offset = b.op("Sub", [b.op("Mul", [ex, wy]), b.op("Mul", [ey, wx])])
+    sin_err = b.op("Sub", [b.op("Mul", [sn, ex]), b.op("Mul", [c, ey])])
+    cos_err = b.op("Sub", [b.op("Add", [b.op("Mul", [c, ex]), b.op("Mul", [sn, ey])]), b.const(1.0)])
+    feats = b.op("Concat", [b.op("Tanh", [b.op("Mul", [offset, b.const(1.0 / ROUTE_OFFSET_SCALE_M)])]),
+                            sin_err, cos_err], axis=2)                             # (S, 1, 3)
+    valid = b.op("ReduceMax", [maskf, b.const([0], "ax", np.int64)], keepdims=1)   # (1,)
+    return b.op("Reshape", [b.op("Mul", [feats, valid]), b.shape(-1, ROUTE_FRAME_FEATURES)])
 
 
 def ego_bias_nodes(b: Builder, policy: Policy, size: str) -> str:

@@ -124,6 +124,9 @@ class StepGraph(nn.Module):
     def forward(self, pose, motion, state, size, gumbel, normal, *caches):
         policy = self.policy
         enc = policy.encoder
+        if enc.route_frame:
+            raise ValueError("the traced step takes no route points: export route-frame policies with the fused "
+                             "step (the default)")
         it = iter(caches)
         static_groups: dict[str, GroupCache] = {}
         dynamic_groups: dict[str, GroupCache] = {}

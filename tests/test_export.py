@@ -327,12 +327,17 @@ def test_default_model_loads_and_matches_its_run(scene_inputs):
     np.testing.assert_allclose(res.log_probs, ref.log_probs[0].numpy(), atol=1e-3, rtol=1e-4)
 
 
-@pytest.mark.parametrize("step", ["fused", pytest.param("traced", marks=pytest.mark.slow)])
-def test_residual_action_policy_exports_with_parity(step):
-    """Residual actions (means = previous action + the head's change) survive export: the one-graph rollout
-    equals Policy.rollout, and its means follow the previous action."""
+@pytest.mark.parametrize(("step", "route_frame"), [("fused", True), ("fused", False),
+                                                   pytest.param("traced", False, marks=pytest.mark.slow)])
+def test_residual_action_route_frame_policy_exports_with_parity(step, route_frame):
+    """Residual actions (means = previous action + the head's change) and the route-frame ego features
+    survive export: the one-graph rollout equals Policy.rollout (torch eager), and its means follow the
+    previous action. (The traced step takes no route points: route-frame policies export fused only.)"""
     torch.manual_seed(3)
-    policy = Policy(dataclasses.replace(TINY_POLICY, residual_actions=True)).eval()
+    cfg = dataclasses.replace(TINY_POLICY, residual_actions=True,
+                              encoder=dataclasses.replace(TINY_POLICY.encoder, route_frame=route_frame))
+    policy = Policy(cfg).eval()
+    assert policy.encoder.ego.dense1.in_features == (8 if route_frame else 5)
     with torch.no_grad():
         policy.head.weight.mul_(5.0)
     model = export_graphs(policy, FeatureConfig(), step=step).model
@@ -346,7 +351,7 @@ def test_residual_action_policy_exports_with_parity(step):
     motions = np.concatenate([np.broadcast_to(ref.motions[0, :, :1].numpy(), (SAMPLES, 1, 3)), out["actions"]], 1)
     _, means, _ = torch_gmm_along(policy, inputs, out["poses"], motions)
     assert_relative(out["means"], means)
-    absolute = dataclasses.replace(TINY_POLICY, residual_actions=False)
+    absolute = dataclasses.replace(cfg, residual_actions=False)
     plain = Policy(absolute).eval()
     plain.load_state_dict(policy.state_dict())
     plain.action_scale.copy_(policy.action_scale)

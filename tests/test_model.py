@@ -429,3 +429,54 @@ def test_step_api_matches_the_rollout(batch):
         first = GaussianMixture(*(getattr(tf, f.name)[:, h - 1:h] for f in fields(GaussianMixture)))
         torch.testing.assert_close(first.log_prob(ro.actions[:, :, 0]), ro.log_probs[:, :, 0], rtol=1e-5, atol=1e-5)
     assert isinstance(batch.steps, StepInputs)
+
+
+def test_route_frame_features_match_a_direct_geometric_reference():
+    """Lateral offset and heading error of the AV against the nearest route point, from shapely-free
+    hand geometry on a straight and a rotated route; padding points are never the nearest."""
+    from training.model import route_frame_features
+
+    angle = 0.7
+    rot = torch.tensor([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]], dtype=torch.float64)
+    along = torch.arange(10, dtype=torch.float64) * 4.0
+    xy = torch.stack([along, torch.zeros(10, dtype=torch.float64)], -1) @ rot.T
+    dirs = torch.tensor([[1.0, 0.0]], dtype=torch.float64).expand(10, 2) @ rot.T
+    mask = torch.ones(10, dtype=torch.bool)
+    mask[0] = False
+    xy[0] = torch.tensor([0.3, 0.3])                     # a padding point right at the AV must be ignored
+    # AV 9.5 m along, 0.8 m to the left, heading 0.1 rad to the left of the route
+    local = torch.tensor([9.5, 0.8], dtype=torch.float64)
+    pos = local @ rot.T
+    pose = torch.tensor([pos[0], pos[1], angle + 0.1], dtype=torch.float64)
+    f = route_frame_features(pose.view(1, 1, 1, 3), xy.view(1, 1, 1, 10, 2), dirs.view(1, 1, 1, 10, 2),
+                             mask.view(1, 1, 1, 10))[0, 0, 0]
+    torch.testing.assert_close(f, torch.tensor([math.tanh(0.8 / 2.0), math.sin(0.1), math.cos(0.1) - 1.0],
+                                               dtype=torch.float64))
+    none = route_frame_features(pose.view(1, 1, 1, 3), xy.view(1, 1, 1, 10, 2), dirs.view(1, 1, 1, 10, 2),
+                                torch.zeros(1, 1, 1, 10, dtype=torch.bool))
+    assert torch.all(none == 0)
+
+
+def test_route_frame_policy_efficient_equals_naive_and_steers_with_the_offset(batch):
+    cfg = replace(PolicyConfig(), encoder=replace(PolicyConfig().encoder, route_frame=True))
+    torch.manual_seed(0)
+    policy = Policy(cfg).double()
+    b = batch.to(torch.float64)
+    noise = draw_noise((b.expert.pose.shape[0], 2, 5), 8, torch.Generator().manual_seed(1), torch.float64)
+    a = policy_rollout(policy, b, noise)
+    n = policy_rollout(policy, b, noise, naive=True)
+    torch.testing.assert_close(a.poses, n.poses, rtol=1e-9, atol=1e-9)
+    # the ego group's input responds to a lateral shift of the AV: its route-frame features change
+    cache = policy.encode_static(b.static)
+    hist = b.history_track
+    shifted = hist.pose.clone()
+    shifted[..., 1] += 0.5
+    f0 = route_frame_of(policy, cache, hist.pose)
+    f1 = route_frame_of(policy, cache, shifted)
+    assert torch.all((f1[..., 0] - f0[..., 0])[b.static.route_mask.any(-1)].abs() > 0.05)
+
+
+def route_frame_of(policy, cache, pose):
+    from training.model import route_frame_features
+
+    return route_frame_features(pose.unsqueeze(1), *cache.route_points)

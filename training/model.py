@@ -158,6 +158,36 @@ def av_track_from_packed(ego: torch.Tensor, ego_mask: torch.Tensor) -> AVTrack:
     return AVTrack(pose, motion, ego_mask, ego[:, -1, 5:7])
 
 
+ROUTE_FRAME_FEATURES = 3
+ROUTE_OFFSET_SCALE_M = 2.0
+
+
+def route_frame_features(pose: torch.Tensor, xy: torch.Tensor, dirs: torch.Tensor, mask: torch.Tensor
+                         ) -> torch.Tensor:
+    """The AV's state relative to the goal route, what a lane keeper steers by: with k the route point
+    nearest the AV (scene frame, metres), [tanh(lateral offset from the line through k along its direction
+    / 2 m), sin(heading error), cos(heading error) - 1], zeros when the route has no points. pose
+    (B, S, T, 3); xy, dirs (B, 1, 1, P, 2); mask (B, 1, 1, P) -> (B, S, T, 3).
+
+    Why: the attention reads a 0.5 m offset as a 2.5 % change of one token's scaled position among 500
+    and learned no response to it (``planner diagnose``: 1e-5 rad/step per 0.5 m); this is the offset
+    itself. The index choice is piecewise constant; the features are differentiable in the pose."""
+    d2 = (xy - pose[..., None, :2]).square().sum(-1) + (~mask).to(pose.dtype) * 1e12      # (B, S, T, P)
+    k = d2.argmin(-1, keepdim=True)                                                    # (B, S, T, 1)
+    shape = (*k.shape[:-1], 1, 2)
+
+    def pick(t: torch.Tensor) -> torch.Tensor:
+        return torch.gather(t.expand(*pose.shape[:-1], *t.shape[-2:]), -2, k.unsqueeze(-1).expand(shape))[..., 0, :]
+
+    p, e = pick(xy), pick(dirs)
+    w = pose[..., :2] - p
+    offset = e[..., 0] * w[..., 1] - e[..., 1] * w[..., 0]
+    c, s = torch.cos(pose[..., 2]), torch.sin(pose[..., 2])
+    sin_err, cos_err = s * e[..., 0] - c * e[..., 1], c * e[..., 0] + s * e[..., 1]
+    valid = mask.any(-1).to(pose.dtype)                                                # (B, 1, 1)
+    return torch.stack([torch.tanh(offset / ROUTE_OFFSET_SCALE_M), sin_err, cos_err - 1.0], -1) * valid[..., None]
+
+
 # ----------------------------------------------------------------------------------------------------
 # Geometry: psi (scene-frame monomials) and M(pose) with phi(AV frame) = M psi
 
@@ -240,6 +270,8 @@ class EncoderConfig:
     num_repeats: int = 1                # the group stack is applied this many times
     use_route: bool = True              # False: the without-route variants (route group dropped)
     ego_motion: str = "full"            # "full": [vx, vy, yaw rate]; "speed": [vx] (the discriminator)
+    route_frame: bool = False           # the AV's state relative to the route (route_frame_features) joins
+    #                                     the ego group (route variants only)
     pos_scale_m: float = 20.0
     speed_scale_mps: float = 10.0
     size_scale_m: float = 5.0
@@ -405,6 +437,7 @@ class StaticCache:
     lights_mask: torch.Tensor              # (B, 1, 1, L)
     naive: bool
     geometry_kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)  # per block
+    route_points: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None  # xy m, dir, mask (B, 1, 1, P, .)
 
 
 @dataclass
@@ -438,7 +471,7 @@ class SceneEncoder(nn.Module):
         self.block_groups = cfg.blocks()
         self.groups = nn.ModuleDict({g: GroupEncoder(*_GROUP_SPEC[g], cfg) for g in GROUPS
                                      if g in self.block_groups})
-        ego_in = (3 if cfg.ego_motion == "full" else 1) + 2
+        ego_in = (3 if cfg.ego_motion == "full" else 1) + 2 + (ROUTE_FRAME_FEATURES if self.route_frame else 0)
         self.ego = GroupEncoder(ego_in, None, cfg)
         self.ego_to_latent = nn.Linear(cfg.embed_dim, cfg.latent_dim)
         self.latents = nn.Parameter(torch.randn(cfg.num_latents, cfg.latent_dim) * 0.1)
@@ -447,6 +480,10 @@ class SceneEncoder(nn.Module):
     @property
     def output_dim(self) -> int:
         return self.cfg.num_latents * self.cfg.latent_dim
+
+    @property
+    def route_frame(self) -> bool:
+        return self.cfg.route_frame and self.cfg.use_route
 
     def group(self, name: str) -> GroupEncoder:
         return cast(GroupEncoder, self.groups[name])
@@ -502,8 +539,10 @@ class SceneEncoder(nn.Module):
         ldirs = self._sample_dims(static.lights[..., None, 2:4], 3)
         geometry_kv = {} if naive else {i: self.block(i).geometry_kv(self.group(g).posed()[0].weight)
                                         for i, g in enumerate(self.block_groups)}
+        route_points = ((self._sample_dims(static.route[..., :2], 2), self._sample_dims(static.route[..., 2:4], 2),
+                         self._sample_dims(static.route_mask, 1)) if self.route_frame else None)
         return StaticCache(groups, lxy, ldirs, psi_features(lxy, ldirs), self._sample_dims(static.lights_mask, 1),
-                           naive, geometry_kv)
+                           naive, geometry_kv, route_points)
 
     def encode_dynamic(self, cache: StaticCache, steps: StepInputs) -> DynamicCache:
         """Agents and light states over T' steps, once for all samples: (B, T', ...) -> (B, 1, T', ...)."""
@@ -542,7 +581,11 @@ class SceneEncoder(nn.Module):
         """Latents (B, S, T, L*D) for AV poses (B, S, T, 3) (scene frame), motions (B, S, T, 3), size (B, 2).
         ``dynamic`` has T' = T steps or 1 (broadcast)."""
         cfg = self.cfg
-        ego = self.ego.content(self.ego_features(motion, size))
+        ego_f = self.ego_features(motion, size)
+        if self.route_frame:
+            assert cache.route_points is not None
+            ego_f = torch.cat([ego_f, route_frame_features(pose, *cache.route_points)], dim=-1)
+        ego = self.ego.content(ego_f)
         z = self.latents + self.ego_to_latent(ego).unsqueeze(-2)                   # (B, S, T, L, D)
         scaled = torch.cat([pose[..., :2] / cfg.pos_scale_m, pose[..., 2:]], dim=-1)
         groups = {**cache.groups, **dynamic.groups}

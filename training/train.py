@@ -79,7 +79,8 @@ CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
 CURVES_FILE = "curves.png"
 # may change between a run and its resume: they do not change what the steps compute
-RESUMABLE_CHANGES = ("data", "out", "steps", "eval_every", "workers", "resume", "val_segments", "val_closed_loop")
+RESUMABLE_CHANGES = ("data", "out", "steps", "eval_every", "workers", "resume", "val_segments", "val_closed_loop",
+                     "compile")
 
 
 @dataclass(frozen=True)
@@ -107,6 +108,9 @@ class TrainConfig:
     #                                      the weight ratio, so the weights mean what they say
     curriculum_steps: int = 0            # rollouts grow from 15 steps to ``horizon`` over these steps (0: off)
     residual_actions: bool = False       # the policy predicts the change of the action (PolicyConfig)
+    route_frame: bool = False            # the AV's offset and heading error against the route join its
+    #                                      own features (route variants; EncoderConfig.route_frame)
+    compile: bool = False                # torch.compile the rollout step (~1.35x on CPU after ~90 s compiling)
     init_from: str | None = None         # a fresh run starts from this policy: a run dir (best.pt, else
     #                                      checkpoint.pt) or a checkpoint file
     val_closed_loop: int = 0             # closed-loop validation on this many val segments (sampled actions,
@@ -332,8 +336,12 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
                    if main_proc else [])
 
     # ---- models and optimizers
-    policy = Policy(with_route(PolicyConfig(residual_actions=cfg.residual_actions), cfg.route))
+    base = PolicyConfig(residual_actions=cfg.residual_actions)
+    base = dataclasses.replace(base, encoder=dataclasses.replace(base.encoder, route_frame=cfg.route_frame))
+    policy = Policy(with_route(base, cfg.route))
     disc = Discriminator(with_route(DiscriminatorConfig(), cfg.route)) if cfg.adversarial else None
+    if cfg.compile:                      # the step is called T times per rollout with the same shapes
+        policy.step = torch.compile(policy.step, dynamic=False)  # type: ignore[method-assign]
     opt_policy = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
     opt_disc = torch.optim.Adam(disc.parameters(), lr=cfg.lr) if disc is not None else None
     params = list(policy.parameters()) + (list(disc.parameters()) if disc is not None else [])
