@@ -24,6 +24,7 @@ Every group has a boolean mask of its leading shape: True where real, False wher
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -64,7 +65,7 @@ def feature_config_from_dict(d: dict) -> FeatureConfig:
     from dataclasses import fields
 
     known = {f.name for f in fields(FeatureConfig)}
-    given = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in known}
+    given: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in known}
     return FeatureConfig(**{**LEGACY_FEATURES, **given})
 
 
