@@ -71,6 +71,14 @@ _POSE = _Coords(3, "x,y,heading")
 _POINT = _Coords(2, "x,y")
 
 
+def _goal_point(text: str) -> tuple[float, ...]:
+    """``x,y`` or ``x,y,heading`` (the heading picks between lanes that overlap at the point)."""
+    return (_POINT if text.count(",") == 1 else _POSE)(text)
+
+
+_goal_point.__name__ = "x,y[,heading]"
+
+
 def _route_spec(text: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """``x,y,heading:x,y`` -> (start pose, goal point)."""
     start, sep, goal = text.partition(":")
@@ -142,7 +150,8 @@ def _add_routing_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spacing", type=_positive_float, default=2.0, metavar="M",
                    help="waypoint spacing of the lane graph in metres (default 2.0)")
     p.add_argument("--match-radius", type=_positive_float, default=5.0, metavar="M",
-                   help="how far the start and goal may lie from the nearest lane waypoint (default 5.0)")
+                   help="how far the start may lie from the nearest lane waypoint, and a goal point that lies in "
+                        "no lane from the nearest lane (default 5.0)")
 
 
 def _load_map(args: argparse.Namespace):
@@ -244,7 +253,10 @@ def _configure_route(p: argparse.ArgumentParser) -> None:
     _add_coords(p, "--start", type=_POSE, required=True, metavar="X,Y,HEADING",
                 help="start pose: metres in the map frame, heading in radians counter-clockwise from +x")
     goal = p.add_mutually_exclusive_group(required=True)
-    _add_coords(goal, "--goal", type=_POINT, metavar="X,Y", help="goal point in metres")
+    _add_coords(goal, "--goal", type=_goal_point, metavar="X,Y[,HEADING]",
+                help="goal point in metres: the lane containing it (ties: the nearest centreline; the optional "
+                     "heading in radians picks between overlapping lanes); a goal behind the start on its own "
+                     "lane is a route around")
     goal.add_argument("--goal-lane", type=int, metavar="ID", help="goal lane id (its start)")
     _add_routing_options(p)
     _add_cache_option(p)
@@ -254,15 +266,19 @@ def _configure_route(p: argparse.ArgumentParser) -> None:
 def _run_route(args: argparse.Namespace) -> int:
     road_map = _load_map(args)
     router = _router(args, road_map)
-    routes = router.routes(tuple(args.start), goal=args.goal, goal_lane=args.goal_lane,
+    goal_xy = None if args.goal is None else tuple(args.goal[:2])
+    goal_heading = None if args.goal is None or len(args.goal) < 3 else args.goal[2]
+    routes = router.routes(tuple(args.start), goal=goal_xy, goal_lane=args.goal_lane, goal_heading=goal_heading,
                            alternatives=args.alternatives, max_match_m=args.match_radius)
     if args.json:
         print(json.dumps({"routes": [r.to_dict() for r in routes]}))
         return EXIT_OK
     x, y, h = args.start
     goal = f"lane {args.goal_lane}" if args.goal_lane is not None else "({:.2f}, {:.2f})".format(*args.goal)
-    print(f"{road_map.map_id}: {len(routes)} route(s) from ({x:.2f}, {y:.2f}, heading {h:.3f}) to {goal}, "
-          f"cost={args.cost}{', no lane changes' if args.no_lane_changes else ''}")
+    matched = routes[0].meta["goal"]
+    how = {"contains": "in", "nearest": f"{matched['distance_m']:.1f} m from", "lane_id": "start of"}[matched["match"]]
+    print(f"{road_map.map_id}: {len(routes)} route(s) from ({x:.2f}, {y:.2f}, heading {h:.3f}) to {goal} "
+          f"({how} lane {matched['lane_id']}), cost={args.cost}{', no lane changes' if args.no_lane_changes else ''}")
     rows = [[("best" if i == 0 else f"alt {i}"), f"{r.length_m:.1f}", f"{r.eta_s:.1f}", len(r.lane_ids),
              r.num_lane_changes, _maneuver_summary(r)] for i, r in enumerate(routes)]
     _print_table(["route", "length_m", "eta_s", "lanes", "lane_changes", "maneuvers"], rows)

@@ -30,7 +30,7 @@ GRID_START = (-1.75, 60.0, -math.pi / 2)
 GRID_GOAL = (241.75, 200.0)
 # Town03, the `make run` demo: ~490 m with two admissible alternatives.
 TOWN03_START = (-76.3, -169.5, 1.86)
-TOWN03_GOAL = (82.6, 164.9)
+TOWN03_GOAL = (86.1, 164.8)       # in the northbound lane 38743 (82.6, 164.9 is in the southbound one)
 
 
 def planner(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:

@@ -105,7 +105,7 @@ def test_render_does_not_import_matplotlib_until_used():
 def test_render_town03_with_routes(tmp_path):
     road_map = load_map("carla_Town03")
     router = Router(LaneGraph(road_map))
-    routes = router.routes((-76.3, -169.5, 1.86), goal=(82.6, 164.9), alternatives=3)
+    routes = router.routes((-76.3, -169.5, 1.86), goal=(86.1, 164.8), alternatives=3)
     assert len(routes) >= 2
     img = read_png(render_map(road_map, tmp_path / "town03.png", routes=routes))
     assert min(img.shape[:2]) > 1000

@@ -103,13 +103,14 @@ def test_alternatives_respect_bounds(map_id):
     rng = np.random.default_rng(11)
     with_alternatives = 0
     tried = 0
-    while tried < 25:
+    # 40 pairs: one target waypoint each (it used to be every lane near a point, which found more)
+    while tried < 40:
         s, t = rng.integers(0, g.num_nodes, size=2).tolist()
         if np.linalg.norm(g.xy[s] - g.xy[t]) < 150:
             continue
         tried += 1
         try:
-            routes = router.routes((*g.xy[s], g.heading[s]), goal=tuple(g.xy[t]), alternatives=3, bounds=bounds)
+            routes = router.routes((*g.xy[s], g.heading[s]), goal_node=t, alternatives=3, bounds=bounds)
         except NoRouteError:
             continue
         best = routes[0]

@@ -431,7 +431,7 @@ def test_route_endpoint(client, body):
 
 def test_route_index_picks_an_alternative(client, body):
     # Across Town03 (the README's route): the router finds three distinct routes.
-    start, goal = {"x": -76.3, "y": -169.5, "heading": 1.86}, {"x": 82.6, "y": 164.9}
+    start, goal = {"x": -76.3, "y": -169.5, "heading": 1.86}, {"x": 86.1, "y": 164.8}
     routes = client.post("/route", json={"map_id": "carla_Town03", "start": start, "goal": goal,
                                          "alternatives": 3}).json()["routes"]
     assert len(routes) == 3

@@ -105,6 +105,13 @@ class LaneIndex:
                 out[row].add(lane_id)
         return out
 
+    def outline_distance(self, lane_id: int, points: np.ndarray) -> np.ndarray:
+        """``(N,)`` metres from points ``(N, 2)`` to the lane's outline (0 inside it)."""
+        pts = np.atleast_2d(np.asarray(points, dtype=np.float64))
+        poly = self._polygons[lane_id]
+        d = _distance_to_outline(pts, poly)
+        return np.where(points_in_polygon(pts, poly), 0.0, d)
+
     def in_lanes(self, points: np.ndarray, lane_ids: set[int] | frozenset[int], tolerance_m: float = 0.0) -> np.ndarray:
         """Boolean ``(...)``: the point lies within ``tolerance_m`` of some lane of ``lane_ids``."""
         return self.lane_flags(points, tolerance_m, frozenset(lane_ids))[1]

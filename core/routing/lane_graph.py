@@ -309,8 +309,9 @@ class LaneGraph:
         return int(c[ok][np.argmin(dist[ok])])
 
     def match_goal(self, x: float, y: float, max_distance_m: float = 5.0) -> list[int]:
-        """Candidate target waypoints for a goal point: the nearest waypoint of every lane within the
-        bound (any heading: the router picks the cheapest)."""
+        """The nearest waypoint of every lane within the bound of a point (any heading). This is *not*
+        what a user's goal point means (that is ``core.routing.goals``: the lane containing it); the data
+        generator picks destinations this way (``Router.routes(goal_nodes=...)``)."""
         _check_finite(x, y)
         cand = self._tree.query_ball_point([x, y], max_distance_m)
         if not cand:

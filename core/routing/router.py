@@ -7,13 +7,17 @@ penalty method and accepted under ``AlternativeBounds``.
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from core.errors import NoRouteError, PlannerError
+from core.geometry import project_to_polyline
 from core.maps.lane_index import LaneIndex
 from core.routing import search
+from core.routing.goals import GoalMatch, match_goal_lane, match_goal_point
 from core.routing.landmarks import csr_layout, select_landmarks
 from core.routing.lane_graph import LANE_CHANGE_KINDS, CostModel, EdgeKind, LaneGraph
 
@@ -68,6 +72,7 @@ class Route:
             "cost_model": self.cost_model,
             "num_lane_changes": self.num_lane_changes,
             "maneuvers": [EdgeKind(k).name.lower() for k in self.edge_kinds if k != EdgeKind.STAY],
+            **({"goal": self.meta["goal"]} if "goal" in self.meta else {}),
         }
 
 
@@ -115,40 +120,82 @@ class Router:
 
     # ------------------------------------------------------------------ routes
     def route(self, start: tuple[float, float, float], goal: tuple[float, float] | None = None,
-              goal_lane: int | None = None, max_match_m: float = 5.0) -> Route:
+              goal_lane: int | None = None, max_match_m: float = 5.0, goal_heading: float | None = None) -> Route:
         """Lowest-cost route from a pose (x, y, heading) to a goal point or lane."""
-        return self.routes(start, goal, goal_lane, alternatives=1, max_match_m=max_match_m)[0]
+        return self.routes(start, goal, goal_lane, alternatives=1, max_match_m=max_match_m,
+                           goal_heading=goal_heading)[0]
 
     def routes(self, start: tuple[float, float, float], goal: tuple[float, float] | None = None,
                goal_lane: int | None = None, alternatives: int = 1, bounds: AlternativeBounds | None = None,
-               max_match_m: float = 5.0, goal_node: int | None = None) -> list[Route]:
-        """The best route first, then up to ``alternatives - 1`` admissible alternatives. The goal is a
-        point, a lane (its first waypoint) or, for callers that already have one, a waypoint id."""
+               max_match_m: float = 5.0, goal_node: int | None = None, goal_heading: float | None = None,
+               goal_nodes: Sequence[int] | None = None) -> list[Route]:
+        """The best route first, then up to ``alternatives - 1`` admissible alternatives.
+
+        The goal is one of: a point ``goal`` (x, y) with an optional ``goal_heading``, or a lane
+        ``goal_lane`` (its start), both resolved by ``core.routing.goals`` (the lane containing the point;
+        the match radius only when none does) -- a goal behind the start on the start's own lane is a
+        route around the block, never a 0 m one; or, for callers that already have them, a waypoint id
+        ``goal_node`` or several ``goal_nodes`` (the cheapest is taken; used exactly as given). Each route's
+        ``meta["goal"]`` says how a point or lane goal was matched."""
         s = self.graph.match_pose(float(start[0]), float(start[1]), float(start[2]), max_distance_m=max_match_m)
-        if goal_node is not None:
-            if not 0 <= goal_node < self.graph.num_nodes:
-                raise PlannerError(f"goal waypoint {goal_node} is not in the graph")
-            targets = [int(goal_node)]
+        match: GoalMatch | None = None
+        if goal_node is not None or goal_nodes is not None:
+            if (goal_node is not None) == (goal_nodes is not None) or goal is not None or goal_lane is not None:
+                raise PlannerError("give exactly one goal: a point, a lane, a waypoint or waypoints")
+            nodes = [int(goal_node)] if goal_node is not None else [int(n) for n in goal_nodes or ()]
+            if not nodes or not all(0 <= n < self.graph.num_nodes for n in nodes):
+                raise PlannerError(f"goal waypoints {nodes} are not in the graph")
+            targets = [(n, False) for n in nodes]
         else:
-            targets = self._targets(goal, goal_lane, max_match_m)
+            match = self.match_goal(goal, goal_lane, goal_heading, max_match_m)
+            targets = [self._target(s, start, match)]
         best = self._best_to_targets(s, targets, None)
         if best is None:
-            raise NoRouteError(self._no_route_reason(s, targets))
+            raise NoRouteError(self._no_route_reason(s, [t for t, _ in targets]))
         routes = [self._make_route(*best)]
         if alternatives > 1:
             routes += self._alternatives(s, targets, routes[0], alternatives - 1, bounds or AlternativeBounds())
+        if match is not None:
+            routes = [dataclasses.replace(r, meta={**r.meta, "goal": match.to_dict()}) for r in routes]
         return routes
 
-    def _targets(self, goal, goal_lane, max_match_m) -> list[int]:
+    def match_goal(self, goal: tuple[float, float] | None = None, goal_lane: int | None = None,
+                   goal_heading: float | None = None, max_match_m: float = 5.0) -> GoalMatch:
+        """The goal's lane and place on it (``core.routing.goals``)."""
         if (goal is None) == (goal_lane is None):
             raise PlannerError("give exactly one of a goal point or a goal lane")
         if goal_lane is not None:
-            return [int(self.graph.lane_nodes(goal_lane)[0])]
-        return self.graph.match_goal(float(goal[0]), float(goal[1]), max_distance_m=max_match_m)
+            if goal_heading is not None:
+                raise PlannerError("a goal heading goes with a goal point, not a goal lane")
+            return match_goal_lane(self.graph, int(goal_lane))
+        assert goal is not None
+        return match_goal_point(self.graph, self.lane_index, float(goal[0]), float(goal[1]),
+                                None if goal_heading is None else float(goal_heading), max_distance_m=max_match_m)
+
+    def _target(self, s: int, start: tuple[float, float, float], match: GoalMatch) -> tuple[int, bool]:
+        """(target waypoint, must leave the start first). On the start's own lane a goal behind the start
+        must be reached by going round (the search alone would answer 0 m when both share a waypoint); one
+        ahead never targets a waypoint behind the start."""
+        if int(self.graph.lane[s]) != match.lane_id:
+            return match.node, False
+        lane = self.graph.road_map.lanes[match.lane_id]
+        s_start, _ = project_to_polyline(np.array([[float(start[0]), float(start[1])]]), lane.centerline)
+        if match.s_m < float(s_start[0]):
+            return match.node, True
+        return max(match.node, s), False
 
     def _best_to_targets(self, s, targets, weights):
         best = None
-        for t in targets:
+        w = self._edge_w if weights is None else weights
+        for t, around in targets:
+            if around:
+                # leave s by each of its out-edges, then the shortest path back to t
+                for e in np.flatnonzero(self._edge_src == s).tolist():
+                    cost, path, settled = self.shortest_path(int(self._edge_dst[e]), t, weights=weights)
+                    cost += float(w[e])
+                    if np.isfinite(cost) and (best is None or cost < best[0]):
+                        best = (cost, np.concatenate([[s], path]).astype(path.dtype), settled)
+                continue
             cost, path, settled = self.shortest_path(s, t, weights=weights)
             if np.isfinite(cost) and (best is None or cost < best[0]):
                 best = (cost, path, settled)

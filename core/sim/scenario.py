@@ -97,7 +97,9 @@ def _random_route(router: Router, start: int, rng: np.random.Generator, config: 
             return None
         goal = int(rng.choice(far))
         try:
-            route = router.route((*g.xy[start], g.heading[start]), goal=tuple(g.xy[goal]))
+            # the nearest waypoint of every lane near the destination, the cheapest taken: how the
+            # datasets were generated (kept so gen-data reproduces them), not the user goal semantics
+            route = router.routes((*g.xy[start], g.heading[start]), goal_nodes=g.match_goal(*g.xy[goal]))[0]
         except NoRouteError:
             continue
         if config.min_route_m <= route.length_m <= config.max_route_m * 1.5:
