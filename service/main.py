@@ -25,6 +25,7 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 
 from fastapi import FastAPI
+from fastapi.routing import APIRoute
 
 from core.errors import MapLoadError, PlannerError
 from service.api import errors
@@ -85,7 +86,7 @@ def warm_up_plan(bundle, runtime) -> None:
     and proves the pipeline runs end to end before /readyz says so."""
     import numpy as np
 
-    from service.api.schemas import Ego, Goal, History, PlanOptions, PlanRequest
+    from service.api.schemas import Ego, GoalPoint, History, PlanOptions, PlanRequest
     from service.planning.pipeline import plan as run_plan
 
     lane = max((l for l in bundle.road_map.lanes.values() if not l.is_intersection), key=lambda l: l.length_m)
@@ -95,7 +96,7 @@ def warm_up_plan(bundle, runtime) -> None:
     req = PlanRequest(map_id=bundle.road_map.map_id,
                       ego=Ego(history=History(x=[float(xy[0, 0])], y=[float(xy[0, 1])], heading=[float(h[0])],
                                               speed_mps=[5.0])),
-                      goal=Goal(x=float(xy[1, 0]), y=float(xy[1, 1])),
+                      goal=GoalPoint(x=float(xy[1, 0]), y=float(xy[1, 1])),
                       options=PlanOptions(num_samples=min(4, runtime.max_samples), horizon_s=1.0, alternatives=1))
     try:
         run_plan(req, bundle, runtime)
@@ -167,8 +168,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for r in routers:
         app.include_router(r)
     known_paths = frozenset(getattr(x, "path", "") for r in routers for x in r.routes)
+    json_routes = frozenset((m, x.path) for r in routers for x in r.routes
+                            if isinstance(x, APIRoute) and x.body_field is not None for m in (x.methods or ()))
     # add_middleware wraps: the last added runs first. Metrics see every request, 413/415 included.
-    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes, json_routes=json_routes)
     app.add_middleware(MetricsMiddleware, metrics=state.metrics, known_paths=known_paths)
     return app
 

@@ -2,7 +2,9 @@
 
 The body limit never reads a body to measure it: a declared ``Content-Length`` over the limit is refused
 before the app runs, and a chunked (or lying) body is counted message by message as the app receives it,
-refused with 413 as soon as the count passes the limit.
+refused with 413 as soon as the count passes the limit. Both checks apply only to the operations that take
+a JSON body (``json_routes``): any other method or path goes on to the router, which answers 405 (with
+``Allow``) or 404 -- an undeclared ``PUT /model`` is a wrong method, not a wrong content type.
 """
 
 from __future__ import annotations
@@ -33,12 +35,14 @@ async def _send_error(send: Send, status: int, code: str, message: str) -> None:
 
 
 class BodyLimitMiddleware:
-    def __init__(self, app: ASGIApp, max_body_bytes: int):
+    def __init__(self, app: ASGIApp, max_body_bytes: int, json_routes: frozenset[tuple[str, str]]):
         self.app = app
         self.limit = max_body_bytes
+        self.json_routes = json_routes          # (method, path) of the operations with a JSON body
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope["method"] not in BODY_METHODS:
+        if (scope["type"] != "http" or scope["method"] not in BODY_METHODS
+                or (scope["method"], scope["path"]) not in self.json_routes):
             await self.app(scope, receive, send)
             return
         headers = {k.lower(): v for k, v in scope["headers"]}

@@ -10,9 +10,11 @@ The limits come from ``service.core.config.Settings`` (environment variables), r
 
 from __future__ import annotations
 
+import re
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
 from core.scene import DT_S
 from service.core.config import get_settings
@@ -29,16 +31,37 @@ Size = Annotated[float, Field(gt=0.0, le=SIZE_BOUND_M, allow_inf_nan=False)]
 MapId = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\-]+$")]
 LightState = Literal["unknown", "off", "red", "yellow", "green"]
 AgentType = Literal["vehicle", "cyclist", "pedestrian"]
+STOP_LINE_KEY_PATTERN = r"^(0|[1-9][0-9]{0,14})$"           # JSON object keys are strings: decimal ids
+_STOP_LINE_KEY = re.compile(STOP_LINE_KEY_PATTERN)
+
+
+def _json_integer(v: Any) -> Any:
+    """JSON Schema's integer: 3 and 3.0 (a number with no fraction), never true or "3"."""
+    if isinstance(v, bool | str | bytes):
+        raise PydanticCustomError("int_type", "Input should be a valid integer")
+    return v
+
+
+# lax, so 3.0 is 3, as JSON Schema counts it (ids and counts never exceed 2**53, where floats are exact)
+JsonInt = Annotated[int, Strict(False), BeforeValidator(_json_integer)]
+StopLineId = Annotated[int, Strict(False), Field(ge=0, lt=10**15)]       # a JSON key: parsed from its string
+
+
+# Rules between fields that JSON Schema cannot state; their error types are named (not "value_error") so
+# the contract test can tell them from a disagreement between the schema and the validation.
+CROSS_FIELD_ERRORS = ("equal_lengths", "route_index_out_of_range", "unique_agent_ids")
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # strict: true is not a number and "1" is not an int (JSON Schema's types, exactly)
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 def _check_lengths(obj: Any, names: tuple[str, ...]) -> None:
     lengths = {n: len(getattr(obj, n)) for n in names if getattr(obj, n) is not None}
     if len(set(lengths.values())) > 1:
-        raise ValueError(f"arrays must have equal lengths, got {lengths}")
+        raise PydanticCustomError("equal_lengths", "arrays must have equal lengths, got {lengths}",
+                                  {"lengths": str(lengths)})
 
 
 class Track(_Strict):
@@ -58,13 +81,8 @@ class Track(_Strict):
 
 
 class History(Track):
-    """Oldest first, the current state last; the current state must be valid."""
-
-    @model_validator(mode="after")
-    def _current_valid(self) -> History:
-        if self.valid is not None and not self.valid[-1]:
-            raise ValueError("the last (current) state of a history must be valid")
-        return self
+    """Oldest first, the current state last; the current state must be valid (a request whose current
+    state is marked invalid is answered 422 ``invalid_request``: JSON Schema cannot say "the last item")."""
 
 
 class Future(Track):
@@ -85,7 +103,7 @@ class Ego(_Strict):
 
 
 class Agent(_Strict):
-    id: int = Field(ge=0, le=2**53, description="the client's id; reported back for collisions")
+    id: JsonInt = Field(ge=0, le=2**53, description="the client's id; reported back for collisions")
     type: AgentType = "vehicle"
     length_m: Size
     width_m: Size
@@ -93,39 +111,50 @@ class Agent(_Strict):
     future: Future | None = Field(None, description="known/predicted future; default: constant velocity")
 
 
-class Goal(_Strict):
-    """Either a point (x, y) or a lane id of the map."""
+class GoalPoint(_Strict):
+    """A goal point: it means the lane that contains it (where lanes overlap: the nearest centreline, or
+    the one whose direction is nearest ``heading`` when given); only a point in no lane is matched to the
+    nearest lane within 5 m. A goal behind the AV on its own lane is a route around the block."""
 
-    x: Coord | None = None
-    y: Coord | None = None
-    lane_id: int | None = Field(None, ge=0)
+    x: Coord = Field(description="m, map frame")
+    y: Coord = Field(description="m, map frame")
+    heading: Angle | None = Field(None, description="rad, CCW from +x: the direction to arrive in; chooses "
+                                                    "between lanes that overlap at the point (within 45 deg)")
 
-    @model_validator(mode="after")
-    def _one(self) -> Goal:
-        point = self.x is not None or self.y is not None
-        if point and (self.x is None or self.y is None):
-            raise ValueError("a goal point needs both x and y")
-        if point == (self.lane_id is not None):
-            raise ValueError("give exactly one of a goal point (x, y) or a goal lane_id")
-        return self
+
+class GoalLane(_Strict):
+    """A goal lane of the map: the route ends at its start."""
+
+    lane_id: JsonInt = Field(ge=0, le=2**53, description="a lane id of the map (GET /maps/{map_id})")
+
+
+def _exactly_one(schema: dict[str, Any]) -> None:
+    # GoalPoint and GoalLane forbid each other's fields, so exactly one of them matches: say so (oneOf)
+    schema["oneOf"] = schema.pop("anyOf")
+
+
+Goal = Annotated[GoalPoint | GoalLane, Field(description="exactly one of: a point (x, y[, heading]) or a lane_id",
+                                             json_schema_extra=_exactly_one)]
 
 
 class PlanOptions(_Strict):
-    num_samples: int = Field(32, ge=1, le=_S.max_samples, description="trajectories sampled from the policy")
+    num_samples: JsonInt = Field(32, ge=1, le=_S.max_samples, description="trajectories sampled from the policy")
     horizon_s: float = Field(6.0, gt=0.0, le=_S.max_horizon_s, allow_inf_nan=False,
                              description="seconds; rounded to whole 1/15 s steps")
-    seed: int = Field(0, ge=0, le=2**63 - 1, description="sampling noise seed: same seed, same candidates")
-    route_index: int = Field(0, ge=0, lt=_S.max_alternatives, description="which route (0: the best)")
-    alternatives: int = Field(1, ge=1, le=_S.max_alternatives,
+    seed: JsonInt = Field(0, ge=0, le=2**53, description="sampling noise seed: same seed, same candidates")
+    route_index: JsonInt = Field(0, ge=0, lt=_S.max_alternatives, description="which route (0: the best)")
+    alternatives: JsonInt = Field(1, ge=1, le=_S.max_alternatives,
                               description="routes to look for, the best included (1: the best only; each "
                                           "alternative costs a penalty search of the lane graph, ~10-50 ms)")
-    return_candidates: Literal["all", "valid", "selected"] | Annotated[int, Field(ge=1, le=_S.max_samples + 1)] = (
+    return_candidates: Literal["all", "valid", "selected"] | Annotated[
+        int, Field(ge=1, le=_S.max_samples + 1), Strict(False), BeforeValidator(_json_integer)] = (
         Field("all", description="'all', 'valid', 'selected' or the top-k by rank"))
 
     @model_validator(mode="after")
     def _route_index(self) -> PlanOptions:
         if self.route_index >= self.alternatives:
-            raise ValueError(f"route_index {self.route_index} needs alternatives > {self.route_index}")
+            raise PydanticCustomError("route_index_out_of_range", "route_index {i} needs alternatives > {i}",
+                                      {"i": self.route_index})
         return self
 
     @property
@@ -133,22 +162,49 @@ class PlanOptions(_Strict):
         return max(1, round(self.horizon_s / DT_S))
 
 
+# A real place on carla_Town03 (README: planner route ... --start=-76.3,-169.5,1.86 --goal 86.1,164.8): the
+# OpenAPI examples, which /docs shows and the contract test's fuzzer sends first.
+EXAMPLE_START: dict[str, Any] = {"x": -76.3, "y": -169.5, "heading": 1.86}
+EXAMPLE_GOAL: dict[str, Any] = {"x": 86.1, "y": 164.8}
+PLAN_EXAMPLE: dict[str, Any] = {"map_id": "carla_Town03",
+                "ego": {"length_m": 4.5, "width_m": 2.0,
+                        "history": {"x": [EXAMPLE_START["x"]], "y": [EXAMPLE_START["y"]],
+                                    "heading": [EXAMPLE_START["heading"]], "speed_mps": [5.0]}},
+                "goal": EXAMPLE_GOAL, "options": {"num_samples": 4, "horizon_s": 2.0}}
+ROUTE_EXAMPLE: dict[str, Any] = {"map_id": "carla_Town03", "start": EXAMPLE_START, "goal": EXAMPLE_GOAL,
+                                 "alternatives": 3}
+
+
 class PlanRequest(_Strict):
+    model_config = ConfigDict(json_schema_extra={"examples": [PLAN_EXAMPLE]})
+
     map_id: MapId
     ego: Ego
     agents: list[Agent] = Field(default_factory=list, max_length=_S.max_agents)
-    traffic_lights: dict[int, LightState] = Field(default_factory=dict, max_length=1024,
-                                                  description="stop-line id of the map -> state")
+    traffic_lights: dict[StopLineId, LightState] = Field(
+        default_factory=dict, max_length=1024, description="stop-line id of the map -> state",
+        json_schema_extra={"propertyNames": {"pattern": STOP_LINE_KEY_PATTERN}})
     goal: Goal
     options: PlanOptions = Field(default_factory=PlanOptions)
     meta: dict[str, str | int | float | bool | None] | None = Field(
         None, max_length=32, description="client metadata, echoed back in the response")
 
+    @field_validator("traffic_lights", mode="before")
+    @classmethod
+    def _decimal_keys(cls, v: Any) -> Any:
+        # the schema's propertyNames: "01", " 1" or "1_0" would parse as ints, but are not ids as written
+        if isinstance(v, dict):
+            bad = [k for k in v if isinstance(k, str) and not _STOP_LINE_KEY.fullmatch(k)]
+            if bad:
+                raise ValueError(f"stop-line ids must be decimal integers without sign or leading zeros, "
+                                 f"got {bad[:3]!r}")
+        return v
+
     @model_validator(mode="after")
     def _unique_ids(self) -> PlanRequest:
         ids = [a.id for a in self.agents]
         if len(set(ids)) != len(ids):
-            raise ValueError("agent ids must be unique")
+            raise PydanticCustomError("unique_agent_ids", "agent ids must be unique")
         return self
 
 
@@ -159,14 +215,26 @@ class Pose(_Strict):
 
 
 class RouteRequest(_Strict):
+    model_config = ConfigDict(json_schema_extra={"examples": [ROUTE_EXAMPLE]})
+
     map_id: MapId
     start: Pose
     goal: Goal
-    alternatives: int = Field(3, ge=1, le=_S.max_alternatives)
+    alternatives: JsonInt = Field(3, ge=1, le=_S.max_alternatives)
 
 
 # ---------------------------------------------------------------------------------------------- responses
+class GoalMatchOut(BaseModel):
+    lane_id: int = Field(description="the lane the goal was matched to (the route's last lane)")
+    s_m: float = Field(description="the goal's arc position along that lane's centreline, m from its start")
+    match: Literal["contains", "nearest", "lane_id"] = Field(
+        description="contains: the point lies in the lane; nearest: it lies in no lane and this one is the "
+                    "nearest within 5 m; lane_id: the goal was given as a lane")
+    distance_m: float = Field(description="from the point to the lane's outline (0 when inside)")
+
+
 class RouteOut(BaseModel):
+    goal: GoalMatchOut | None = Field(None, description="how the goal was matched")
     lane_ids: list[int]
     road_lane_ids: list[int]
     polyline: list[tuple[float, float]]

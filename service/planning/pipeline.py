@@ -23,7 +23,7 @@ from core.maps.types import RoadMap
 from core.metrics.lane_query import FastLaneQuery
 from core.routing import LaneGraph, Route, Router
 from core.scene import DT_S
-from service.api.schemas import Goal, PlanRequest
+from service.api.schemas import Goal, GoalLane, PlanRequest
 from service.planning import fallback as fallback_mod
 from service.planning import rank as rank_mod
 from service.planning.scene import agent_boxes, agent_futures, light_one_hot, model_futures, scene_arrays
@@ -79,9 +79,10 @@ class Timer:
 
 def routes_for(router: Router, pose: tuple[float, float, float], goal: Goal, alternatives: int) -> list[Route]:
     """The best route and up to ``alternatives - 1`` alternatives from the pose to the goal."""
-    if goal.lane_id is not None:
+    if isinstance(goal, GoalLane):
         return router.routes(pose, goal_lane=int(goal.lane_id), alternatives=alternatives)
-    return router.routes(pose, goal=(float(goal.x), float(goal.y)), alternatives=alternatives)  # type: ignore[arg-type]
+    return router.routes(pose, goal=(float(goal.x), float(goal.y)), alternatives=alternatives,
+                         goal_heading=None if goal.heading is None else float(goal.heading))
 
 
 def route_dict(route: Route) -> dict:
@@ -126,6 +127,14 @@ def _candidate_dicts(poses: np.ndarray, ver: Verification, log_prob_sum: np.ndar
     return out
 
 
+def _check_current_states(req: PlanRequest) -> None:
+    """The current (last) state of every history must be valid: it is where the AV and each agent are."""
+    tracks = [("ego.history", req.ego.history)] + [(f"agents.{i}.history", a.history) for i, a in enumerate(req.agents)]
+    for where, track in tracks:
+        if track.valid is not None and not track.valid[-1]:
+            raise PlanRequestError(f"{where}.valid: the last (current) state of a history must be valid")
+
+
 def plan(req: PlanRequest, bundle: MapBundle, runtime: Any) -> dict:
     """Answer one /plan request (the body of ``PlanResponse``)."""
     timer = Timer()
@@ -138,6 +147,7 @@ def plan(req: PlanRequest, bundle: MapBundle, runtime: Any) -> dict:
     if opts.num_samples > runtime.max_samples:
         raise PlanRequestError(f"num_samples {opts.num_samples} exceeds the model's {runtime.max_samples}")
 
+    _check_current_states(req)
     with timer.stage("scene"):
         scene = scene_arrays(req)
         cur = scene.ego_hist[-1]

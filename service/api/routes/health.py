@@ -2,21 +2,41 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel
 
 from service.api.deps import State
 from service.api.errors import error_response
+from service.api.responses import NOT_READY
 
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz")
+class Alive(BaseModel):
+    status: Literal["alive"]
+
+
+class ModelId(BaseModel):
+    name: str
+    version: str
+    sha256: str
+
+
+class Ready(BaseModel):
+    status: Literal["ready"]
+    maps: list[str]
+    model: ModelId
+
+
+@router.get("/healthz", response_model=Alive)
 def healthz() -> dict:
     return {"status": "alive"}
 
 
-@router.get("/readyz")
+@router.get("/readyz", response_model=Ready, responses=NOT_READY)
 def readyz(state: State) -> JSONResponse:
     if not state.ready:
         return error_response(503, "not_ready", f"not ready: {state.status}")

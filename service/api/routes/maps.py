@@ -1,20 +1,43 @@
 """GET /maps, GET /maps/{map_id}: what is served, and one map's lanes as GeoJSON.
 
 GeoJSON coordinates are the map's local right-handed frame in metres (not WGS84 longitude/latitude).
+``GET /maps`` links each listed ``map_id`` to ``GET /maps/{map_id}`` (an OpenAPI link), so clients and
+stateful fuzzers can walk from the list to a map.
 """
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Path, Query
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel, Field
 
 from service.api.deps import ReadyState, map_bundle
-from service.api.routes.plan import ERRORS
+from service.api.responses import READ
+from service.api.schemas import ErrorResponse, MapId
 
 router = APIRouter(tags=["maps"])
+
+
+class MapSummary(BaseModel):
+    map_id: str
+    num_lanes: int
+    total_lane_length_m: float
+    extent_m: list[float] = Field(description="[x_min, y_min, x_max, y_max], m")
+    stop_lines: dict[str, int] = Field(description="stop lines per kind")
+    traffic_light_ids: list[int]
+    num_waypoints: int
+    frame: str
+
+
+class MapList(BaseModel):
+    maps: list[MapSummary]
+
+
+class MapDetail(MapSummary):
+    geojson: dict[str, Any] = Field(description="a GeoJSON FeatureCollection in the map frame (metres)")
 
 
 def summary(bundle) -> dict:
@@ -32,13 +55,20 @@ def _coords(a: np.ndarray) -> list:
     return np.round(a, 3).tolist()
 
 
-@router.get("/maps", responses=ERRORS)
+MAP_LINK = {"GetMap": {"operationId": "get_map", "parameters": {"map_id": "$response.body#/maps/0/map_id"},
+                       "description": "the first listed map (any listed map_id works)"}}
+
+
+@router.get("/maps", operation_id="list_maps", response_model=MapList,
+            responses={**READ, 200: {"description": "the maps served", "links": MAP_LINK}})
 def list_maps(state: ReadyState) -> JSONResponse:
     return JSONResponse({"maps": [summary(b) for _, b in sorted(state.maps.items())]})
 
 
-@router.get("/maps/{map_id}", responses=ERRORS)
-def get_map(map_id: str, state: ReadyState,
+@router.get("/maps/{map_id}", operation_id="get_map", response_model=MapDetail,
+            responses={**READ, 404: {"model": ErrorResponse, "description": "unknown map"},
+                       422: {"model": ErrorResponse, "description": "invalid map_id or geometry"}})
+def get_map(state: ReadyState, map_id: Annotated[MapId, Path(description="a map_id listed by GET /maps")],
             geometry: Literal["centerlines", "outlines", "both"] = Query("centerlines")) -> JSONResponse:
     """Summary plus a GeoJSON FeatureCollection: lane centerlines (LineString, in the direction of travel)
     and/or lane outlines (Polygon), and stop lines (Point)."""

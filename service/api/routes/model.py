@@ -6,11 +6,11 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 
 from service.api.deps import ReadyState
-from service.api.routes.plan import ERRORS
+from service.api.responses import READ
 
 router = APIRouter(tags=["model"])
 
 
-@router.get("/model", responses=ERRORS)
+@router.get("/model", responses=READ)
 def get_model(state: ReadyState) -> JSONResponse:
     return JSONResponse(state.runtime.manifest)

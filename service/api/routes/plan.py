@@ -6,19 +6,13 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 
 from service.api.deps import ReadyState, map_bundle
-from service.api.schemas import ErrorResponse, PlanRequest, PlanResponse
+from service.api.responses import BODY
+from service.api.schemas import PlanRequest, PlanResponse
 from service.planning.pipeline import plan
 
 router = APIRouter(tags=["planning"])
 
-ERRORS: dict[int | str, dict] = {
-    400: {"model": ErrorResponse, "description": "malformed JSON"},
-    404: {"model": ErrorResponse, "description": "unknown map"},
-    413: {"model": ErrorResponse, "description": "body over the limit"},
-    415: {"model": ErrorResponse, "description": "not application/json"},
-    422: {"model": ErrorResponse, "description": "invalid request, pose off the map, goal unreachable"},
-    503: {"model": ErrorResponse, "description": "still loading"},
-}
+ERRORS = BODY        # kept under its old name for the other routes
 
 
 @router.post("/plan", response_model=PlanResponse, responses=ERRORS)

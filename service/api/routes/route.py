@@ -7,7 +7,7 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 
 from service.api.deps import ReadyState, map_bundle
-from service.api.routes.plan import ERRORS
+from service.api.responses import BODY
 from service.api.schemas import RouteOut, RouteRequest
 from service.planning.pipeline import Timer, route_dict, routes_for
 
@@ -20,7 +20,7 @@ class RouteResponse(BaseModel):
     timing_ms: dict[str, float]
 
 
-@router.post("/route", response_model=RouteResponse, responses=ERRORS)
+@router.post("/route", response_model=RouteResponse, responses=BODY)
 def route_endpoint(req: RouteRequest, state: ReadyState) -> JSONResponse:
     """Lowest-ETA route from a pose to a goal point or lane, then up to ``alternatives - 1`` others."""
     bundle = map_bundle(state, req.map_id)
