@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cli import serve as cli_serve
 from core.errors import NoRouteError, PlannerError
 
 EXIT_OK = 0
@@ -659,6 +660,10 @@ COMMANDS: tuple[Command, ...] = (
             _configure_loadtest, _run_loadtest),
     Command(("export",), "export a trained run to ONNX (model.onnx + manifest.json) for the service",
             _configure_export, _run_export),
+    Command(("serve",), "serve the planning API (uvicorn service.main:app; options override PLANNER_* variables)",
+            cli_serve.configure_serve, cli_serve.run_serve),
+    Command(("api-key",), "make an API key and its hashed PLANNER_API_KEYS entry",
+            cli_serve.configure_api_key, cli_serve.run_api_key),
 )
 GROUP_HELP = {"maps": "fetch and inspect the HD maps"}
 

@@ -25,27 +25,21 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 
 from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
 from fastapi.routing import APIRoute
 
 from core.errors import MapLoadError, PlannerError
 from service.api import errors
+from service.api.access import OPEN_PATHS, AccessControlMiddleware
 from service.api.deps import AppState
-from service.api.middleware import BodyLimitMiddleware, MetricsMiddleware
+from service.api.middleware import BodyLimitMiddleware, MetricsMiddleware, RequestContextMiddleware
 from service.api.routes import health, maps, metrics, model, plan, route
 from service.core.config import Settings, get_settings
+from service.core.logging import configure_logging
 from service.core.metrics import Metrics
 
 log = logging.getLogger("service")
 EXIT_REFUSED = 3
-
-
-def _configure_logging() -> None:
-    if not log.handlers:
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-        log.addHandler(handler)
-        log.setLevel(logging.INFO)
-        log.propagate = False
 
 
 def load_model(settings: Settings):
@@ -155,8 +149,8 @@ async def lifespan(app: FastAPI):
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The ASGI app (cheap: nothing is loaded until the lifespan runs)."""
-    _configure_logging()
     settings = settings or get_settings()
+    configure_logging(settings.log_format)
     app = FastAPI(title="MGAIL planning service", version="0.1.0", lifespan=lifespan,
                   description="Route -> sample the MGAIL policy in closed loop -> verify -> rank. Coordinates: "
                               "the map's right-handed frame (metres, radians); states 1/15 s apart.")
@@ -170,10 +164,40 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     known_paths = frozenset(getattr(x, "path", "") for r in routers for x in r.routes)
     json_routes = frozenset((m, x.path) for r in routers for x in r.routes
                             if isinstance(x, APIRoute) and x.body_field is not None for m in (x.methods or ()))
-    # add_middleware wraps: the last added runs first. Metrics see every request, 413/415 included.
+    # add_middleware wraps: the last added runs first. Outermost: the request id and access log, then
+    # metrics (they see every request, 401/413/415/429 included), CORS (so error answers carry its headers
+    # too), access control, the body limit.
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes, json_routes=json_routes)
+    app.add_middleware(AccessControlMiddleware, keys=settings.api_keys, quota_rps=settings.quota_rps,
+                       quota_burst=settings.quota_burst)
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=list(settings.cors_origins), allow_methods=["GET", "POST"],
+                           allow_headers=["Content-Type", "Authorization", "X-API-Key", "X-Request-ID"],
+                           expose_headers=["X-Request-ID", "Retry-After"], max_age=600)
     app.add_middleware(MetricsMiddleware, metrics=state.metrics, known_paths=known_paths)
+    app.add_middleware(RequestContextMiddleware, enabled=settings.access_log)
+    if settings.api_keys:
+        _document_keys(app)
     return app
+
+
+def _document_keys(app: FastAPI) -> None:
+    """With keys on, the OpenAPI document says so: two ways to send one, required except on open paths."""
+    build = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            schema = build()
+            schema.setdefault("components", {})["securitySchemes"] = {
+                "ApiKey": {"type": "apiKey", "in": "header", "name": "X-API-Key"},
+                "Bearer": {"type": "http", "scheme": "bearer"}}
+            for path, ops in schema["paths"].items():
+                for op in ops.values():
+                    op["security"] = [] if path in OPEN_PATHS else [{"ApiKey": []}, {"Bearer": []}]
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 app = create_app()

@@ -347,3 +347,33 @@ def test_no_route_exits_3_real_dead_end(real_maps):
     map_id, start, goal = _unreachable_request()
     proc = planner("route", "--map", map_id, "--start", csv(start), "--goal", csv(goal))
     assert_user_error(proc, 3, f"error: no route on {map_id}")
+
+
+# ---------------------------------------------------------------------------------------------- serve, api-key
+def test_serve_check_applies_options_over_variables_and_refuses_bad_settings():
+    proc = planner("serve", "--check", "--port", "8123", "--model", "models/default", "--maps", "carla_Town03",
+                   "--log-format", "text")
+    assert proc.returncode == 0, proc.stderr
+    lines = set(proc.stdout.splitlines())
+    assert {"PLANNER_PORT=8123", "PLANNER_MODEL_DIR=models/default", "PLANNER_LOG_FORMAT=text",
+            "PLANNER_HOST=127.0.0.1"} <= lines
+    assert_user_error(planner("serve", "--check", "--port", "0"), 2, "PLANNER_PORT")
+    assert_user_error(planner("serve", "--check", "--maps", "carla_Town99"), 2, "PLANNER_MAPS", "unknown map")
+
+
+def test_api_key_makes_a_key_and_its_hashed_entry():
+    import hashlib
+
+    proc = planner("api-key", "--name", "team-a", "--quota", "5:10")
+    assert proc.returncode == 0, proc.stderr
+    key = proc.stdout.splitlines()[0].rsplit(" ", 1)[1]
+    entry = proc.stdout.splitlines()[1].rsplit(" ", 1)[1]
+    assert entry == f"team-a:{hashlib.sha256(key.encode()).hexdigest()}:5:10" and len(key) >= 40
+    # the entry is what the service accepts; the key itself is refused, and never echoed back
+    env = {**os.environ, "PLANNER_API_KEYS": entry}
+    ok = subprocess.run([*CLI, "serve", "--check"], capture_output=True, text=True, cwd=REPO, env=env)
+    assert ok.returncode == 0 and "PLANNER_API_KEYS=['team-a']" in ok.stdout, ok.stderr
+    env["PLANNER_API_KEYS"] = f"team-a:{key}"
+    bad = subprocess.run([*CLI, "serve", "--check"], capture_output=True, text=True, cwd=REPO, env=env)
+    assert_user_error(bad, 2, "PLANNER_API_KEYS", "sha256")
+    assert key not in bad.stderr + bad.stdout

@@ -37,7 +37,10 @@ def free_port() -> int:
 class Server:
     """A real ``uvicorn service.main:app`` subprocess on a free port; output goes to a temp file."""
 
-    def __init__(self, env: dict[str, str] | None = None, maps: str | None = "carla_Town03"):
+    def __init__(self, env: dict[str, str] | None = None, maps: str | None = "carla_Town03",
+                 argv: list[str] | None = None):
+        """``argv``: the command after ``python -m`` (default ``uvicorn service.main:app``); ``{port}`` in it
+        is replaced by the free port."""
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.log = tempfile.NamedTemporaryFile("w+", suffix=".log", delete=False)
@@ -45,8 +48,9 @@ class Server:
         if maps is not None:                      # None: the service's default (every fetched town)
             full_env["PLANNER_MAPS"] = maps
         full_env.update({"PLANNER_ONNX_THREADS": "1", **(env or {})})
-        self.proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "service.main:app", "--host", "127.0.0.1",
-                                      "--port", str(self.port), "--log-level", "warning"],
+        argv = argv or ["uvicorn", "service.main:app", "--host", "127.0.0.1", "--port", "{port}",
+                        "--log-level", "warning"]
+        self.proc = subprocess.Popen([sys.executable, "-m", *(a.replace("{port}", str(self.port)) for a in argv)],
                                      cwd=ROOT, env=full_env, stdout=self.log, stderr=subprocess.STDOUT)
         self.ready_statuses: list[int] = []
 

@@ -10,10 +10,15 @@ a JSON body (``json_routes``): any other method or path goes on to the router, w
 from __future__ import annotations
 
 import json
+import logging
+import re
 import time
+import uuid
 
 from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.core.logging import request_id_var
 
 BODY_METHODS = frozenset({"POST", "PUT", "PATCH"})
 
@@ -119,3 +124,54 @@ class MetricsMiddleware:
             method = scope["method"]
             self.metrics.requests.labels(endpoint, method, str(status)).inc()
             self.metrics.latency.labels(endpoint, method).observe(time.perf_counter() - t0)
+
+
+REQUEST_ID_HEADER = b"x-request-id"
+_REQUEST_ID_OK = re.compile(rb"^[A-Za-z0-9._:\-]{1,128}$")
+access_log = logging.getLogger("service.access")
+
+
+class RequestContextMiddleware:
+    """The outermost layer: a request id (the client's ``X-Request-ID`` if it is 1-128 characters of
+    ``[A-Za-z0-9._:-]``, else a new one) in the context of everything the request runs, in the response's
+    ``X-Request-ID`` header, and one access-log line per request: method, path, route, status, latency,
+    client, API-key name and, for plans, the model, fallback and number of valid candidates (which the
+    route puts in ``scope["state"]["access"]``)."""
+
+    def __init__(self, app: ASGIApp, enabled: bool = True):
+        self.app = app
+        self.enabled = enabled
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        given = dict(scope["headers"]).get(REQUEST_ID_HEADER)
+        rid = given.decode() if given and _REQUEST_ID_OK.match(given) else uuid.uuid4().hex
+        scope.setdefault("state", {})["request_id"] = rid
+        token = request_id_var.set(rid)
+        t0 = time.perf_counter()
+        status = 500
+
+        async def with_id(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = int(message["status"])
+                headers = [(k, v) for k, v in message.get("headers", []) if k.lower() != REQUEST_ID_HEADER]
+                message = {**message, "headers": [*headers, (REQUEST_ID_HEADER, rid.encode())]}
+            await send(message)
+
+        try:
+            await self.app(scope, receive, with_id)
+        finally:
+            if self.enabled:
+                state = scope.get("state", {})
+                route = scope.get("route")
+                client = scope.get("client")
+                fields = {"method": scope["method"], "path": scope["path"],
+                          "route": getattr(route, "path", None), "status": status,
+                          "latency_ms": round(1e3 * (time.perf_counter() - t0), 3),
+                          "client": client[0] if client else None, "key": state.get("api_key"),
+                          **state.get("access", {})}
+                access_log.info("%s %s %d", scope["method"], scope["path"], status, extra={"fields": fields})
+            request_id_var.reset(token)

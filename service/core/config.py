@@ -4,6 +4,9 @@
     PLANNER_MAP_CACHE=/tmp/mapcache  PLANNER_MAPS=carla_Town03,carla_Town01   (default: every fetched town)
     PLANNER_MAX_BODY_BYTES  PLANNER_MAX_AGENTS  PLANNER_MAX_HISTORY_STEPS  PLANNER_MAX_SAMPLES
     PLANNER_MAX_HORIZON_S  PLANNER_ONNX_THREADS  PLANNER_MAX_CONCURRENT_PLANS  PLANNER_WORKERS
+    PLANNER_API_KEYS=team-a:<sha256 hex of the key>[:RPS:BURST],...   (off when unset; `planner api-key`)
+    PLANNER_QUOTA_RPS=5 PLANNER_QUOTA_BURST=10   (per key; per client address without keys; off when unset)
+    PLANNER_CORS_ORIGINS=http://localhost:5173,...   PLANNER_LOG_FORMAT=json|text  PLANNER_ACCESS_LOG=true
 
 The limits become schema bounds of the HTTP API (``service.api.schemas`` reads them once at import), so
 clients see them in the OpenAPI document. ``PLANNER_MAP_CACHE`` is the same variable ``core.maps.fetch``
@@ -13,8 +16,10 @@ reads. A bad value is a clear error naming the variable, never a silent default.
 from __future__ import annotations
 
 import functools
+import re
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -23,10 +28,44 @@ from core.maps.fetch import TOWNS
 from core.scene import DT_S
 
 MAX_BODY_BYTES_CEILING = 64 * 1024 * 1024     # beyond this a single planning request is a mistake or an attack
+_KEY_NAME = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+_SHA256_HEX = re.compile(r"^[0-9a-f]{64}$")
+
+
+@dataclass(frozen=True)
+class ApiKey:
+    """One client of the service: a name (in logs and metrics), the sha256 of its key (the key itself is
+    never stored), and optionally its own quota (requests per second, burst)."""
+
+    name: str
+    sha256: str
+    quota_rps: float | None = None
+    quota_burst: int | None = None
+
+
+def parse_api_key(entry: str) -> ApiKey:
+    """``NAME:SHA256HEX`` or ``NAME:SHA256HEX:RPS:BURST``."""
+    parts = entry.strip().split(":")
+    if len(parts) not in (2, 4) or not _KEY_NAME.match(parts[0]):
+        raise ValueError(f"PLANNER_API_KEYS entries are NAME:SHA256HEX[:RPS:BURST], got {parts[0]!r}...")
+    name, digest = parts[0], parts[1].lower()
+    if not _SHA256_HEX.match(digest):
+        raise ValueError(f"PLANNER_API_KEYS entry {name!r}: the second field must be the key's sha256 as 64 hex "
+                         f"digits (`planner api-key --name {name}` makes a key and its entry), never the key")
+    if len(parts) == 2:
+        return ApiKey(name, digest)
+    try:
+        rps, burst = float(parts[2]), int(parts[3])
+    except ValueError:
+        raise ValueError(f"PLANNER_API_KEYS entry {name!r}: RPS and BURST must be numbers") from None
+    if not (0 < rps <= 1e6) or not (1 <= burst <= 10**6):
+        raise ValueError(f"PLANNER_API_KEYS entry {name!r}: need 0 < RPS <= 1e6 and 1 <= BURST <= 1e6")
+    return ApiKey(name, digest, rps, burst)
 
 
 class Settings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="PLANNER_", extra="ignore", frozen=True)
+    # hide_input_in_errors: a mistaken PLANNER_API_KEYS must not print a key into the logs
+    model_config = SettingsConfigDict(env_prefix="PLANNER_", extra="ignore", frozen=True, hide_input_in_errors=True)
 
     host: str = Field("127.0.0.1", description="bind address (127.0.0.1: local only; the container sets 0.0.0.0)")
     port: int = Field(8000, ge=1, le=65535)
@@ -47,6 +86,38 @@ class Settings(BaseSettings):
     onnx_threads: int = Field(1, ge=1, le=64)
     rollout_splits: int = Field(2, ge=1, le=16, description="a plan's samples run in this many groups side by side")
     max_concurrent_plans: int = Field(2, ge=1, le=64, description="plans computed at once; more requests queue")
+    api_keys: Annotated[tuple[ApiKey, ...], NoDecode] = Field(
+        (), description="clients allowed in: NAME:SHA256HEX[:RPS:BURST], comma-separated; empty: no access control")
+    quota_rps: float | None = Field(None, gt=0, le=1e6, description="token-bucket refill per key (per client "
+                                                                     "address without keys), requests/s")
+    quota_burst: int = Field(10, ge=1, le=10**6, description="token-bucket size: requests allowed at once")
+    cors_origins: Annotated[tuple[str, ...], NoDecode] = Field(
+        (), description="browser origins allowed to call the API (CORS), comma-separated; '*' for any")
+    log_format: Literal["json", "text"] = Field("json", description="log lines as JSON objects or plain text")
+    access_log: bool = Field(True, description="one log line per request (method, path, status, latency, ...)")
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _parse_keys(cls, v):
+        if isinstance(v, str):
+            v = [e for e in v.split(",") if e.strip()]
+        keys = tuple(k if isinstance(k, ApiKey) else parse_api_key(str(k)) for k in v)
+        names = [k.name for k in keys]
+        if len(set(names)) != len(names):
+            raise ValueError("PLANNER_API_KEYS names must be unique")
+        if len({k.sha256 for k in keys}) != len(keys):
+            raise ValueError("PLANNER_API_KEYS: two names share one key")
+        return keys
+
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _split_origins(cls, v):
+        if isinstance(v, str):
+            v = [o.strip() for o in v.split(",") if o.strip()]
+        for o in v:
+            if o != "*" and not re.match(r"^https?://[^/\s]+$", o):
+                raise ValueError(f"PLANNER_CORS_ORIGINS: {o!r} is not an origin like https://host[:port] (no path)")
+        return tuple(v)
 
     @field_validator("maps", mode="before")
     @classmethod

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 
 from service.api.deps import ReadyState, map_bundle
@@ -16,7 +16,7 @@ ERRORS = BODY        # kept under its old name for the other routes
 
 
 @router.post("/plan", response_model=PlanResponse, responses=ERRORS)
-def plan_endpoint(req: PlanRequest, state: ReadyState) -> JSONResponse:
+def plan_endpoint(req: PlanRequest, state: ReadyState, request: Request) -> JSONResponse:
     """Plan for the AV: candidates (best first), their checks, the selected plan. Coordinates: the map's
     right-handed frame, metres, radians; states 1/15 s apart."""
     bundle = map_bundle(state, req.map_id)
@@ -24,4 +24,6 @@ def plan_endpoint(req: PlanRequest, state: ReadyState) -> JSONResponse:
     with state.plan_slots:
         body = plan(req, bundle, state.runtime)
     state.metrics.observe_plan(body)
+    request.state.access = {"model": body["model"]["version"], "fallback": body["fallback"],
+                            "num_valid": body["num_valid"], "num_samples": body["num_samples"]}
     return JSONResponse(body)      # already plain JSON types; skips re-validating ~15k numbers
