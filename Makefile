@@ -23,11 +23,11 @@ $(SERVE_STAMP): pyproject.toml
 	touch $@
 
 # The planning service on 127.0.0.1:8000 (models/default, every fetched town; settings: PLANNER_* env vars,
-# see service/core/config.py). Try it: curl -s -X POST localhost:8000/plan -H 'Content-Type: application/json'
+# see service/core/config.py; `planner serve` = uvicorn service.main:app with those settings). Try it: curl -s -X POST localhost:8000/plan -H 'Content-Type: application/json'
 # --data @examples/plan_request.json
 run: $(SERVE_STAMP)
 	$(BIN)/planner maps fetch
-	$(BIN)/uvicorn service.main:app --host 127.0.0.1 --port 8000
+	$(BIN)/planner serve --host 127.0.0.1 --port 8000
 
 test: venv
 	$(BIN)/planner maps fetch

@@ -68,4 +68,4 @@ EXPOSE 8000
 # 503 (still loading) and connection errors raise, so the check fails until the model and maps are loaded.
 HEALTHCHECK --interval=15s --timeout=5s --start-period=180s --retries=3 \
     CMD ["python3", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:' + os.environ.get('PLANNER_PORT', '8000') + '/readyz', timeout=4)"]
-CMD ["sh", "-c", "exec uvicorn service.main:app --host 0.0.0.0 --port \"${PLANNER_PORT:-8000}\""]
+CMD ["sh", "-c", "exec uvicorn service.main:app --host 0.0.0.0 --port \"${PLANNER_PORT:-8000}\" --no-access-log"]

@@ -24,14 +24,19 @@ import pytest
 
 from tests.test_service import ROOT, TEST_LIMITS, Server
 
-pytestmark = [pytest.mark.maps, pytest.mark.slow]
+pytestmark = [pytest.mark.maps, pytest.mark.slow, pytest.mark.timeout(1800)]
 
 CONTRACT_EXAMPLES = int(os.environ.get("PLANNER_CONTRACT_EXAMPLES", "100"))
+CONTRACT_AUTH_EXAMPLES = 10
 CONFIG = ROOT / "tests" / "contract" / "schemathesis.toml"
+# Small plans: the fuzzer sends hundreds of schema-valid bodies, and a 64-sample, 9 s rollout costs ~0.5 s of
+# CPU each; the contract (its structure, types and every bound) is the same at any limits.
+CONTRACT_LIMITS = {**TEST_LIMITS, "PLANNER_MAX_SAMPLES": "8", "PLANNER_MAX_HORIZON_S": "2",
+                   "PLANNER_MAX_AGENTS": "8"}
 
 
 def run_schemathesis(url: str, tmp: Path, *extra: str, max_examples: int = CONTRACT_EXAMPLES,
-                     timeout_s: float = 1500) -> tuple[dict, str]:
+                     timeout_s: float = 1700) -> tuple[dict, str]:
     """(the JSON run report, the console output) of one schemathesis run."""
     exe = Path(sys.executable).with_name("schemathesis")
     report = tmp / "report.json"
@@ -39,14 +44,15 @@ def run_schemathesis(url: str, tmp: Path, *extra: str, max_examples: int = CONTR
            "--phases", "examples,coverage,fuzzing,stateful", "--max-examples", str(max_examples), "--seed", "1",
            "--workers", "1", "--request-timeout", "60", "--report", "json", "--report-json-path", str(report),
            *extra]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s,
+    # cwd: schemathesis keeps its cache in the working directory
+    proc = subprocess.run(cmd, cwd=tmp, capture_output=True, text=True, timeout=timeout_s,
                           env={**os.environ, "PYTHONPATH": str(ROOT)})
     out = proc.stdout + proc.stderr
     assert report.exists(), f"schemathesis wrote no report (exit {proc.returncode}):\n{out[-4000:]}"
     return json.loads(report.read_text()), out
 
 
-def assert_clean(report: dict, out: str) -> None:
+def assert_clean(report: dict, out: str, examples: int = CONTRACT_EXAMPLES) -> None:
     """0 failures, 0 errors, every phase run and passed, every operation tested."""
     tail = out[out.rfind("SUMMARY"):] if "SUMMARY" in out else out[-3000:]
     assert report["complete"] and report["exit_code"] == 0, tail
@@ -55,15 +61,35 @@ def assert_clean(report: dict, out: str) -> None:
         ("examples", "coverage", "fuzzing", "stateful"), "success"), report["phases"]
     ops = report["operations"]
     assert ops["tested"] == ops["selected"] == ops["total"] and ops["errored"] == 0, ops
-    assert report["test_cases"]["generated"] >= CONTRACT_EXAMPLES * ops["total"], report["test_cases"]
+    assert report["test_cases"]["generated"] >= examples * ops["total"], report["test_cases"]
 
 
 def test_schemathesis_all_checks_zero_failures(tmp_path):
-    srv = Server(TEST_LIMITS, maps="carla_Town03")
+    srv = Server(CONTRACT_LIMITS, maps="carla_Town03")
     try:
         srv.wait_ready()
         report, out = run_schemathesis(srv.url, tmp_path)
         assert_clean(report, out)
+        assert "Traceback" not in srv.output(), srv.output()[-3000:]
+    finally:
+        srv.stop()
+
+
+def test_schemathesis_with_access_control_on(tmp_path):
+    """Keys on: the contract documents them (securitySchemes), ``ignored_auth`` re-sends requests without
+    the key and expects 401, and 401/403 are documented wherever they are answered. Fewer examples: the
+    operations and their bodies are those of the run above."""
+    import uuid
+
+    from service.api.access import hash_key
+
+    key = uuid.uuid4().hex
+    srv = Server({**CONTRACT_LIMITS, "PLANNER_API_KEYS": f"ci:{hash_key(key)}"}, maps="carla_Town03")
+    try:
+        srv.wait_ready()
+        report, out = run_schemathesis(srv.url, tmp_path, "--header", f"X-API-Key: {key}",
+                                       max_examples=CONTRACT_AUTH_EXAMPLES)
+        assert_clean(report, out, CONTRACT_AUTH_EXAMPLES)
         assert "Traceback" not in srv.output(), srv.output()[-3000:]
     finally:
         srv.stop()

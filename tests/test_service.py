@@ -58,7 +58,8 @@ class Server:
         self.log.flush()
         return Path(self.log.name).read_text()
 
-    def wait_ready(self, timeout_s: float = 180.0) -> None:
+    def wait_ready(self, timeout_s: float = 600.0) -> None:
+        # ~25 s on a quiet 2-core machine; minutes when other jobs hold the cores
         """Poll /readyz (recording each status) until 200; fail with the server's output otherwise."""
         deadline = time.monotonic() + timeout_s
         with httpx.Client(timeout=5.0) as client:

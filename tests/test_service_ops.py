@@ -172,6 +172,26 @@ def test_json_access_log_names_request_model_fallback_and_valid_count(server, cl
     assert any(x["message"].startswith("ready:") and x["request_id"] is None for x in lines)
 
 
+def test_route_and_plan_share_the_goal_semantics(client):
+    start = {"x": -76.3, "y": -169.5, "heading": 1.86}
+    # 82.6, 164.9 lies in the southbound lane 38721 (it used to be routed to the northbound 38743 beside it)
+    for goal, lane in (({"x": 82.6, "y": 164.9}, 38721), ({"x": 86.1, "y": 164.8}, 38743),
+                       ({"x": 86.1, "y": 164.8, "heading": 1.54}, 38743)):
+        r = client.post("/route", json={"map_id": "carla_Town03", "start": start, "goal": goal, "alternatives": 1})
+        assert r.status_code == 200, r.text
+        best = r.json()["routes"][0]
+        assert best["lane_ids"][-1] == lane and best["goal"]["lane_id"] == lane
+        assert best["goal"]["match"] == "contains" and best["goal"]["distance_m"] == 0.0
+    r = client.post("/route", json={"map_id": "carla_Town03", "start": start,
+                                    "goal": {"x": 86.1, "y": 164.8, "heading": 1.54 + 3.14159}})
+    assert r.status_code == 422 and error_code(r) == "off_map" and "another direction" in r.text
+    body = {"map_id": "carla_Town03", "ego": {"history": {"x": [start["x"]], "y": [start["y"]],
+                                                          "heading": [start["heading"]], "speed_mps": [5.0]}},
+            "goal": {"x": 82.6, "y": 164.9}, "options": {"num_samples": 2, "horizon_s": 1.0}}
+    r = client.post("/plan", json=body)
+    assert r.status_code == 200 and r.json()["route"]["lane_ids"][-1] == 38721, r.text
+
+
 def test_a_current_state_marked_invalid_is_422_invalid_request(client):
     body = json.loads(EXAMPLE.read_text())
     n = len(body["ego"]["history"]["x"])
@@ -186,6 +206,8 @@ def test_a_current_state_marked_invalid_is_422_invalid_request(client):
 
 
 # ---------------------------------------------------------------------------------------------- never 5xx
+# the server fixture is module-wide on purpose; generation may be slow on a loaded machine
+HEALTH = [HealthCheck.function_scoped_fixture, HealthCheck.too_slow]
 FUZZ_BODY = json.loads(EXAMPLE.read_text())
 FUZZ_BODY["options"].update(num_samples=2, horizon_s=0.5)
 FUZZ_BODY["agents"] = FUZZ_BODY["agents"][:2]
@@ -201,14 +223,14 @@ def _never_5xx(r: httpx.Response) -> None:
 
 
 @pytest.mark.slow
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=60, deadline=None, suppress_health_check=HEALTH)
 @given(value=JSON, path=st.sampled_from(["/plan", "/route"]))
 def test_any_json_body_is_2xx_or_4xx(client, value, path):
     _never_5xx(client.post(path, json=value))
 
 
 @pytest.mark.slow
-@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=120, deadline=None, suppress_health_check=HEALTH)
 @given(data=st.data())
 def test_any_change_to_a_valid_request_is_2xx_or_4xx(client, data):
     path, base = data.draw(st.sampled_from([("/plan", FUZZ_BODY), ("/route", ROUTE_BODY)]))

@@ -7,11 +7,12 @@ stateful fuzzers can walk from the list to a map.
 
 from __future__ import annotations
 
+import json
 from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Path, Query
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, Field
 
 from service.api.deps import ReadyState, map_bundle
@@ -69,10 +70,18 @@ def list_maps(state: ReadyState) -> JSONResponse:
             responses={**READ, 404: {"model": ErrorResponse, "description": "unknown map"},
                        422: {"model": ErrorResponse, "description": "invalid map_id or geometry"}})
 def get_map(state: ReadyState, map_id: Annotated[MapId, Path(description="a map_id listed by GET /maps")],
-            geometry: Literal["centerlines", "outlines", "both"] = Query("centerlines")) -> JSONResponse:
+            geometry: Literal["centerlines", "outlines", "both"] = Query("centerlines")) -> Response:
     """Summary plus a GeoJSON FeatureCollection: lane centerlines (LineString, in the direction of travel)
     and/or lane outlines (Polygon), and stop lines (Point)."""
     bundle = map_bundle(state, map_id)
+    # the map never changes while served: build each answer once (~1 MB of JSON for a town)
+    cache = bundle.__dict__.setdefault("_geojson_cache", {})
+    if geometry not in cache:
+        cache[geometry] = json.dumps(_detail(bundle, geometry), separators=(",", ":")).encode()
+    return Response(cache[geometry], media_type="application/json")
+
+
+def _detail(bundle, geometry: str) -> dict:
     feats = []
     for lane in bundle.road_map.lanes.values():
         props = {"lane_id": lane.id, "is_intersection": lane.is_intersection,
@@ -89,4 +98,4 @@ def get_map(state: ReadyState, map_id: Annotated[MapId, Path(description="a map_
         feats.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": [round(s.x, 3), round(s.y, 3)]},
                       "properties": {"stop_line_id": s.id, "kind": s.kind, "heading": round(s.heading, 4),
                                      "lane_ids": list(s.lane_ids)}})
-    return JSONResponse({**summary(bundle), "geojson": {"type": "FeatureCollection", "features": feats}})
+    return {**summary(bundle), "geojson": {"type": "FeatureCollection", "features": feats}}

@@ -12,10 +12,7 @@ from service.planning.pipeline import plan
 
 router = APIRouter(tags=["planning"])
 
-ERRORS = BODY        # kept under its old name for the other routes
-
-
-@router.post("/plan", response_model=PlanResponse, responses=ERRORS)
+@router.post("/plan", response_model=PlanResponse, responses=BODY)
 def plan_endpoint(req: PlanRequest, state: ReadyState, request: Request) -> JSONResponse:
     """Plan for the AV: candidates (best first), their checks, the selected plan. Coordinates: the map's
     right-handed frame, metres, radians; states 1/15 s apart."""
