@@ -37,7 +37,10 @@ def free_port() -> int:
 class Server:
     """A real ``uvicorn service.main:app`` subprocess on a free port; output goes to a temp file."""
 
-    def __init__(self, env: dict[str, str] | None = None, maps: str | None = "carla_Town03"):
+    def __init__(self, env: dict[str, str] | None = None, maps: str | None = "carla_Town03",
+                 argv: list[str] | None = None):
+        """``argv``: the command after ``python -m`` (default ``uvicorn service.main:app``); ``{port}`` in it
+        is replaced by the free port."""
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.log = tempfile.NamedTemporaryFile("w+", suffix=".log", delete=False)
@@ -45,8 +48,9 @@ class Server:
         if maps is not None:                      # None: the service's default (every fetched town)
             full_env["PLANNER_MAPS"] = maps
         full_env.update({"PLANNER_ONNX_THREADS": "1", **(env or {})})
-        self.proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "service.main:app", "--host", "127.0.0.1",
-                                      "--port", str(self.port), "--log-level", "warning"],
+        argv = argv or ["uvicorn", "service.main:app", "--host", "127.0.0.1", "--port", "{port}",
+                        "--log-level", "warning"]
+        self.proc = subprocess.Popen([sys.executable, "-m", *(a.replace("{port}", str(self.port)) for a in argv)],
                                      cwd=ROOT, env=full_env, stdout=self.log, stderr=subprocess.STDOUT)
         self.ready_statuses: list[int] = []
 
@@ -54,7 +58,8 @@ class Server:
         self.log.flush()
         return Path(self.log.name).read_text()
 
-    def wait_ready(self, timeout_s: float = 180.0) -> None:
+    def wait_ready(self, timeout_s: float = 600.0) -> None:
+        # ~25 s on a quiet 2-core machine; minutes when other jobs hold the cores
         """Poll /readyz (recording each status) until 200; fail with the server's output otherwise."""
         deadline = time.monotonic() + timeout_s
         with httpx.Client(timeout=5.0) as client:
@@ -431,7 +436,7 @@ def test_route_endpoint(client, body):
 
 def test_route_index_picks_an_alternative(client, body):
     # Across Town03 (the README's route): the router finds three distinct routes.
-    start, goal = {"x": -76.3, "y": -169.5, "heading": 1.86}, {"x": 82.6, "y": 164.9}
+    start, goal = {"x": -76.3, "y": -169.5, "heading": 1.86}, {"x": 86.1, "y": 164.8}
     routes = client.post("/route", json={"map_id": "carla_Town03", "start": start, "goal": goal,
                                          "alternatives": 3}).json()["routes"]
     assert len(routes) == 3

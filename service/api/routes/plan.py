@@ -2,27 +2,18 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 
 from service.api.deps import ReadyState, map_bundle
-from service.api.schemas import ErrorResponse, PlanRequest, PlanResponse
+from service.api.responses import BODY
+from service.api.schemas import PlanRequest, PlanResponse
 from service.planning.pipeline import plan
 
 router = APIRouter(tags=["planning"])
 
-ERRORS: dict[int | str, dict] = {
-    400: {"model": ErrorResponse, "description": "malformed JSON"},
-    404: {"model": ErrorResponse, "description": "unknown map"},
-    413: {"model": ErrorResponse, "description": "body over the limit"},
-    415: {"model": ErrorResponse, "description": "not application/json"},
-    422: {"model": ErrorResponse, "description": "invalid request, pose off the map, goal unreachable"},
-    503: {"model": ErrorResponse, "description": "still loading"},
-}
-
-
-@router.post("/plan", response_model=PlanResponse, responses=ERRORS)
-def plan_endpoint(req: PlanRequest, state: ReadyState) -> JSONResponse:
+@router.post("/plan", response_model=PlanResponse, responses=BODY)
+def plan_endpoint(req: PlanRequest, state: ReadyState, request: Request) -> JSONResponse:
     """Plan for the AV: candidates (best first), their checks, the selected plan. Coordinates: the map's
     right-handed frame, metres, radians; states 1/15 s apart."""
     bundle = map_bundle(state, req.map_id)
@@ -30,4 +21,6 @@ def plan_endpoint(req: PlanRequest, state: ReadyState) -> JSONResponse:
     with state.plan_slots:
         body = plan(req, bundle, state.runtime)
     state.metrics.observe_plan(body)
+    request.state.access = {"model": body["model"]["version"], "fallback": body["fallback"],
+                            "num_valid": body["num_valid"], "num_samples": body["num_samples"]}
     return JSONResponse(body)      # already plain JSON types; skips re-validating ~15k numbers
