@@ -409,7 +409,8 @@ def _run_gen_data(args: argparse.Namespace) -> int:
 
 def _configure_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", required=True,
-                   help="'playback' (the logged expert), 'constant_velocity' (a sanity baseline) or a trained run "
+                   help="'playback' (the logged expert), 'constant_velocity' (a sanity baseline), 'rule' (the "
+                        "PDM-Closed-style rule planner, core.planning.rule) or a trained run "
                         "directory (planner train --out)")
     p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (planner gen-data)")
     p.add_argument("--test-set", required=True,

@@ -58,13 +58,30 @@ def constant_velocity(segment: Segment, route: RouteRef) -> Segment:
     return dataclasses.replace(segment, agents=agents)
 
 
-POLICIES: dict[str, Policy] = {"playback": playback, "constant_velocity": constant_velocity}
+def rule(segment: Segment, route: RouteRef) -> Segment:
+    """The PDM-Closed-style rule planner (``core.planning.rule``) replanning at 5 Hz along ``route``, the
+    other agents on their log and forecast at constant velocity (``core.planning.drive``)."""
+    from core.planning.drive import drive_rule
+
+    graph, _ = _map_context(segment.map_id)
+    _, road_lanes = graph.road_route(route.lane_ids)
+    return drive_rule(segment, route, graph.road_map, road_lanes, _fast_lanes(segment.map_id))
+
+
+POLICIES: dict[str, Policy] = {"playback": playback, "constant_velocity": constant_velocity, "rule": rule}
 
 
 @functools.lru_cache(maxsize=8)
 def _map_context(map_id: str) -> tuple[LaneGraph, LaneIndex]:
     road_map = load_map(map_id)
     return LaneGraph(road_map), LaneIndex(road_map)
+
+
+@functools.lru_cache(maxsize=8)
+def _fast_lanes(map_id: str):
+    from core.metrics.lane_query import FastLaneQuery
+
+    return FastLaneQuery(_map_context(map_id)[1])
 
 
 def _score(reader: DatasetReader, policy: Policy, route: str, cases: list[TestCase]) -> tuple[list, dict[str, int]]:

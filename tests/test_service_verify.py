@@ -15,10 +15,8 @@ from core.maps import load_map
 from core.maps.lane_index import LaneIndex
 from core.metrics.checks import collision_steps, offroad_steps, route_failure_steps
 from core.metrics.lane_query import FastLaneQuery
-from core.scene import DT_S
-from service.api.schemas import PlanRequest
-from service.planning import fallback, rank, scene
-from service.planning.verify import (
+from core.planning import fallback, rank
+from core.planning.verify import (
     NO_FAILURE,
     KinematicLimits,
     collisions,
@@ -27,6 +25,9 @@ from service.planning.verify import (
     lane_checks,
     verify,
 )
+from core.scene import DT_S
+from service.api.schemas import PlanRequest
+from service.planning import scene
 from tests.test_service import EXAMPLE
 
 

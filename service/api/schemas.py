@@ -184,7 +184,13 @@ class CheckOut(BaseModel):
 
 
 class CollisionCheckOut(CheckOut):
-    agent_id: int | None = Field(None, description="the agent hit first")
+    """``ok`` / ``first_failure_s`` / ``agent_id``: collisions the AV causes (it runs into an agent ahead or
+    beside it, or into a stopped one; nuPlan's at-fault rule), the ones that invalidate a candidate.
+    ``any_*``: the first overlap of any kind, e.g. a follower running into the AV's rear (reported only)."""
+
+    agent_id: int | None = Field(None, description="the agent the AV hits first (its fault)")
+    any_first_failure_s: float | None = Field(None, description="first overlap with any agent, fault or not")
+    any_agent_id: int | None = Field(None, description="the agent overlapped first, fault or not")
 
 
 class KinematicsCheckOut(CheckOut):

@@ -1,1 +1,1 @@
-"""The /plan pipeline in small steps: request -> arrays (scene), verify, rank, fallback, pipeline."""
+"""The /plan pipeline: request -> arrays (scene) -> core.planning (verify, rank, fallback) -> response (pipeline)."""

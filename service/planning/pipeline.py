@@ -21,13 +21,13 @@ from core.features import from_frame, pack
 from core.maps.lane_index import LaneIndex
 from core.maps.types import RoadMap
 from core.metrics.lane_query import FastLaneQuery
+from core.planning import fallback as fallback_mod
+from core.planning import rank as rank_mod
+from core.planning.verify import NO_FAILURE, Verification, verify
 from core.routing import LaneGraph, Route, Router
 from core.scene import DT_S
 from service.api.schemas import Goal, PlanRequest
-from service.planning import fallback as fallback_mod
-from service.planning import rank as rank_mod
 from service.planning.scene import agent_boxes, agent_futures, light_one_hot, model_futures, scene_arrays
-from service.planning.verify import NO_FAILURE, Verification, verify
 
 DIGITS = 3                       # mm, mrad in responses
 
@@ -107,8 +107,10 @@ def _candidate_dicts(poses: np.ndarray, ver: Verification, log_prob_sum: np.ndar
                            "speed_mps": vs[i].tolist()},
             "log_prob": None if log_prob_sum is None else round(float(log_prob_sum[i]), 4),
             "checks": {
-                "collision": {**_check_dict(int(ver.collision_step[i]), DT_S),
-                              "agent_id": None if ver.collision_agent[i] < 0 else int(ver.collision_agent[i])},
+                "collision": {**_check_dict(int(ver.at_fault_step[i]), DT_S),
+                              "agent_id": None if ver.at_fault_agent[i] < 0 else int(ver.at_fault_agent[i]),
+                              "any_first_failure_s": _check_dict(int(ver.collision_step[i]), DT_S)["first_failure_s"],
+                              "any_agent_id": None if ver.collision_agent[i] < 0 else int(ver.collision_agent[i])},
                 "offroad": _check_dict(int(ver.offroad_step[i]), DT_S),
                 "route": _check_dict(int(ver.route_step[i]), DT_S),
                 "kinematics": {**_check_dict(int(ver.kinematics_step[i]), DT_S), "reason": ver.kinematics_reason[i],
@@ -167,7 +169,7 @@ def plan(req: PlanRequest, bundle: MapBundle, runtime: Any) -> dict:
     length_m, width_m, speed0 = float(req.ego.length_m), float(req.ego.width_m), float(cur[3])
     with timer.stage("verify"):
         ver = verify(poses, length_m, width_m, speed0, boxes, fut_valid, scene.others_ids, bundle.lanes,
-                     route.road_lanes, route.polyline)
+                     route.road_lanes, route.polyline, agent_speed_mps=fut_states[..., 3])
     with timer.stage("rank"):
         score = rank_mod.scores(ver.progress_m, ver.accel_rms_mps2, ver.jerk_rms_mps3, log_probs.mean(axis=1))
         order = rank_mod.rank(ver.valid, score)
@@ -178,7 +180,7 @@ def plan(req: PlanRequest, bundle: MapBundle, runtime: Any) -> dict:
         with timer.stage("fallback"):
             fb_poses = fallback_mod.comfortable_stop(cur[:3], speed0, route.polyline, horizon)
             fb_ver = verify(fb_poses, length_m, width_m, speed0, boxes, fut_valid, scene.others_ids, bundle.lanes,
-                            route.road_lanes, route.polyline)
+                            route.road_lanes, route.polyline, agent_speed_mps=fut_states[..., 3])
             fb_score = rank_mod.scores(fb_ver.progress_m, fb_ver.accel_rms_mps2, fb_ver.jerk_rms_mps3, None)
             fallback_cand = _candidate_dicts(fb_poses, fb_ver, None, fb_score, np.zeros(1, np.int64), t_s, True, 0)
     with timer.stage("serialize"):

@@ -9,6 +9,14 @@ checked: the AV is where it is), A other agents. Boxes ``(..., 5)`` = [x, y, len
   ``core.geometry.boxes_overlap``, touching counts); a circle pre-test (centre distance > the sum of the
   half diagonals cannot overlap) keeps the SAT to the few pairs that could. Reports the first step and
   the agent hit there (lowest id on ties).
+* fault (``collision_fault``): each collision (candidate, agent) is judged at its first contact, after
+  nuPlan's ``no_ego_at_fault_collisions`` (which PDM-Closed scores with; Dauner et al., CoRL 2023): the AV
+  stopped (|v| <= ``STOPPED_SPEED_MPS``) -> not its fault; else the agent stopped -> the AV's; else the
+  AV's front bumper touches the agent -> the AV's (it ran into something ahead); else its rear bumper ->
+  not its fault (a follower ran into it); else a side contact -> the AV's. nuPlan counts a side contact
+  against the AV only while it straddles lanes or leaves the drivable area; we count every one (stricter).
+  With ``collision_rule="at_fault"`` (the default) only the AV's collisions invalidate a candidate; the
+  others are still reported (``collision_step``).
 * offroad: a corner of the AV's box is more than ``OFFROAD_TOLERANCE_M`` from every lane.
 * route: the AV's centre is more than ``ROUTE_TOLERANCE_M`` from every lane of the route's road-route.
 * progress: arc length gained along the route polyline (``route_progress_m``).
@@ -33,6 +41,8 @@ from core.scene import DT_S
 
 NO_FAILURE = -1
 LANE_CHUNK_STEPS = 15          # 1 s
+STOPPED_SPEED_MPS = 0.05       # nuPlan's stopped threshold for the fault rules
+COLLISION_RULES = ("at_fault", "any")
 
 
 @dataclass(frozen=True)
@@ -54,10 +64,15 @@ class KinematicLimits:
 @dataclass(frozen=True)
 class Verification:
     """Per candidate ``(S,)``: the first failing step of each check (pose index 1..T; NO_FAILURE if none),
-    the agent id hit first (-1), progress and the kinematic summaries; ``valid`` = no check failed."""
+    the agent id hit first (-1), progress and the kinematic summaries; ``valid`` = no check failed, where
+    the collision check is the AV-at-fault one (``collision_rule="at_fault"``) or any overlap ("any").
+    ``collision_step`` / ``collision_agent``: any collision; ``at_fault_step`` / ``at_fault_agent``: the
+    first collision the AV causes (see the module docstring)."""
 
     collision_step: np.ndarray
     collision_agent: np.ndarray
+    at_fault_step: np.ndarray
+    at_fault_agent: np.ndarray
     offroad_step: np.ndarray
     route_step: np.ndarray
     kinematics_step: np.ndarray
@@ -70,10 +85,16 @@ class Verification:
     max_curvature_1pm: np.ndarray
     accel_rms_mps2: np.ndarray
     jerk_rms_mps3: np.ndarray
+    collision_rule: str = "at_fault"
+
+    @property
+    def counted_collision_step(self) -> np.ndarray:
+        """(S,) the collision step that decides validity under ``collision_rule``."""
+        return self.at_fault_step if self.collision_rule == "at_fault" else self.collision_step
 
     @property
     def valid(self) -> np.ndarray:
-        return ((self.collision_step == NO_FAILURE) & (self.offroad_step == NO_FAILURE)
+        return ((self.counted_collision_step == NO_FAILURE) & (self.offroad_step == NO_FAILURE)
                 & (self.route_step == NO_FAILURE) & (self.kinematics_step == NO_FAILURE))
 
 
@@ -105,6 +126,47 @@ def collisions(ego: np.ndarray, others: np.ndarray, others_valid: np.ndarray) ->
     if len(si):
         out[si, ai, ti] = boxes_overlap(ego[si, ti], others[ai, ti])
     return out
+
+
+def _bumper(boxes: np.ndarray, sign: float) -> np.ndarray:
+    """The front (sign +1) or rear (-1) edge of boxes (..., 5) as zero-length boxes (segments)."""
+    c, s = np.cos(boxes[..., 4]), np.sin(boxes[..., 4])
+    half = 0.5 * sign * boxes[..., 2]
+    return np.stack([boxes[..., 0] + half * c, boxes[..., 1] + half * s, np.zeros_like(c), boxes[..., 3],
+                     boxes[..., 4]], axis=-1)
+
+
+def collision_fault(hit: np.ndarray, ego: np.ndarray, ego_speed_mps: np.ndarray, others: np.ndarray,
+                    others_speed_mps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Who caused each collision. ``hit`` (S, A, T) from ``collisions``; the AV's boxes ``ego`` (S, T, 5) and
+    signed speeds (S, T); the agents' boxes (A, T, 5) and speeds (A, T). Returns ``first`` (S, A): the first
+    contact step index (0-based, -1: never) and ``at_fault`` (S, A) bool, judged at that step by the rules
+    of the module docstring."""
+    s, a, _ = hit.shape
+    any_ = hit.any(axis=-1)
+    first = np.where(any_, np.argmax(hit, axis=-1), -1)
+    at_fault = np.zeros((s, a), dtype=bool)
+    si, ai = np.nonzero(any_)
+    if len(si) == 0:
+        return first, at_fault
+    ti = first[si, ai]
+    e, o = ego[si, ti], others[ai, ti]
+    ego_stopped = np.abs(ego_speed_mps[si, ti]) <= STOPPED_SPEED_MPS
+    agent_stopped = np.abs(others_speed_mps[ai, ti]) <= STOPPED_SPEED_MPS
+    front = boxes_overlap(_bumper(e, 1.0), o)
+    rear = boxes_overlap(_bumper(e, -1.0), o)
+    at_fault[si, ai] = ~ego_stopped & (agent_stopped | front | ~rear)
+    return first, at_fault
+
+
+def speeds_from_boxes(boxes: np.ndarray, valid: np.ndarray, dt_s: float = DT_S) -> np.ndarray:
+    """(A, T) speeds from consecutive box centres (A, T, 5) (the first step repeats the second's; a lone
+    valid step counts as moving): the fallback when a caller has no speeds."""
+    if boxes.shape[1] < 2:
+        return np.full(boxes.shape[:2], np.inf)
+    v = np.linalg.norm(np.diff(boxes[..., :2], axis=1), axis=-1) / dt_s
+    v = np.where(valid[:, 1:] & valid[:, :-1], v, np.inf)
+    return np.concatenate([v[:, :1], v], axis=1)
 
 
 def kinematics(poses: np.ndarray, speed0_mps: float, limits: KinematicLimits, dt_s: float = DT_S) -> dict:
@@ -185,10 +247,14 @@ def lane_checks(boxes: np.ndarray, lanes: FastLaneQuery, road_lanes: frozenset[i
 
 def verify(poses: np.ndarray, length_m: float, width_m: float, speed0_mps: float, agent_boxes: np.ndarray,
            agent_valid: np.ndarray, agent_ids: np.ndarray, lanes: FastLaneQuery, road_lanes: frozenset[int],
-           route_polyline: np.ndarray, limits: KinematicLimits | None = None) -> Verification:
+           route_polyline: np.ndarray, limits: KinematicLimits | None = None,
+           agent_speed_mps: np.ndarray | None = None, collision_rule: str = "at_fault") -> Verification:
     """All checks for candidates ``poses`` (S, T + 1, 3) map frame against agents ``agent_boxes`` (A, T, 5)
-    valid (A, T) at the same T future steps; ``agent_ids`` (A,)."""
+    valid (A, T) at the same T future steps; ``agent_ids`` (A,); ``agent_speed_mps`` (A, T) for the fault
+    rules (None: from the boxes' displacements)."""
     limits = limits or KinematicLimits()
+    if collision_rule not in COLLISION_RULES:
+        raise ValueError(f"collision_rule must be one of {COLLISION_RULES}, got {collision_rule!r}")
     poses = np.asarray(poses, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[-1] != 3 or poses.shape[1] < 2:
         raise ValueError(f"poses must be (S, T + 1 >= 2, 3), got {poses.shape}")
@@ -207,13 +273,23 @@ def verify(poses: np.ndarray, length_m: float, width_m: float, speed0_mps: float
         who = np.flatnonzero(hit[i, :, collision_step[i] - 1])
         collision_agent[i] = int(ids[who].min())
 
+    kin = kinematics(poses, speed0_mps, limits)
+    if agent_speed_mps is None:
+        agent_speed_mps = speeds_from_boxes(agent_boxes, agent_valid)
+    first, fault = collision_fault(hit, boxes, kin["speed"][:, 1:], agent_boxes, np.asarray(agent_speed_mps))
+    never = 2 ** 62
+    fault_first = np.where(fault, first, never)                                   # (S, A)
+    at_fault_step = np.where(fault.any(axis=1), fault_first.min(axis=1, initial=never) + 1, NO_FAILURE)
+    at_fault_agent = np.full(s, -1, dtype=np.int64)
+    for i in np.flatnonzero(at_fault_step != NO_FAILURE).tolist():
+        at_fault_agent[i] = int(ids[fault_first[i] == at_fault_step[i] - 1].min())
+
     offroad_step, route_step = lane_checks(boxes, lanes, road_lanes)
 
     poly = np.asarray(route_polyline, dtype=np.float64)
     ends, _ = project_to_polyline(poses[:, [0, -1], :2].reshape(-1, 2), poly)
     progress = ends.reshape(s, 2) @ np.array([-1.0, 1.0])
 
-    kin = kinematics(poses, speed0_mps, limits)
-    return Verification(collision_step, collision_agent, offroad_step, route_step, kin["step"], kin["reason"],
-                        progress, kin["speed"], kin["max_accel"], kin["max_decel"], kin["max_lat"], kin["max_curv"],
-                        kin["accel_rms"], kin["jerk_rms"])
+    return Verification(collision_step, collision_agent, at_fault_step, at_fault_agent, offroad_step, route_step,
+                        kin["step"], kin["reason"], progress, kin["speed"], kin["max_accel"], kin["max_decel"],
+                        kin["max_lat"], kin["max_curv"], kin["accel_rms"], kin["jerk_rms"], collision_rule)
