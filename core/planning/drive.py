@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.geometry import project_to_polyline
+from core.geometry import interpolate_polyline, project_to_polyline
 from core.maps.types import RoadMap
 from core.metrics.lane_query import FastLaneQuery
 from core.planning.rule import DEFAULT_CONFIG, Centerline, RuleConfig, centerline, plan, stop_lines_to_obey
@@ -43,9 +43,17 @@ def route_context(road_map: RoadMap, road_lanes: frozenset[int], route: RouteRef
                   cfg: RuleConfig = DEFAULT_CONFIG) -> RouteContext:
     lanes = {int(i) for i in route.lane_ids}
     limit = min(road_map.lanes[i].speed_limit_mps for i in lanes if i in road_map.lanes)
-    stops = [sl for sl in road_map.stop_lines if sl.kind == "traffic_light" and lanes & set(sl.lane_ids)]
-    xy = np.array([[sl.x, sl.y] for sl in stops], dtype=np.float64).reshape(-1, 2)
-    ids = np.array([sl.id for sl in stops], dtype=np.int64)
+    pts, ids_ = [], []
+    for sl in road_map.stop_lines:        # where each light stops traffic on a route lane: on its centerline
+        if sl.kind != "traffic_light":
+            continue
+        for lid, lane_s in zip(sl.lane_ids, sl.lane_s_m, strict=True):
+            if lid in lanes and lid in road_map.lanes:
+                at, _ = interpolate_polyline(road_map.lanes[lid].centerline, np.array([lane_s]))
+                pts.append(at[0])
+                ids_.append(sl.id)
+    xy = np.array(pts, dtype=np.float64).reshape(-1, 2)
+    ids = np.array(ids_, dtype=np.int64)
     poly = np.asarray(route.polyline, dtype=np.float64)
     return RouteContext(centerline(poly, cfg), poly, road_lanes, float(limit), xy, ids)
 

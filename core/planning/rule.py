@@ -15,12 +15,13 @@ Vehicle Motion Planning", CoRL 2023): numpy only, no network.
 4. Scoring: the candidates' verification (``core.planning.verify``: AV-at-fault collision, drivable area,
    road-route, kinematics) gates, like PDM's multiplicative metrics; the rest is PDM's weighted average
    (5 progress + 5 TTC + 2 comfort) / 12, with progress normalised by the best proposal's (all 1 when
-   the best gets under ``MIN_PROGRESS_M``).
+   the best gets under ``MIN_PROGRESS_M``), minus ``OFFSET_PENALTY_PER_M`` per metre of lateral offset.
 
 Where ours differs from PDM-Closed: a pure-pursuit tracker instead of an LQR; 15 Hz and the caller's
 horizon instead of 10 Hz / 4 s; no driving-direction metric (the road-route check covers leaving the
 route's road); TTC from the IDM's leader in the corridor (gap / closing speed < ``TTC_MIN_S``), not
-nuPlan's projected-box test; comfort from our kinematic summaries with nuPlan's bounds; side contacts
+nuPlan's projected-box test; the offset penalty (PDM has none: on a curve its inner offset wins on
+progress); comfort from our kinematic summaries with nuPlan's bounds; side contacts
 count as the AV's fault (see ``verify``); stop signs are not handled (a stateless replanner would wait at
 one forever); when no proposal is valid the least bad one is driven (latest counted collision first),
 where PDM drives its best-scoring zero-score proposal.
@@ -42,10 +43,13 @@ PATH_STEP_M = 1.0
 SMOOTH_WINDOW_M = 6.0
 CORRIDOR_MARGIN_M = 0.3        # lateral clearance beyond both half widths that counts as "in my lane"
 MIN_PROGRESS_M = 5.0           # PDM: below this best progress, progress does not discriminate
+STOP_SPEED_MPS = 0.3           # braking below this speed halts (IDM alone approaches a stop asymptotically)
 TTC_MIN_S = 0.95               # nuPlan's time-to-collision bound
 COMFORT = {"max_accel_mps2": 2.40, "max_decel_mps2": 4.05, "max_lateral_accel_mps2": 4.89,
            "jerk_rms_mps3": 4.13}  # nuPlan's ego_is_comfortable bounds (jerk: ours is an rms)
 WEIGHTS = {"progress": 5.0, "ttc": 5.0, "comfort": 2.0}
+OFFSET_PENALTY_PER_M = 0.05    # ours: keep to the centre unless an offset scores clearly better (the inner
+                               # side of a curve gains ~10 % projected progress per metre at R = 10 m)
 
 
 @dataclass(frozen=True)
@@ -63,8 +67,8 @@ class RuleConfig:
     red_decel_mps2: float = 6.0      # ... and for red up to this (beyond it, it cannot stop before the line)
     wheelbase_fraction: float = 0.6  # wheelbase / length
     max_steer_rad: float = 0.6
-    lookahead_s: float = 1.0         # pure-pursuit look-ahead = max(LOOKAHEAD_MIN_M, v * lookahead_s)
-    lookahead_min_m: float = 4.0
+    lookahead_s: float = 0.6         # pure-pursuit look-ahead = max(lookahead_min_m, v * lookahead_s)
+    lookahead_min_m: float = 3.0
 
 
 DEFAULT_CONFIG = RuleConfig()
@@ -230,6 +234,7 @@ def propose(pose: np.ndarray, speed_mps: float, length_m: float, width_m: float,
         dist = np.maximum(np.hypot(target[:, 0] - x, target[:, 1] - y), 1e-3)
         steer = np.clip(np.arctan2(2.0 * wheelbase * np.sin(alpha), dist), -cfg.max_steer_rad, cfg.max_steer_rad)
         v_next = np.maximum(v + acc * dt_s, 0.0)
+        v_next = np.where((acc < 0.0) & (v_next < STOP_SPEED_MPS), 0.0, v_next)   # halt, not IDM's creep
         ds = 0.5 * (v + v_next) * dt_s
         h_mid = h + 0.5 * ds * np.tan(steer) / wheelbase
         x = x + ds * np.cos(h_mid)
@@ -251,12 +256,14 @@ def stop_lines_to_obey(line: Centerline, pose: np.ndarray, speed_mps: float, len
 
     if len(stops_xy) == 0:
         return np.zeros(0)
-    s_stop, _ = project_to_polyline(stops_xy, line.xy)
+    s_stop, d_stop = project_to_polyline(stops_xy, line.xy)
+    # on this stretch of the centerline (a line behind or beyond the window projects onto its ends)
+    on_line = (np.abs(d_stop) < 1.0) & (s_stop > 0.0) & (s_stop < line.length_m - 1e-6)
     (s_av,), _ = project_to_polyline(np.asarray(pose[:2], float)[None], line.xy)
     gap = s_stop - (s_av + length_m / 2)
     need = max(speed_mps, 0.0) ** 2 / (2 * np.maximum(gap, 0.1))
-    red = (stop_state == LIGHT_RED) & (gap > -0.5) & (need <= cfg.red_decel_mps2)
-    yellow = (stop_state == LIGHT_YELLOW) & (gap > 0.0) & (need <= cfg.yellow_decel_mps2)
+    red = on_line & (stop_state == LIGHT_RED) & (gap > -0.5) & (need <= cfg.red_decel_mps2)
+    yellow = on_line & (stop_state == LIGHT_YELLOW) & (gap > 0.0) & (need <= cfg.yellow_decel_mps2)
     return s_stop[red | yellow]
 
 
@@ -285,6 +292,7 @@ def score(prop: Proposals, ver: Verification) -> np.ndarray:
         comfort &= getattr(ver, k) <= bound
     w = WEIGHTS
     total = (w["progress"] * progress + w["ttc"] * ttc + w["comfort"] * comfort) / sum(w.values())
+    total = total - OFFSET_PENALTY_PER_M * np.abs(prop.offset_m)
     return np.asarray(valid * total, dtype=np.float64)
 
 
