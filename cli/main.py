@@ -74,7 +74,12 @@ _POINT = _Coords(2, "x,y")
 
 def _goal_point(text: str) -> tuple[float, ...]:
     """``x,y`` or ``x,y,heading`` (the heading picks between lanes that overlap at the point)."""
-    return (_POINT if text.count(",") == 1 else _POSE)(text)
+    if text.count(",") == 2:
+        return _POSE(text)
+    try:
+        return _POINT(text)
+    except argparse.ArgumentTypeError as e:
+        raise argparse.ArgumentTypeError(f"{e} (or 3 with a heading: x,y,heading)") from None
 
 
 _goal_point.__name__ = "x,y[,heading]"
