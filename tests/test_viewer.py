@@ -190,12 +190,34 @@ def test_plan_sends_a_request_and_shows_the_same_candidates_as_the_json(page, cl
     PLANNED.update(request=body, answer=answer)
 
 
+def set_option(page, name: str, value) -> None:
+    field = page.find_element("id", f"opt-{name}")
+    field.clear()
+    field.send_keys(str(value))
+
+
+def replan(page) -> dict:
+    n = state(page)["planResponses"]
+    page.find_element("id", "plan").click()
+    return wait_for(page, "the plan", lambda s: s["planResponses"] > n or s["message"] is not None)
+
+
 def test_clicking_a_candidate_shows_its_checks(page):
     from selenium.webdriver.common.action_chains import ActionChains
 
     cands = page.execute_script("return window.viewerDebug.response.candidates")
+    # a good policy may pass every check on the example at 6 s: longer plans and more samples (other seeds)
+    # until one fails, the options restored afterwards
+    for seed in range(6):
+        if any(not c["valid"] for c in cands):
+            break
+        set_option(page, "samples", 64)
+        set_option(page, "horizon", 9)
+        set_option(page, "seed", seed + 1)
+        assert replan(page)["message"] is None
+        cands = page.execute_script("return window.viewerDebug.response.candidates")
     invalid = [i for i, c in enumerate(cands) if not c["valid"]]
-    assert invalid, "the example's plan has no invalid candidate to inspect"
+    assert invalid, "no plan of the example has an invalid candidate to inspect"
     i = invalid[0]
     page.find_elements("css selector", "#cand-table tr")[i + 1].click()
     wait_for(page, "the inspected candidate", lambda s: s["inspected"] == i)
@@ -226,6 +248,9 @@ def test_clicking_a_candidate_shows_its_checks(page):
         "return Math.min(...c.x.map((x, k) => { const p = v.toScreen(x, c.y[k]);"
         " return Math.hypot(p[0] - arguments[1][0], p[1] - arguments[1][1]); }));", st["inspected"], end)
     assert gap_px < 8.0
+    for name, value in (("samples", 32), ("horizon", 6), ("seed", 0)):
+        set_option(page, name, value)
+    assert replan(page)["message"] is None                   # the next tests see the example's default plan
 
 
 def test_time_slider_plays_the_plan(page):
@@ -358,8 +383,8 @@ def test_a_wall_ahead_shows_collisions_the_agent_hit_and_the_flagged_fallback(pa
 
 
 def test_alternatives_are_drawn_and_counted(page, client):
-    """The README's Town03 route (start -76.3,-169.5 heading 1.86 -> goal 82.6,164.9) has alternatives."""
-    body = {"map_id": "carla_Town03", "goal": {"x": 82.6, "y": 164.9}, "options": {"alternatives": 3},
+    """The README's Town03 route (start -76.3,-169.5 heading 1.86 -> goal 86.1,164.8) has alternatives."""
+    body = {"map_id": "carla_Town03", "goal": {"x": 86.1, "y": 164.8}, "options": {"alternatives": 3},
             "ego": {"history": {"x": [-76.3], "y": [-169.5], "heading": [1.86], "speed_mps": [5.0]}}}
     paste(page, json.dumps(body))
     wait_for(page, "the pasted scene", lambda s: s["numAgents"] == 0 and s["numCandidates"] == 0)
