@@ -271,7 +271,11 @@ def _roadgraph_selection(ctx: StaticContext, cur: np.ndarray, frame: np.ndarray,
     s0 = float(project_to_polyline(cur[None, :2], route_polyline)[0][0])
     s_end = min(arc[-1], s0 + config.route_points * config.route_step_m)
     ahead, _ = interpolate_polyline(route_polyline, np.arange(s0, s_end + 1e-9, 2.0))
-    d_route, _ = cKDTree(ahead).query(ctx.xy, distance_upper_bound=config.roadgraph_corridor_m)
+    # only points within reach of the route ahead can be in its corridor (triangle inequality): query those
+    reach = float(np.hypot(*(ahead - cur[:2]).T).max()) + config.roadgraph_corridor_m
+    within = np.flatnonzero(d <= reach)
+    d_route = np.full(len(ctx.xy), np.inf)
+    d_route[within], _ = cKDTree(ahead).query(ctx.xy[within], distance_upper_bound=config.roadgraph_corridor_m)
     n_near = budget - round(budget * config.corridor_fraction)
     taken = near[:n_near]
     rest = np.setdiff1d(np.flatnonzero(np.isfinite(d_route)), taken)

@@ -146,18 +146,25 @@ def run_onnx(model: onnx.ModelProto, x: dict) -> dict[str, np.ndarray]:
     return dict(zip([o.name for o in session.get_outputs()], session.run(None, feeds), strict=True))
 
 
-def test_exported_model_passes_the_checker_and_matches_torch_on_random_inputs(policy, model_dir):
-    model = onnx.load(model_dir / "model.onnx")
-    onnx.checker.check_model(model, full_check=True)
-    x = example_inputs(policy, FeatureConfig(), num_samples=SAMPLES, horizon=HORIZON, seed=5)
+def onnx_and_torch_rollouts(policy: Policy, model: onnx.ModelProto, seed: int):
+    """The exported rollout and ``Policy.rollout`` on the same random inputs and noise: (ONNX outputs, the
+    runtime-style inputs, the torch rollout, the motions along the ONNX poses (S, T + 1, 3))."""
+    x = example_inputs(policy, FeatureConfig(), num_samples=SAMPLES, horizon=HORIZON, seed=seed)
     out = run_onnx(model, x)
     inputs = {"packed": _Packed(x), "agents_future": x["agents_future"].numpy(),
               "agents_future_mask": x["agents_future_mask"].numpy(), "light_states": x["light_states"].numpy()}
     ref = reference_rollout(policy, **inputs, noise=(x["gumbel"].numpy(), x["normal"].numpy()))
+    motions = np.concatenate([np.broadcast_to(ref.motions[0, :, :1].numpy(), (SAMPLES, 1, 3)), out["actions"]], 1)
+    return out, inputs, ref, motions
+
+
+def test_exported_model_passes_the_checker_and_matches_torch_on_random_inputs(policy, model_dir):
+    model = onnx.load(model_dir / "model.onnx")
+    onnx.checker.check_model(model, full_check=True)
+    out, inputs, ref, motions = onnx_and_torch_rollouts(policy, model, seed=5)
     np.testing.assert_allclose(out["poses"], ref.poses[0].numpy(), atol=1e-4, rtol=0)
     np.testing.assert_allclose(out["actions"], ref.actions[0].numpy(), atol=1e-5, rtol=0)
     np.testing.assert_allclose(out["log_probs"], ref.log_probs[0].numpy(), atol=1e-3, rtol=1e-4)
-    motions = np.concatenate([np.broadcast_to(ref.motions[0, :, :1].numpy(), (SAMPLES, 1, 3)), out["actions"]], 1)
     for name, expected in zip(("logits", "means", "log_scales"), torch_gmm_along(policy, inputs, out["poses"], motions),
                               strict=True):
         assert_relative(out[name], expected)
@@ -341,14 +348,9 @@ def test_residual_action_route_frame_policy_exports_with_parity(step, route_fram
     with torch.no_grad():
         policy.head.weight.mul_(5.0)
     model = export_graphs(policy, FeatureConfig(), step=step).model
-    x = example_inputs(policy, FeatureConfig(), num_samples=SAMPLES, horizon=HORIZON, seed=7)
-    out = run_onnx(model, x)
-    inputs = {"packed": _Packed(x), "agents_future": x["agents_future"].numpy(),
-              "agents_future_mask": x["agents_future_mask"].numpy(), "light_states": x["light_states"].numpy()}
-    ref = reference_rollout(policy, **inputs, noise=(x["gumbel"].numpy(), x["normal"].numpy()))
+    out, inputs, ref, motions = onnx_and_torch_rollouts(policy, model, seed=7)
     np.testing.assert_allclose(out["poses"], ref.poses[0].numpy(), atol=1e-4, rtol=0)
     np.testing.assert_allclose(out["actions"], ref.actions[0].numpy(), atol=1e-5, rtol=0)
-    motions = np.concatenate([np.broadcast_to(ref.motions[0, :, :1].numpy(), (SAMPLES, 1, 3)), out["actions"]], 1)
     _, means, _ = torch_gmm_along(policy, inputs, out["poses"], motions)
     assert_relative(out["means"], means)
     absolute = dataclasses.replace(cfg, residual_actions=False)

@@ -6,6 +6,7 @@ collides, /readyz before and after loading, /route, /maps, /model, /metrics and 
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import math
@@ -15,6 +16,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -97,14 +99,21 @@ class Server:
         Path(self.log.name).unlink(missing_ok=True)
 
 
-@pytest.fixture(scope="module")
-def server():
-    srv = Server(TEST_LIMITS, maps="carla_Town03,carla_Town07")     # Town07: it has dead ends (no_route)
+@contextlib.contextmanager
+def running(*args, **kwargs) -> Iterator[Server]:
+    """A ``Server(*args, **kwargs)`` that is ready inside the block and stopped after it (module fixtures)."""
+    srv = Server(*args, **kwargs)
     try:
         srv.wait_ready()
         yield srv
     finally:
         srv.stop()
+
+
+@pytest.fixture(scope="module")
+def server():
+    with running(TEST_LIMITS, maps="carla_Town03,carla_Town07") as srv:     # Town07: dead ends (no_route)
+        yield srv
 
 
 @pytest.fixture(scope="module")

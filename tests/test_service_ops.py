@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from service.api.access import hash_key
 from tests.json_strategies import JSON, apply_mutation, mutations
-from tests.test_service import EXAMPLE, TEST_LIMITS, Server
+from tests.test_service import EXAMPLE, TEST_LIMITS, Server, running
 
 pytestmark = pytest.mark.maps
 
@@ -28,13 +28,9 @@ ENV = {**TEST_LIMITS, "PLANNER_API_KEYS": f"team-a:{hash_key(KEY)},team-b:{hash_
 
 @pytest.fixture(scope="module")
 def server():
-    srv = Server(ENV, maps=None, argv=["cli.main", "serve", "--host", "127.0.0.1", "--port", "{port}",
-                                       "--maps", "carla_Town03", "--model", "models/default"])
-    try:
-        srv.wait_ready()
+    with running(ENV, maps=None, argv=["cli.main", "serve", "--host", "127.0.0.1", "--port", "{port}",
+                                       "--maps", "carla_Town03", "--model", "models/default"]) as srv:
         yield srv
-    finally:
-        srv.stop()
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,7 @@ import pytest
 
 from core.render_plan import CHECK_KINDS, candidate_status, plan_colors, status_counts
 from tests.test_render import color_mask, read_png
-from tests.test_service import EXAMPLE, ROOT, Server
+from tests.test_service import EXAMPLE, ROOT, running
 
 pytestmark = [pytest.mark.maps, pytest.mark.slow]
 WAIT_S = 60.0
@@ -50,12 +50,8 @@ def _browser_paths() -> tuple[str, str]:
 
 @pytest.fixture(scope="module")
 def server():
-    srv = Server({"PLANNER_MAX_SAMPLES": "64"}, maps="carla_Town03")
-    try:
-        srv.wait_ready()
+    with running({"PLANNER_MAX_SAMPLES": "64"}, maps="carla_Town03") as srv:
         yield srv
-    finally:
-        srv.stop()
 
 
 @pytest.fixture(scope="module")
