@@ -585,7 +585,7 @@ def _run_loadtest(args: argparse.Namespace) -> int:
 TRAIN_VARIANTS = ("bc", "bc_route", "mgail", "mgail_route", "mgail_bc", "mgail_bc_route", "bc_traj_route",
                   "mgail_bc_traj_route")
 TRAIN_DEFAULTS = {"steps": 1000, "batch_size": 8, "horizon": 30, "seed": 0, "eval_every": 100, "workers": 0,
-                  "lr": 3e-4, "perturb": 0.0, "curriculum_steps": 0, "val_closed_loop": 0}
+                  "lr": 3e-4, "perturb": 0.0, "dart": 0.0, "curriculum_steps": 0, "val_closed_loop": 0}
 
 
 def _configure_train(p: argparse.ArgumentParser) -> None:
@@ -615,6 +615,9 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--perturb", type=float, default=d["perturb"], metavar="P",
                    help="share of training examples made recovery demonstrations (training/augment.py; "
                         f"default {d['perturb']})")
+    p.add_argument("--dart", type=float, default=d["dart"], metavar="P",
+                   help="share of the remaining examples driven with DART noise, labelled with a lane "
+                        f"keeper's clean actions (training/augment.py; default {d['dart']})")
     p.add_argument("--balance-bc", action="store_true",
                    help="scale the BC gradient to the closed-loop terms' norm times the weight ratio")
     p.add_argument("--curriculum-steps", type=int, default=d["curriculum_steps"], metavar="N",
@@ -641,7 +644,7 @@ def _run_train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(variant=args.variant, data=str(args.data), out=str(args.out), steps=args.steps,
                       batch_size=args.batch_size, horizon=args.horizon, bptt_window=args.bptt_window,
                       seed=args.seed, eval_every=args.eval_every, workers=args.workers, resume=args.resume,
-                      lr=args.lr, perturb=args.perturb, balance_bc=args.balance_bc,
+                      lr=args.lr, perturb=args.perturb, dart=args.dart, balance_bc=args.balance_bc,
                       curriculum_steps=args.curriculum_steps, val_closed_loop=args.val_closed_loop,
                       residual_actions=args.residual_actions, route_frame=args.route_frame, compile=args.compile,
                       init_from=str(args.init_from) if args.init_from else None)

@@ -278,12 +278,13 @@ def test_cli_eval_of_a_trained_run_records_how_it_was_trained(dataset, tmp_path)
 
 
 def test_closed_loop_validation_keeps_the_best_checkpoint(dataset, tmp_path):
-    """Recovery perturbations, a rollout curriculum, the balanced BC gradient and closed-loop validation:
+    """Recovery perturbations and DART, a rollout curriculum, the balanced BC gradient and closed-loop validation:
     best.pt holds the step with the highest validation success (the first of equals), and a run resumes
     exactly with all of them on."""
     out = tmp_path / "traj"
     cfg = TrainConfig("mgail_bc_traj_route", str(dataset), str(out), steps=4, batch_size=2, horizon=20, eval_every=1,
-                      val_segments=2, perturb=0.5, balance_bc=True, curriculum_steps=4, val_closed_loop=3)
+                      val_segments=2, perturb=0.5, dart=0.5, balance_bc=True, curriculum_steps=4,
+                      val_closed_loop=3)
     train(cfg)
     records = train_mod.read_metrics(out / "metrics.jsonl")
     val = [(r["step"], r["val_success"]) for r in records if "val_success" in r]
@@ -295,6 +296,7 @@ def test_closed_loop_validation_keeps_the_best_checkpoint(dataset, tmp_path):
     assert [cfg.rollout_steps(k) for k in range(5)] == [15, 15, 15, 15, 20]
     config = json.loads((out / "config.json").read_text())
     assert config["features"]["roadgraph_corridor_m"] > 0 and config["config"]["perturb"] == 0.5
+    assert config["config"]["dart"] == 0.5
 
     half = tmp_path / "half"
     train(dataclasses.replace(cfg, out=str(half), steps=2))
@@ -321,6 +323,10 @@ def test_diagnose_reports_every_probe(dataset, tmp_path):
         for name in ("offroad", "collision", "route_failure"):
             assert all(cl["failed_by_s"][name][str(t)] <= cl["failed_by_s"]["any"][str(t)] for t in diagnose.TIMES_S)
         assert math.isclose(cl["success_pct"], 100.0 - cl["failed_by_s"]["any"]["9"], abs_tol=1e-6)
+        c = cl["collisions"]                                            # the same rollouts' first contacts
+        assert math.isclose(c["any_pct"], cl["failed_by_s"]["collision"]["9"], abs_tol=1e-6)
+        assert math.isclose(c["at_fault_pct"] + c["not_at_fault_pct"], c["any_pct"], abs_tol=0.02)
+        assert c["not_at_fault_behind_log_pct"] <= c["not_at_fault_pct"]
     json_path, md_path = diagnose.write(report, tmp_path / "diagnosis_bc", "planner diagnose ...")
     assert "Recovery" in md_path.read_text() and json.loads(json_path.read_text())["n_segments"] == 6
 

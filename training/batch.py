@@ -32,7 +32,8 @@ LIGHT_STATES = 4
 @dataclass(frozen=True)
 class SceneExample:
     """numpy, one scene. av_pose (S, 3) float64; agents (S, N, 7), agents_mask (S, N); light_states (S, L)
-    LIGHT_* codes; S = history + horizon steps starting at CURRENT_STEP - history + 1."""
+    LIGHT_* codes; S = history + horizon steps starting at CURRENT_STEP - history + 1. ``av_label`` and
+    ``av_reference`` are set by ``training.augment.dart_example`` only."""
 
     segment_id: str
     packed: PackedFeatures
@@ -43,6 +44,8 @@ class SceneExample:
     light_states: np.ndarray
     history: int
     horizon: int
+    av_label: np.ndarray | None = None       # (S, 3) the pose each action should reach (DART); None: av_pose
+    av_reference: np.ndarray | None = None   # (S, 3) the trajectory term's target; None: av_pose
 
 
 def segment_example(segment: Segment, road_map: RoadMap, horizon: int, config: FeatureConfig | None = None
@@ -90,8 +93,9 @@ class SceneBatch:
     """B scenes as tensors; S = history + horizon steps, index history - 1 = CURRENT_STEP.
 
     static: ``StaticInputs``; steps: ``StepInputs`` over the S steps; expert: ``AVTrack`` over the S steps;
-    expert_actions (B, S - 1, 3); ego, ego_mask: the packed AV history (B, H, 7), (B, H), what serving
-    has instead of ``expert``."""
+    expert_actions (B, S - 1, 3): the action from each expert pose toward the next (DART: toward the label
+    pose); reference (B, S, 3): the closed-loop trajectory term's target (the expert's poses unless DART set
+    one); ego, ego_mask: the packed AV history (B, H, 7), (B, H), what serving has instead of ``expert``."""
 
     static: StaticInputs
     steps: StepInputs
@@ -102,6 +106,11 @@ class SceneBatch:
     history: int
     horizon: int
     segment_ids: list[str]
+    reference: torch.Tensor | None = None
+
+    @property
+    def reference_pose(self) -> torch.Tensor:
+        return self.expert.pose if self.reference is None else self.reference
 
     @property
     def current(self) -> int:
@@ -136,7 +145,7 @@ class SceneBatch:
 
         return SceneBatch(cast_all(self.static), cast_all(self.steps), cast_all(self.expert),
                           cast(self.expert_actions), cast(self.ego), self.ego_mask, self.history, self.horizon,
-                          self.segment_ids)
+                          self.segment_ids, None if self.reference is None else cast(self.reference))
 
 
 def collate(examples: list[SceneExample], dtype: torch.dtype = torch.float32) -> SceneBatch:
@@ -158,6 +167,12 @@ def collate(examples: list[SceneExample], dtype: torch.dtype = torch.float32) ->
 
     pose = stack(lambda x: x.av_pose, torch.float64)
     actions = delta_actions(pose)                                       # float64, then cast
+    if any(x.av_label is not None for x in examples):                   # DART: act toward the label pose
+        label = stack(lambda x: x.av_pose if x.av_label is None else x.av_label, torch.float64)
+        actions = delta_actions(torch.stack([pose[:, :-1], label[:, 1:]], dim=2)).squeeze(2)
+    reference = None
+    if any(x.av_reference is not None for x in examples):
+        reference = stack(lambda x: x.av_pose if x.av_reference is None else x.av_reference)
     speed = stack(lambda x: x.av_speed, torch.float64)
     first = torch.stack([speed[:, 0] * DT_S, torch.zeros_like(speed[:, 0]), torch.zeros_like(speed[:, 0])], -1)
     motion = torch.cat([first[:, None], actions], dim=1)
@@ -165,4 +180,4 @@ def collate(examples: list[SceneExample], dtype: torch.dtype = torch.float32) ->
     expert = AVTrack(pose.to(dtype), motion.to(dtype), torch.ones(pose.shape[:2], dtype=torch.bool), size)
     return SceneBatch(static, steps, expert, actions.to(dtype), stack(lambda x: x.packed.ego),
                       stack_bool(lambda x: x.packed.ego_mask), examples[0].history, examples[0].horizon,
-                      [x.segment_id for x in examples])
+                      [x.segment_id for x in examples], reference)

@@ -21,7 +21,7 @@ from core.data.storage import DatasetReader
 from core.features import FeatureConfig
 from core.maps import load_map
 from core.maps.types import RoadMap
-from training.augment import Perturbation, perturb_example
+from training.augment import Dart, Perturbation, dart_example, perturb_example
 from training.batch import SceneBatch, SceneExample, collate, segment_example
 
 
@@ -88,12 +88,14 @@ class StepBatches(torch.utils.data.Dataset):
     examples)."""
 
     def __init__(self, examples: SegmentExamples, pool: np.ndarray, batch_size: int, seed: int, steps: int,
-                 rank: int = 0, world: int = 1, perturbation: Perturbation | None = None):
+                 rank: int = 0, world: int = 1, perturbation: Perturbation | None = None,
+                 dart: Dart | None = None):
         if batch_size % world:
             raise ValueError(f"batch size {batch_size} is not divisible by the world size {world}")
         self.examples, self.pool, self.batch_size, self.seed, self.steps = examples, pool, batch_size, seed, steps
         self.rank, self.world = rank, world
         self.perturbation = perturbation
+        self.dart = dart if dart is not None and dart.probability > 0 else None
 
     def __len__(self) -> int:
         return self.steps
@@ -105,11 +107,20 @@ class StepBatches(torch.utils.data.Dataset):
 
     def __getitem__(self, step: int) -> SceneBatch:
         indices = self.indices(int(step))
-        if self.perturbation is None or self.perturbation.probability <= 0:
+        perturb = self.perturbation if self.perturbation is not None and self.perturbation.probability > 0 else None
+        if perturb is None and self.dart is None:
             return self.examples.batch(indices)
         # a pure function of (seed, step, rank) like the indices, so resume and workers see the same batch
         rng = np.random.default_rng([self.seed, int(step), self.rank, 0x5EED])
-        return collate([perturb_example(self.examples[int(i)], rng, self.perturbation) for i in indices])
+        out = []
+        for i in indices:
+            example = self.examples[int(i)]
+            changed = perturb_example(example, rng, perturb) if perturb is not None else example
+            if self.dart is not None:                   # DART on the examples the perturbation left alone
+                driven = dart_example(example, rng, self.dart)
+                changed = driven if changed is example else changed
+            out.append(changed)
+        return collate(out)
 
 
 def step_loader(batches: StepBatches, start: int, workers: int) -> torch.utils.data.DataLoader:

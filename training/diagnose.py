@@ -13,7 +13,10 @@ Measured on held-out segments (default: the validation split; other agents on lo
     dheading is more than 0.01 rad from the top component's ("junk" the sampler can pick).
 * **closed-loop timeline** (sampled actions as in evaluation, and mode actions): the share of segments
   that have failed (off-road / collision / route / any) by 1, 2, 3, 4, 6 and 9 s, the median distance to
-  the logged path then, success and the route progress ratio.
+  the logged path then, success and the route progress ratio; and each segment's first collision judged
+  (``core.planning.verify.collision_fault``, nuPlan's at-fault rules): caused by the AV or not (a follower
+  ran into it), and whether the AV was then behind or ahead of its logged position (more than 2 m along the
+  logged heading): a slow AV rear-ended by log playback is a speed failure, not a steering one.
 * **recovery test**: the history shifted 0.5 m and 1.0 m sideways (both sides), on straight and on curved
   segments (logged heading change over the first 3 s below 0.05 rad / above 0.2 rad); the share that is
   back within 0.2 m of the logged path at 3 s (a drifting policy that merely crosses the path does not count).
@@ -34,7 +37,8 @@ from core.data.storage import DatasetReader
 from core.data.test_sets import select
 from core.evaluation import _map_context
 from core.metrics import evaluate_checks
-from core.metrics.closed_loop import segment_checks
+from core.metrics.closed_loop import SegmentChecks, segment_checks
+from core.planning.verify import collision_fault, speeds_from_boxes
 from core.scene import DT_S
 from training.augment import perturbed_pose
 from training.batch import SceneBatch, SceneExample, collate
@@ -119,11 +123,44 @@ def _rollout_poses(policy, batch: SceneBatch, steps: int, mode: bool, seed: int)
         return policy_rollout(policy, batch, noise, mode=mode).poses[:, 0].double().numpy()
 
 
+LAG_M = 2.0
+
+
+def first_collision(checks: SegmentChecks) -> dict[str, Any] | None:
+    """The first collision of a rollout: its step, whether the AV caused it, and the AV's lag behind its
+    logged position along the logged heading then (m; negative: ahead)."""
+    hit = checks.collision_agents[None]                                   # (1, A, T)
+    if not hit.any():
+        return None
+    ego = checks.ego_boxes[None]
+    first, fault = collision_fault(hit, ego, speeds_from_boxes(ego, np.ones(ego.shape[:2], bool)),
+                                   checks.other_boxes, speeds_from_boxes(checks.other_boxes, checks.other_valid))
+    f = np.where(first[0] >= 0, first[0], np.iinfo(np.int64).max)
+    agent = int(np.argmin(f))
+    step = int(first[0, agent])
+    log = checks.logged_ego_boxes[step]
+    lag = float(np.dot(log[:2] - checks.ego_boxes[step, :2], [np.cos(log[4]), np.sin(log[4])]))
+    return {"step": step, "at_fault": bool(fault[0, agent]), "lag_m": lag}
+
+
+def _collision_breakdown(found: list[dict[str, Any] | None]) -> dict[str, float]:
+    n = max(len(found), 1)
+    hits = [c for c in found if c is not None]
+
+    def pct(cond) -> float:
+        return round(100.0 * sum(1 for c in hits if cond(c)) / n, 2)
+
+    return {"any_pct": pct(lambda c: True), "at_fault_pct": pct(lambda c: c["at_fault"]),
+            "not_at_fault_pct": pct(lambda c: not c["at_fault"]),
+            "not_at_fault_behind_log_pct": pct(lambda c: not c["at_fault"] and c["lag_m"] > LAG_M),
+            "at_fault_ahead_of_log_pct": pct(lambda c: c["at_fault"] and c["lag_m"] < -LAG_M)}
+
+
 def closed_loop_timeline(policy, reader: DatasetReader, cases, examples: list[SceneExample], mode: bool,
                          seed: int) -> dict[str, Any]:
     first_fail: dict[str, list[float]] = {k: [] for k in ("offroad", "collision", "route_failure", "any")}
     dist: list[np.ndarray] = []
-    rows = []
+    rows, collided = [], []
     for k in range(0, len(examples), 32):
         chunk = examples[k:k + 32]
         poses = _rollout_poses(policy, collate(chunk), HORIZON, mode, seed + k)
@@ -133,6 +170,7 @@ def closed_loop_timeline(policy, reader: DatasetReader, cases, examples: list[Sc
             rolled = _with_av_future(seg, ex.packed.frame, p)
             checks = segment_checks(rolled, seg, graph, index, route=seg.logged_route)
             rows.append(evaluate_checks(checks, ["success", "route_progress_ratio"]))
+            collided.append(first_collision(checks))
             steps = {"offroad": checks.offroad_steps, "collision": checks.collision_steps,
                      "route_failure": checks.route_failure_steps}
             steps["any"] = steps["offroad"] | steps["collision"] | steps["route_failure"]
@@ -150,6 +188,7 @@ def closed_loop_timeline(policy, reader: DatasetReader, cases, examples: list[Sc
         col = min(int(t / DT_S), d.shape[1] - 1)
         out["median_path_distance_m_at_s"][str(t)] = round(float(np.median(d[:, col])), 3)
     out["success_pct"] = round(100.0 * float(np.mean([r["success"] for r in rows])), 2)
+    out["collisions"] = _collision_breakdown(collided)
     prog = np.array([r["route_progress_ratio"] for r in rows], dtype=np.float64)
     out["progress_ratio_pct"] = round(100.0 * float(np.nanmean(prog)), 2) if np.isfinite(prog).any() else None
     return out
@@ -269,6 +308,12 @@ def markdown(report: dict[str, Any], command: str) -> str:
             lines.append(f"| {name} | " + " | ".join(f"{row[str(t)]:.1f}" for t in TIMES_S) + " |")
         lines.append("| median distance to the logged path (m) | "
                      + " | ".join(f"{cl['median_path_distance_m_at_s'][str(t)]:.2f}" for t in TIMES_S) + " |")
+        c = cl.get("collisions")
+        if c:
+            lines += ["", f"Collisions (% of segments, first contact, nuPlan's at-fault rules): any {c['any_pct']}; "
+                      f"caused by the AV {c['at_fault_pct']} (of which ahead of its log by > {LAG_M:g} m "
+                      f"{c['at_fault_ahead_of_log_pct']}); not its fault {c['not_at_fault_pct']} (of which behind "
+                      f"its log by > {LAG_M:g} m {c['not_at_fault_behind_log_pct']})."]
         lines.append("")
     cov = report["context_coverage"]
     lines += ["## Context that lasts the horizon: logged AV positions with a packed roadgraph point nearby", "",

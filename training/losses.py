@@ -113,9 +113,10 @@ HEADING_WEIGHT_M_PER_RAD = 5.0      # 0.1 rad of heading error costs like 0.5 m 
 
 def trajectory_loss(rollout: Rollout, batch: SceneBatch, beta_m: float = 0.5) -> torch.Tensor:
     """Mean smooth-L1 (metres; quadratic below ``beta_m``) between rollout poses (B, S, T + 1, 3) and the
-    batch's expert poses at the same steps, heading error wrapped and weighted ``HEADING_WEIGHT_M_PER_RAD``."""
+    batch's reference poses (the expert's, or DART's clean continuation) at the same steps, heading error
+    wrapped and weighted ``HEADING_WEIGHT_M_PER_RAD``."""
     t, h = rollout.poses.shape[2] - 1, batch.history
-    target = batch.expert.pose[:, None, h:h + t]
+    target = batch.reference_pose[:, None, h:h + t]
     pred = rollout.poses[:, :, 1:]
     dh = torch.atan2(torch.sin(pred[..., 2] - target[..., 2]), torch.cos(pred[..., 2] - target[..., 2]))
     err = torch.cat([pred[..., :2] - target[..., :2], (HEADING_WEIGHT_M_PER_RAD * dh)[..., None]], -1)

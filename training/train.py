@@ -61,7 +61,7 @@ from core.evaluation import evaluate
 from core.features import FeatureConfig
 from core.fileio import atomic_write
 from core.scene import CURRENT_STEP, SEGMENT_STEPS
-from training.augment import Perturbation
+from training.augment import Dart, Perturbation
 from training.closed_loop import LearnedPolicy
 from training.data import SegmentExamples, StepBatches, step_loader
 from training.gmm import draw_noise
@@ -104,6 +104,8 @@ class TrainConfig:
     #                                      mgail_bc*: LossWeights(), adversarial : BC = 2 : 1; *_traj*: + L_traj)
     perturb: float = 0.0                 # share of training examples turned into recovery demonstrations
     #                                      (training.augment; 0: the logged tracks only)
+    dart: float = 0.0                    # share of the other examples driven with DART noise and labelled
+    #                                      with a lane-keeping controller's clean actions (training.augment)
     balance_bc: bool = False             # rescale the BC gradient to the closed-loop terms' (EMA) norm times
     #                                      the weight ratio, so the weights mean what they say
     curriculum_steps: int = 0            # rollouts grow from 15 steps to ``horizon`` over these steps (0: off)
@@ -128,8 +130,9 @@ class TrainConfig:
             raise PlannerError(f"bptt_window must be >= 1, got {self.bptt_window}")
         if self.workers < 0 or not (self.lr > 0 and self.grad_clip > 0):
             raise PlannerError("workers must be >= 0 and lr, grad_clip > 0")
-        if not 0.0 <= self.perturb <= 1.0 or self.curriculum_steps < 0 or self.val_closed_loop < 0:
-            raise PlannerError("perturb must be in [0, 1]; curriculum_steps, val_closed_loop >= 0")
+        if not (0.0 <= self.perturb <= 1.0 and 0.0 <= self.dart <= 1.0) or min(self.curriculum_steps,
+                                                                                self.val_closed_loop) < 0:
+            raise PlannerError("perturb and dart must be in [0, 1]; curriculum_steps, val_closed_loop >= 0")
 
     @property
     def route(self) -> bool:
@@ -330,7 +333,9 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
     features = cfg.features()
     examples = SegmentExamples(cfg.data, cfg.horizon, features)
     perturbation = Perturbation(probability=cfg.perturb) if cfg.perturb else None
-    batches = StepBatches(examples, train_pool, cfg.batch_size, cfg.seed, cfg.steps, rank, world, perturbation)
+    dart = Dart(probability=cfg.dart) if cfg.dart else None
+    batches = StepBatches(examples, train_pool, cfg.batch_size, cfg.seed, cfg.steps, rank, world, perturbation,
+                          dart)
     val_pool = reader.split_indices("val")[:cfg.val_segments]
     val_batches = ([examples.batch(val_pool[i:i + cfg.batch_size]) for i in range(0, len(val_pool), cfg.batch_size)]
                    if main_proc else [])
