@@ -618,6 +618,9 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dart", type=float, default=d["dart"], metavar="P",
                    help="share of the remaining examples driven with DART noise, labelled with a lane "
                         f"keeper's clean actions (training/augment.py; default {d['dart']})")
+    p.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
+                   help="keep a Polyak average of the policy's weights (e.g. 0.99); closed-loop validation and "
+                        "best.pt use it (default: off)")
     p.add_argument("--balance-bc", action="store_true",
                    help="scale the BC gradient to the closed-loop terms' norm times the weight ratio")
     p.add_argument("--curriculum-steps", type=int, default=d["curriculum_steps"], metavar="N",
@@ -644,7 +647,7 @@ def _run_train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(variant=args.variant, data=str(args.data), out=str(args.out), steps=args.steps,
                       batch_size=args.batch_size, horizon=args.horizon, bptt_window=args.bptt_window,
                       seed=args.seed, eval_every=args.eval_every, workers=args.workers, resume=args.resume,
-                      lr=args.lr, perturb=args.perturb, dart=args.dart, balance_bc=args.balance_bc,
+                      lr=args.lr, perturb=args.perturb, dart=args.dart, ema=args.ema, balance_bc=args.balance_bc,
                       curriculum_steps=args.curriculum_steps, val_closed_loop=args.val_closed_loop,
                       residual_actions=args.residual_actions, route_frame=args.route_frame, compile=args.compile,
                       init_from=str(args.init_from) if args.init_from else None)

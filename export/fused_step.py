@@ -108,8 +108,8 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
     kin = np.array([1 / (DT_S * cfg.speed_scale_mps), 1 / (DT_S * cfg.speed_scale_mps), 1 / DT_S])
     pre1 = b.gemm(motion, kin[:, None] * w1[:, :3].T, ego_bias, "ego1")
     if enc.route_frame:                                                          # + the route-frame features
-        pre1 = b.op("Add", [pre1, b.linear(route_frame_nodes(b, pose), w1[:, 5:5 + ROUTE_FRAME_FEATURES].T, None,
-                                           "ego_rf")])
+        rf = route_frame_nodes(b, pose, enc.cfg.route_frame_curvature)
+        pre1 = b.op("Add", [pre1, b.linear(rf, w1[:, 5:5 + ROUTE_FRAME_FEATURES].T, None, "ego_rf")])
     h1 = b.op("Relu", [pre1])
     e = b.layer_norm(b.gemm(h1, _np(enc.ego.dense2.weight).T, _np(enc.ego.dense2.bias), "ego2"), enc.ego.norm,
                      "ego_ln")
@@ -237,30 +237,72 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
             "log_prob": log_prob, "logits": logits, "means": means, "log_scales": log_scales}
 
 
-def route_frame_nodes(b: Builder, pose: str) -> str:
+def route_frame_nodes(b: Builder, pose: str, curvature: bool = True) -> str:
     """``training.model.route_frame_features`` for pose (S, 1, 3) against the outer-scope model inputs
     ``route`` (P, 4) and ``route_mask`` (P,): (S, 3)."""
-    xy = b.op("Slice", ["route", b.const([0], "st", np.int64), b.const([2], "en", np.int64),
-                        b.const([1], "ax", np.int64)])                             # (P, 2)
-    dirs = b.op("Slice", ["route", b.const([2], "st", np.int64), b.const([4], "en", np.int64),
-                          b.const([1], "ax", np.int64)])
+    ax1, ax2 = b.const([1], "ax", np.int64), b.const([2], "ax", np.int64)
+    xy = b.op("Slice", ["route", b.const([0], "st", np.int64), b.const([2], "en", np.int64), ax1])   # (P, 2)
+    dirs = b.op("Slice", ["route", b.const([2], "st", np.int64), b.const([4], "en", np.int64), ax1])
     maskf = b.op("Cast", ["route_mask"], to=TensorProto.FLOAT)
     penalty = b.op("Mul", [b.op("Sub", [b.const(1.0), maskf]), b.const(1e12)])   # (P,)
-    pxy = b.op("Slice", [pose, b.const([0], "st", np.int64), b.const([2], "en", np.int64),
-                         b.const([2], "ax", np.int64)])                            # (S, 1, 2)
+    pxy = b.op("Slice", [pose, b.const([0], "st", np.int64), b.const([2], "en", np.int64), ax2])     # (S, 1, 2)
     diff = b.op("Sub", [xy, pxy])                                                  # (S, P, 2)
-    d2 = b.op("Add", [b.op("ReduceSum", [b.op("Mul", [diff, diff]), b.const([2], "ax", np.int64)], keepdims=0),
-                      penalty])                                                    # (S, P)
+    d2 = b.op("Add", [b.op("ReduceSum", [b.op("Mul", [diff, diff]), ax2], keepdims=0), penalty])      # (S, P)
     k = b.op("ArgMin", [d2], axis=1, keepdims=0)                                   # (S,)
-    p = b.op("Unsqueeze", [b.op("Gather", [xy, k], axis=0), b.const([1], "ax", np.int64)])      # (S, 1, 2)
-    e = b.op("Unsqueeze", [b.op("Gather", [dirs, k], axis=0), b.const([1], "ax", np.int64)])
+
+    def at(t: str, idx: str) -> str:
+        return b.op("Unsqueeze", [b.op("Gather", [t, idx], axis=0), ax1])           # (S, 1, 2)
+
+    def xy_of(t: str) -> tuple[str, str]:
+        x, y = b.op("Split", [t, b.const([1, 1], "split", np.int64)], "xy", n_out=2, axis=2)
+        return x, y
+
+    def cross(u: str, v: str) -> str:
+        (ux, uy), (vx, vy) = xy_of(u), xy_of(v)
+        return b.op("Sub", [b.op("Mul", [ux, vy]), b.op("Mul", [uy, vx])])
+
+    def dot(u: str, v: str) -> str:
+        return b.op("ReduceSum", [b.op("Mul", [u, v]), ax2], keepdims=1)            # (S, 1, 1)
+
+    def norm(u: str) -> str:
+        return b.op("Sqrt", [dot(u, u)])
+
+    p, e = at(xy, k), at(dirs, k)
     w = b.op("Sub", [pxy, p])
-    wx, wy = b.op("Split", [w, b.const([1, 1], "split", np.int64)], "w", n_out=2, axis=2)
-    ex, ey = b.op("Split", [e, b.const([1, 1], "split", np.int64)], "e", n_out=2, axis=2)
-    heading = b.op("Slice", [pose, b.const([2], "st", np.int64), b.const([3], "en", np.int64),
-                             b.const([2], "ax", np.int64)])                        # (S, 1, 1)
+    offset = cross(e, w)
+    if curvature:
+        one = b.const(1, "one", np.int64)
+        last = b.op("Max", [b.op("Sub", [b.op("Cast", [b.op("ReduceSum", [maskf], keepdims=0)], to=TensorProto.INT64),
+                                         one]), b.const(0, "zero", np.int64)])
+        a = at(xy, b.op("Max", [b.op("Sub", [k, one]), b.const(0, "zero", np.int64)]))
+        c3 = at(xy, b.op("Min", [b.op("Add", [k, one]), last]))
+
+        def chord(p0: str, p1: str) -> tuple[str, str]:
+            d, r = b.op("Sub", [p1, p0]), b.op("Sub", [pxy, p0])
+            n2 = dot(d, d)
+            t = b.op("Clip", [b.op("Div", [dot(r, d), b.op("Max", [n2, b.const(1e-9)])]), b.const(0.0), b.const(1.0)])
+            dist = b.op("Add", [norm(b.op("Sub", [r, b.op("Mul", [t, d])])),
+                                b.op("Mul", [b.op("Cast", [b.op("Less", [n2, b.const(1e-6)])], to=TensorProto.FLOAT),
+                                             b.const(1e9)])])
+            return dist, b.op("Div", [cross(d, r), b.op("Sqrt", [b.op("Max", [n2, b.const(1e-9)])])])
+
+        (d1, v1), (d2_, v2) = chord(a, p), chord(p, c3)
+        offset = b.op("Where", [b.op("LessOrEqual", [d1, d2_]), v1, v2])
+        chord_ac = b.op("Sub", [c3, a])
+        span = norm(chord_ac)
+        e = b.op("Where", [b.op("Greater", [span, b.const(1e-3)]),
+                           b.op("Div", [chord_ac, b.op("Max", [span, b.const(1e-3)])]), e])
+        ab, bc = b.op("Sub", [p, a]), b.op("Sub", [c3, p])
+        kappa = b.op("Div", [b.op("Mul", [b.const(2.0), cross(ab, bc)]),
+                             b.op("Max", [b.op("Mul", [b.op("Mul", [norm(ab), norm(bc)]), span]), b.const(1e-6)])])
+        th = b.op("Mul", [kappa, dot(e, w)])
+        ca, sa = b.op("Cos", [th]), b.op("Sin", [th])
+        ex0, ey0 = xy_of(e)
+        e = b.op("Concat", [b.op("Sub", [b.op("Mul", [ex0, ca]), b.op("Mul", [ey0, sa])]),
+                            b.op("Add", [b.op("Mul", [ex0, sa]), b.op("Mul", [ey0, ca])])], axis=2)
+    ex, ey = xy_of(e)
+    heading = b.op("Slice", [pose, b.const([2], "st", np.int64), b.const([3], "en", np.int64), ax2])  # (S, 1, 1)
     c, sn = b.op("Cos", [heading]), b.op("Sin", [heading])
-    offset = b.op("Sub", [b.op("Mul", [ex, wy]), b.op("Mul", [ey, wx])])
     sin_err = b.op("Sub", [b.op("Mul", [sn, ex]), b.op("Mul", [c, ey])])
     cos_err = b.op("Sub", [b.op("Add", [b.op("Mul", [c, ex]), b.op("Mul", [sn, ey])]), b.const(1.0)])
     feats = b.op("Concat", [b.op("Tanh", [b.op("Mul", [offset, b.const(1.0 / ROUTE_OFFSET_SCALE_M)])]),

@@ -334,15 +334,18 @@ def test_default_model_loads_and_matches_its_run(scene_inputs):
     np.testing.assert_allclose(res.log_probs, ref.log_probs[0].numpy(), atol=1e-3, rtol=1e-4)
 
 
-@pytest.mark.parametrize(("step", "route_frame"), [("fused", True), ("fused", False),
-                                                   pytest.param("traced", False, marks=pytest.mark.slow)])
-def test_residual_action_route_frame_policy_exports_with_parity(step, route_frame):
+@pytest.mark.parametrize(("step", "route_frame", "curvature"),
+                         [("fused", True, True), ("fused", True, False), ("fused", False, True),
+                          pytest.param("traced", False, True, marks=pytest.mark.slow)])
+def test_residual_action_route_frame_policy_exports_with_parity(step, route_frame, curvature):
     """Residual actions (means = previous action + the head's change) and the route-frame ego features
     survive export: the one-graph rollout equals Policy.rollout (torch eager), and its means follow the
-    previous action. (The traced step takes no route points: route-frame policies export fused only.)"""
+    previous action. (The traced step takes no route points: route-frame policies export fused only.) Both
+    route-frame geometries: the route polygon and circle (new) and the vertex tangent (older models)."""
     torch.manual_seed(3)
     cfg = dataclasses.replace(TINY_POLICY, residual_actions=True,
-                              encoder=dataclasses.replace(TINY_POLICY.encoder, route_frame=route_frame))
+                              encoder=dataclasses.replace(TINY_POLICY.encoder, route_frame=route_frame,
+                                                          route_frame_curvature=curvature))
     policy = Policy(cfg).eval()
     assert policy.encoder.ego.dense1.in_features == (8 if route_frame else 5)
     with torch.no_grad():

@@ -457,6 +457,43 @@ def test_route_frame_features_match_a_direct_geometric_reference():
     assert torch.all(none == 0)
 
 
+@pytest.mark.parametrize("turn", [1.0, -1.0])
+def test_route_frame_on_a_curve_reads_the_offset_from_the_route_polygon(turn):
+    """A route sampled every 4 m on a circle of radius 20 m (left or right turn), AVs between its points:
+    the new offset is the signed distance to the polygon through the route points (shapely), the heading
+    error against the circle's tangent vanishes for an AV driving along it; the legacy tangent-line features
+    read an AV on the polygon as off by ~u^2 / (2R) and its heading as off."""
+    from shapely.geometry import LineString, Point
+
+    from training.model import route_frame_features
+
+    r, n = 20.0, 12
+    a = torch.arange(n, dtype=torch.float64) * 4.0 / r
+    centre = torch.tensor([0.0, turn * r], dtype=torch.float64)
+    xy = torch.stack([r * torch.sin(a), turn * (r - r * torch.cos(a))], -1)
+    dirs = torch.stack([torch.cos(a), turn * torch.sin(a)], -1)
+    mask = torch.ones(n, dtype=torch.bool)
+    line = LineString(xy.numpy())
+
+    def feats(pose, curvature=True):
+        return route_frame_features(pose.view(1, 1, 1, 3), xy.view(1, 1, 1, n, 2), dirs.view(1, 1, 1, n, 2),
+                                    mask.view(1, 1, 1, n), curvature=curvature)[0, 0, 0]
+
+    for phi in (0.37, 0.55, 1.3):                          # between route points (every 0.2 rad)
+        for lateral in (0.0, 0.5, -0.8):                   # metres to the left of the lane
+            rad = r - turn * lateral
+            pos = centre + rad * torch.tensor([math.sin(phi), -turn * math.cos(phi)], dtype=torch.float64)
+            pose = torch.tensor([pos[0], pos[1], turn * phi], dtype=torch.float64)
+            inside = Point(*pos.tolist()).distance(Point(*centre.tolist())) < r
+            gap = line.distance(Point(*pos.tolist()))
+            f = feats(pose)
+            assert abs(2.0 * math.atanh(f[0]) - (gap if inside == (turn > 0) else -gap)) < 1e-3
+            assert abs(float(f[1])) < 0.01
+    on_lane = torch.tensor([r * math.sin(0.3), turn * (r - r * math.cos(0.3)), turn * 0.3], dtype=torch.float64)
+    legacy = feats(on_lane, curvature=False)
+    assert turn * 2.0 * math.atanh(legacy[0]) > 0.05 and abs(float(legacy[1])) > 0.05
+
+
 def test_route_frame_policy_efficient_equals_naive_and_steers_with_the_offset(batch):
     cfg = replace(PolicyConfig(), encoder=replace(PolicyConfig().encoder, route_frame=True))
     torch.manual_seed(0)

@@ -342,3 +342,33 @@ def test_path_distance_matches_shapely():
     line = shapely.LineString(path)
     ref = np.array([line.distance(shapely.Point(p)) for p in pts])
     np.testing.assert_allclose(_path_distance(pts, path), ref, atol=1e-9)
+
+
+def test_ema_policy_is_the_polyak_average_and_is_what_validation_keeps(dataset, tmp_path):
+    """--ema d: after one step from a known start the average is d * start + (1 - d) * trained, exactly;
+    best.pt holds the average (closed-loop validation judged it), and a resumed run continues it."""
+    src = tmp_path / "src"
+    base = TrainConfig("bc_traj_route", str(dataset), str(src), steps=1, batch_size=2, horizon=6, eval_every=1,
+                       val_segments=2)
+    train(base)
+    start = load_checkpoint(src / "checkpoint.pt")["policy"]
+    out = tmp_path / "ema"
+    cfg = dataclasses.replace(base, out=str(out), init_from=str(src / "checkpoint.pt"), ema=0.9, val_closed_loop=2)
+    train(cfg)
+    ck = load_checkpoint(out / "checkpoint.pt")
+    for k, v in ck["policy"].items():
+        if torch.is_floating_point(v) and not k.endswith("action_scale"):
+            torch.testing.assert_close(ck["ema_policy"][k], 0.9 * start[k] + 0.1 * v, rtol=0, atol=1e-6, msg=k)
+    best = load_checkpoint(out / "best.pt")
+    same = {k: torch.equal(best["policy"][k], ck["ema_policy"][k]) or torch.equal(best["policy"][k], start[k])
+            for k in start}
+    assert all(same.values()) and best["ema"] == 0.9
+    changed = [k for k, v in ck["policy"].items() if torch.is_floating_point(v) and not torch.equal(v, start[k])]
+    assert changed                                                           # the step moved the weights
+    whole, half = tmp_path / "whole", tmp_path / "half"
+    train(dataclasses.replace(cfg, out=str(whole), steps=2))
+    train(dataclasses.replace(cfg, out=str(half), steps=1))
+    train(dataclasses.replace(cfg, out=str(half), steps=2, resume=True))
+    a, b = load_checkpoint(whole / "checkpoint.pt")["ema_policy"], load_checkpoint(half / "checkpoint.pt")["ema_policy"]
+    for k, v in a.items():
+        torch.testing.assert_close(b[k], v, rtol=1e-4, atol=1e-5, msg=k)

@@ -46,7 +46,7 @@ class LearnedPolicy:
             raise PlannerError(f"{run} is not a trained run (needs config.json and checkpoint.pt from planner train)")
         info = json.loads(config_path.read_text())
         cfg = _tuples(info["model"]["policy"])
-        cfg["encoder"] = EncoderConfig(**_tuples(cfg["encoder"]))
+        cfg["encoder"] = EncoderConfig(**{**LEGACY_ENCODER, **_tuples(cfg["encoder"])})
         policy = Policy(PolicyConfig(**cfg))
         state = torch.load(ckpt_path, map_location="cpu", weights_only=True)
         policy.load_state_dict(state["policy"])
@@ -106,6 +106,10 @@ def run_features(info: dict) -> FeatureConfig:
     """The feature packing a run was trained with (its config.json; runs made before it was recorded used
     the legacy radius-only packing)."""
     return feature_config_from_dict(info.get("features", {}))
+
+
+# What a stored encoder config meant before a field existed (models and runs keep what they were trained on).
+LEGACY_ENCODER = {"route_frame_curvature": False}
 
 
 def _tuples(d: dict) -> dict:

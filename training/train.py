@@ -117,6 +117,8 @@ class TrainConfig:
     #                                      checkpoint.pt) or a checkpoint file
     val_closed_loop: int = 0             # closed-loop validation on this many val segments (sampled actions,
     #                                      other agents on log) every eval_every steps; best.pt by success
+    ema: float = 0.0                     # Polyak average of the policy's weights, decay per step (0: off);
+    #                                      closed-loop validation and best.pt use the average
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -133,6 +135,8 @@ class TrainConfig:
         if not (0.0 <= self.perturb <= 1.0 and 0.0 <= self.dart <= 1.0) or min(self.curriculum_steps,
                                                                                 self.val_closed_loop) < 0:
             raise PlannerError("perturb and dart must be in [0, 1]; curriculum_steps, val_closed_loop >= 0")
+        if not 0.0 <= self.ema < 1.0:
+            raise PlannerError(f"ema must be in [0, 1), got {self.ema}")
 
     @property
     def route(self) -> bool:
@@ -355,6 +359,7 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
     ckpt_path, config_path, metrics_path = out / CHECKPOINT_FILE, out / CONFIG_FILE, out / METRICS_FILE
     start = 0
     best: dict[str, Any] | None = None          # {"step", "success", ...} of best.pt
+    resumed_ema: dict[str, torch.Tensor] | None = None
     grad_ema: dict[str, float] = {}             # EMA gradient norms of the BC and closed-loop terms
     run_info: dict[str, Any] = {
         "config": cfg.to_json(), "dataset_id": reader.dataset_id, "dataset_root": str(Path(cfg.data).resolve()),
@@ -377,6 +382,7 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
         restore_rng_states(ckpt["rng"], noise_gen)
         start = int(ckpt["step"])
         best, grad_ema = ckpt.get("best"), ckpt.get("grad_ema", grad_ema)
+        resumed_ema = ckpt.get("ema_policy")
         if config_path.exists():
             previous = json.loads(config_path.read_text())
             run_info = {**previous, "config": cfg.to_json(),
@@ -398,6 +404,14 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
 
         for p in params:                                    # the same seed gives the same init; make sure
             dist.broadcast(p.data, 0)
+    # Why an average: closed-loop fine-tuning swings (validation 65 -> 42 -> 50 % within 300 steps at lr
+    # 3e-5); the average of the recent weights moves less than any one of them. A fresh module, not a
+    # deepcopy: ``policy.step`` may be a compiled function bound to ``policy``.
+    ema_policy: Policy | None = None
+    if cfg.ema:
+        ema_policy = Policy(policy.cfg)
+        ema_policy.load_state_dict(resumed_ema if resumed_ema is not None else policy.state_dict())
+        ema_policy.requires_grad_(False)
     if main_proc:
         out.mkdir(parents=True, exist_ok=True)
         for stale in out.glob(".*.tmp"):                   # a kill mid-write leaves these; never read
@@ -416,7 +430,8 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
                  "policy": policy.state_dict(), "opt_policy": opt_policy.state_dict(),
                  "discriminator": disc.state_dict() if disc is not None else None,
                  "opt_discriminator": opt_disc.state_dict() if opt_disc is not None else None,
-                 "rng": rng_states(noise_gen), "best": best, "grad_ema": grad_ema}
+                 "rng": rng_states(noise_gen), "best": best, "grad_ema": grad_ema,
+                 "ema_policy": ema_policy.state_dict() if ema_policy is not None else None}
         save_checkpoint(ckpt_path, state)
         plot_curves(read_metrics(metrics_path), out / CURVES_FILE,
                     f"{cfg.variant}: {Path(cfg.out).name} (batch {cfg.batch_size}, horizon {cfg.horizon})")
@@ -424,9 +439,10 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
     def closed_loop_validation(step: int) -> dict[str, float]:
         """Sampled closed-loop rollouts on the first val segments; writes best.pt when success improves."""
         nonlocal best
+        judged = ema_policy if ema_policy is not None else policy
         with torch.no_grad():
             report = evaluate(reader, "validation", "validation", limit=cfg.val_closed_loop, seed=cfg.seed,
-                              batch_policy=LearnedPolicy.live(policy, features, seed=cfg.seed))
+                              batch_policy=LearnedPolicy.live(judged, features, seed=cfg.seed))
         policy.train()
         m = report["metrics"]
         val = {f"val_{k}": m[k]["mean"] for k in ("success", "offroad", "collision", "route_failure",
@@ -434,7 +450,8 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
         if best is None or (val["val_success"] or 0.0) > best["success"]:
             best = {"step": step, "success": val["val_success"] or 0.0, "metrics": val}
             save_checkpoint(out / BEST_FILE, {"step": step, "config": cfg.to_json(), "dataset_id": reader.dataset_id,
-                                              "policy": policy.state_dict(), "validation": report})
+                                              "policy": judged.state_dict(), "validation": report,
+                                              "ema": cfg.ema})
         return val
 
     if main_proc and start == 0:
@@ -508,6 +525,12 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
         all_reduce_mean([p.grad for p in params if p.grad is not None], world)
         grad_norms = {"grad_norm_policy": torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)}
         opt_policy.step()
+        if ema_policy is not None:
+            with torch.no_grad():
+                for avg, p in zip(ema_policy.parameters(), policy.parameters(), strict=True):
+                    avg.lerp_(p, 1.0 - cfg.ema)
+                for avg, p in zip(ema_policy.buffers(), policy.buffers(), strict=True):
+                    avg.copy_(p)
         if disc is not None and opt_disc is not None:
             grad_norms["grad_norm_discriminator"] = torch.nn.utils.clip_grad_norm_(disc.parameters(), cfg.grad_clip)
             opt_disc.step()
