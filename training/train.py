@@ -529,8 +529,8 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
             with torch.no_grad():
                 for avg, p in zip(ema_policy.parameters(), policy.parameters(), strict=True):
                     avg.lerp_(p, 1.0 - cfg.ema)
-                for buf, src in zip(ema_policy.buffers(), policy.buffers(), strict=True):
-                    buf.copy_(src)
+                for buf, live in zip(ema_policy.buffers(), policy.buffers(), strict=True):
+                    buf.copy_(live)
         if disc is not None and opt_disc is not None:
             grad_norms["grad_norm_discriminator"] = torch.nn.utils.clip_grad_norm_(disc.parameters(), cfg.grad_clip)
             opt_disc.step()
