@@ -2,10 +2,11 @@
 
 ``planner serve`` is ``uvicorn service.main:app`` with the same settings: every ``PLANNER_*`` variable
 applies (``service/core/config.py``), and each option given overrides its variable (``--model DIR`` is
-``PLANNER_MODEL_DIR``). The settings are checked before uvicorn starts, so a bad value is a usage error
-(exit 2) naming the variable; a model or map that fails its checks is refused by the service as always
-(exit 3). API keys are never options (a command line is visible to every user of the machine): set
-``PLANNER_API_KEYS`` to entries made by ``planner api-key``.
+``PLANNER_MODEL_DIR``, ``--models DIR`` is ``PLANNER_MODELS``; each of the two also drops the other's
+variable, so the command line alone says what is served). The settings are checked before uvicorn starts,
+so a bad value is a usage error (exit 2) naming the variable; a model or map that fails its checks is
+refused by the service as always (exit 3). API keys are never options (a command line is visible to every
+user of the machine): set ``PLANNER_API_KEYS`` to entries made by ``planner api-key``.
 """
 
 from __future__ import annotations
@@ -19,16 +20,24 @@ from core.errors import PlannerError
 
 # option -> the PLANNER_* variable it sets
 SERVE_OPTIONS = {"host": "PLANNER_HOST", "port": "PLANNER_PORT", "model": "PLANNER_MODEL_DIR",
-                 "maps": "PLANNER_MAPS", "map_cache": "PLANNER_MAP_CACHE", "workers": "PLANNER_WORKERS",
+                 "models": "PLANNER_MODELS", "default_model": "PLANNER_DEFAULT_MODEL", "maps": "PLANNER_MAPS",
+                 "map_cache": "PLANNER_MAP_CACHE", "workers": "PLANNER_WORKERS",
                  "cors_origins": "PLANNER_CORS_ORIGINS", "log_format": "PLANNER_LOG_FORMAT"}
 
 
 def configure_serve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", help="bind address (PLANNER_HOST, default 127.0.0.1; 0.0.0.0 to serve a network)")
     p.add_argument("--port", type=int, help="port (PLANNER_PORT, default 8000)")
-    p.add_argument("--model", type=Path, metavar="DIR",
-                   help="exported model directory: model.onnx + manifest.json (PLANNER_MODEL_DIR, default "
-                        "models/default)")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--model", type=Path, metavar="DIR",
+                       help="exported model directory: model.onnx + manifest.json (PLANNER_MODEL_DIR, default "
+                            "models/default)")
+    which.add_argument("--models", type=Path, metavar="DIR",
+                       help="a directory of exported model directories, each served under its name "
+                            "(PLANNER_MODELS; /plan's options.model picks one)")
+    p.add_argument("--default-model", metavar="NAME",
+                   help="the model a /plan without options.model gets (PLANNER_DEFAULT_MODEL; default the first "
+                        "by name)")
     p.add_argument("--maps", metavar="ID,ID", help="maps to serve (PLANNER_MAPS, default every fetched town)")
     p.add_argument("--map-cache", type=Path, metavar="DIR", help="map cache (PLANNER_MAP_CACHE)")
     p.add_argument("--workers", type=int, help="uvicorn worker processes (PLANNER_WORKERS, default 1)")
@@ -42,6 +51,10 @@ def run_serve(args: argparse.Namespace) -> int:
         value = getattr(args, option)
         if value is not None:
             os.environ[var] = str(value)
+    if args.model is not None:
+        os.environ.pop("PLANNER_MODELS", None)
+    if args.models is not None:
+        os.environ.pop("PLANNER_MODEL_DIR", None)
     from pydantic import ValidationError
 
     from service.core.config import get_settings

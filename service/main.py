@@ -1,12 +1,13 @@
 """The planning service: ``uvicorn service.main:app`` (settings from ``PLANNER_*`` environment variables).
 
 Start-up (``lifespan``), never at import:
-1. in the foreground, before the server accepts connections: the model (``export.runtime.PolicyRuntime``
-   checks the ONNX file's sha256 and I/O spec against the manifest), the settings' limits against the
+1. in the foreground, before the server accepts connections: the models (``service.core.models``: one,
+   ``PLANNER_MODEL_DIR``, or every model directory of ``PLANNER_MODELS``; ``export.runtime.PolicyRuntime``
+   checks each ONNX file's sha256 and I/O spec against its manifest), the settings' limits against each
    model's, and that every map to serve is in the cache. Any failure refuses to start: one clear
    ``refusing to start: ...`` line on stderr and exit code 3 (``EXIT_REFUSED``);
 2. in a background thread: per map the lane graph, the router's landmarks, the lane index and the
-   feature packer's roadgraph samples, then one warm-up plan through the whole pipeline. Meanwhile
+   feature packer's roadgraph samples, then one warm-up plan per model through the whole pipeline. Meanwhile
    ``/healthz`` answers 200 and ``/readyz`` 503 with the progress; when every map is in, ``/readyz``
    turns 200. A failure here also stops the process
    with exit code 3 (a half-loaded service must not look healthy).
@@ -37,24 +38,10 @@ from service.api.routes import health, maps, metrics, model, plan, route, viewer
 from service.core.config import Settings, get_settings
 from service.core.logging import configure_logging
 from service.core.metrics import Metrics
+from service.core.models import load_models
 
 log = logging.getLogger("service")
 EXIT_REFUSED = 3
-
-
-def load_model(settings: Settings):
-    """The policy runtime, its limits checked against the settings (raises ModelError / PlannerError)."""
-    from export.runtime import PolicyRuntime
-
-    runtime = PolicyRuntime(settings.model_dir, threads=settings.onnx_threads, splits=settings.rollout_splits)
-    if settings.max_samples > runtime.max_samples:
-        raise PlannerError(f"PLANNER_MAX_SAMPLES={settings.max_samples} exceeds the model's limit of "
-                           f"{runtime.max_samples} samples ({Path(settings.model_dir) / 'manifest.json'})")
-    if settings.max_horizon_steps > runtime.max_horizon_steps:
-        raise PlannerError(f"PLANNER_MAX_HORIZON_S={settings.max_horizon_s} ({settings.max_horizon_steps} steps) "
-                           f"exceeds the model's limit of {runtime.max_horizon_steps} steps "
-                           f"({Path(settings.model_dir) / 'manifest.json'})")
-    return runtime
 
 
 def maps_to_serve(settings: Settings) -> tuple[str, ...]:
@@ -105,6 +92,8 @@ def load_maps(state: AppState) -> None:
     from service.planning.pipeline import MapBundle
 
     settings = state.settings
+    models = state.models
+    assert models is not None                           # the lifespan loaded them before starting this thread
     try:
         for i, map_id in enumerate(state.map_ids):
             state.status = f"loading map {i + 1}/{len(state.map_ids)} ({map_id})"
@@ -112,14 +101,17 @@ def load_maps(state: AppState) -> None:
             road_map = load_map(map_id, Path(settings.map_cache) if settings.map_cache else None)
             road_map.validate()
             bundle = MapBundle.build(road_map)
-            static_context(road_map, state.runtime.feature_config.roadgraph_step_m)   # pack()'s per-map cache
-            state.status = f"warming up on {map_id}"
-            warm_up_plan(bundle, state.runtime)
+            for step_m in sorted({rt.feature_config.roadgraph_step_m for rt in models.runtimes.values()}):
+                static_context(road_map, step_m)                                   # pack()'s per-map cache
+            for name, rt in models.runtimes.items():
+                state.status = f"warming up model {name} on {map_id}"
+                warm_up_plan(bundle, rt)
             state.maps[map_id] = bundle
             log.info("loaded %s in %.1f s", map_id, time.perf_counter() - t0)
         state.ready = True
         state.status = "ready"
-        log.info("ready: %d map(s), model %s %s", len(state.maps), state.runtime.name, state.runtime.version)
+        log.info("ready: %d map(s), %d model(s): %s (default %s)", len(state.maps), len(models.names),
+                 ", ".join(models.names), models.default)
     except Exception as exc:   # whatever it is, the service must not run half-loaded
         refuse(f"{type(exc).__name__}: {exc}")
 
@@ -137,8 +129,15 @@ def refuse(message: str) -> None:
 async def lifespan(app: FastAPI):
     state: AppState = app.state.planner
     try:
-        state.status = "loading model"
-        state.runtime = load_model(state.settings)
+        state.status = "loading models"
+        state.models = load_models(state.settings)
+        state.runtime = state.models.runtimes[state.models.default]
+        if state.settings.models is not None and "model_dir" in state.settings.model_fields_set:
+            log.warning("PLANNER_MODEL_DIR=%s is not read: PLANNER_MODELS=%s is set", state.settings.model_dir,
+                        state.settings.models)
+        for name, rt in state.models.runtimes.items():
+            log.info("model %s: %s %s (%s)%s", name, rt.name, rt.version, rt.model_dir,
+                     " [default]" if name == state.models.default else "")
         state.map_ids = maps_to_serve(state.settings)
     except (PlannerError, OSError) as exc:
         refuse(str(exc))

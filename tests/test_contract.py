@@ -1,8 +1,8 @@
 """The published OpenAPI contract under fuzzing: ``schemathesis run --checks all`` against a real uvicorn.
 
-All four phases (examples, coverage, fuzzing, stateful), every built-in check plus ours
-(``tests/contract/hooks.py``), ``CONTRACT_EXAMPLES`` examples per operation, a fixed seed; the run must end
-with 0 failures and 0 errors. The one setting that departs from schemathesis' defaults, and why, is in
+All four phases (examples, coverage, fuzzing, stateful) against a service with two models, every built-in
+check plus ours (``tests/contract/hooks.py``), ``CONTRACT_EXAMPLES`` examples per operation, a fixed seed;
+the run must end with 0 failures and 0 errors. The one setting that departs from schemathesis' defaults, and why, is in
 ``tests/contract/schemathesis.toml``. The same run by hand:
 
     schemathesis --config-file tests/contract/schemathesis.toml run http://127.0.0.1:8000/openapi.json \\
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -65,7 +66,12 @@ def assert_clean(report: dict, out: str, examples: int = CONTRACT_EXAMPLES) -> N
 
 
 def test_schemathesis_all_checks_zero_failures(tmp_path):
-    srv = Server(CONTRACT_LIMITS, maps="carla_Town03")
+    # two models (PLANNER_MODELS; the contract is the same for any model, so two copies of the default do):
+    # GET /models lists several and options.model selects among them or answers 404 unknown_model
+    repo = tmp_path / "models"
+    for name in ("default", "second"):
+        shutil.copytree(ROOT / "models" / "default", repo / name)
+    srv = Server({**CONTRACT_LIMITS, "PLANNER_MODELS": str(repo)}, maps="carla_Town03")
     try:
         srv.wait_ready()
         report, out = run_schemathesis(srv.url, tmp_path)

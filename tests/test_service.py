@@ -160,7 +160,8 @@ def test_plan_contract(client, body):
     assert r.status_code == 200, r.text
     out = r.json()
     model = client.get("/model").json()
-    assert out["model"] == {"name": model["name"], "version": model["version"], "sha256": model["sha256"]}
+    assert out["model"] == {"id": "default", "name": model["name"], "version": model["version"],
+                            "sha256": model["sha256"]}
     assert out["map_id"] == "carla_Town03" and out["meta"] == body["meta"]
     route = out["route"]
     assert route["lane_ids"] and route["length_m"] > 0 and route["eta_s"] > 0 and len(route["polyline"]) >= 2
@@ -477,6 +478,11 @@ def test_model_manifest(client):
     m = client.get("/model").json()
     on_disk = json.loads((ROOT / "models" / "default" / "manifest.json").read_text())
     assert m == on_disk
+    # the single-model setting (PLANNER_MODEL_DIR) serves one model under its directory's name
+    listing = client.get("/models").json()
+    assert listing["default"] == "default" and [x["id"] for x in listing["models"]] == ["default"]
+    assert listing["models"][0]["manifest"] == on_disk and listing["models"][0]["default"] is True
+    assert client.get("/readyz").json()["models"] == ["default"]
 
 
 def test_openapi_states_the_limits(client):
@@ -512,8 +518,9 @@ def test_metrics_count_requests(client, body):
     assert n(text, endpoint="/plan", method="POST", status="400") >= 1
     assert n(text, endpoint="/plan", method="POST", status="415") >= 1
     assert sample(text, "planner_http_request_duration_seconds_count", endpoint="/plan") >= 2
-    assert sample(text, "planner_plan_stage_seconds_count", stage="rollout") >= 2
-    assert sample(text, "planner_plan_stage_seconds_count", stage="verify") >= 2
+    assert sample(text, "planner_plan_stage_seconds_count", model="default", stage="rollout") >= 2
+    assert sample(text, "planner_plan_stage_seconds_count", model="default", stage="verify") >= 2
+    assert sample(text, "planner_plan_seconds_count", model="default") >= 2
     assert sample(text, "planner_plan_fallbacks_total") >= sample(before, "planner_plan_fallbacks_total") + 1
     assert sample(text, "planner_plan_candidates_count") >= 2
     assert sample(text, "planner_plan_valid_fraction_count") >= 2

@@ -160,7 +160,8 @@ def test_json_access_log_names_request_model_fallback_and_valid_count(server, cl
     assert line["logger"] == "service.access"
     assert (line["method"], line["path"], line["route"], line["status"]) == ("POST", "/plan", "/plan", 200)
     assert line["latency_ms"] > 0 and line["key"] == "team-a"
-    assert line["model"] == out["model"]["version"] and line["fallback"] == out["fallback"]
+    assert line["model"] == out["model"]["id"] == "default" and line["model_version"] == out["model"]["version"]
+    assert line["fallback"] == out["fallback"]
     assert line["num_valid"] == out["num_valid"] and line["num_samples"] == 8
     refused = [x for x in lines if x.get("status") == 401]
     assert refused and all(x["key"] is None and x["request_id"] for x in refused)

@@ -1,4 +1,4 @@
-"""Dependencies of the route handlers: the app's state, readiness, the per-map bundle."""
+"""Dependencies of the route handlers: the app's state, readiness, the per-map bundle, the model."""
 
 from __future__ import annotations
 
@@ -8,9 +8,10 @@ from typing import Annotated, Any
 
 from fastapi import Depends, Request
 
-from service.api.errors import ServiceNotReady, UnknownMapHTTP
+from service.api.errors import ServiceNotReady, UnknownMapHTTP, UnknownModelHTTP
 from service.core.config import Settings
 from service.core.metrics import Metrics
+from service.core.models import ServedModels
 from service.planning.pipeline import MapBundle
 
 
@@ -20,7 +21,8 @@ class AppState:
 
     settings: Settings
     metrics: Metrics
-    runtime: Any = None
+    runtime: Any = None                                 # the default model's (models.runtimes[models.default])
+    models: ServedModels | None = None
     map_ids: tuple[str, ...] = ()                       # what the lifespan decided to serve
     maps: dict[str, MapBundle] = field(default_factory=dict)
     ready: bool = False
@@ -45,6 +47,15 @@ def map_bundle(state: AppState, map_id: str) -> MapBundle:
         served = ", ".join(sorted(state.maps)) or "none"
         raise UnknownMapHTTP(f"unknown map {map_id!r}; this service serves: {served}")
     return bundle
+
+
+def served_model(state: AppState, name: str | None) -> tuple[str, Any]:
+    """(name, runtime) of the model ``name`` asks for (None: the default); 404 listing the served ones."""
+    assert state.models is not None
+    found = state.models.get(name)
+    if found is None:
+        raise UnknownModelHTTP(name or "", state.models.names, state.models.default)
+    return found
 
 
 State = Annotated[AppState, Depends(get_state)]

@@ -3,7 +3,8 @@
 * malformed JSON 400 (``malformed_json``); a schema violation 422 (``validation_error``, with details:
   NaN/Infinity, mismatched array lengths, sizes over a limit, ...);
 * ``core.errors``: unknown map 404, pose/goal off the map 422 (``off_map``), no route 422 (``no_route``,
-  with the router's reason), any other ``PlannerError`` 422;
+  with the router's reason), any other ``PlannerError`` 422; an unknown ``options.model`` 404
+  (``unknown_model``, the served names in the message and ``details``);
 * HTTP errors keep their status (404 unknown path, 405, 413 body too large, 415, 503 not ready);
 * anything else is a bug: 500 ``internal_error`` (logged with its traceback, not shown to the client).
 """
@@ -37,6 +38,18 @@ class UnknownMapHTTP(StarletteHTTPException):
         super().__init__(404, message)
 
 
+class UnknownModelHTTP(StarletteHTTPException):
+    """``options.model`` names no served model: 404 ``unknown_model``, the served names in the message and
+    in ``details``."""
+
+    code = "unknown_model"
+
+    def __init__(self, name: str, served: list[str], default: str):
+        super().__init__(404, f"unknown model {name!r}; this service serves: {', '.join(served)} "
+                              f"(the default: {default}; GET /models lists them)")
+        self.details = [{"loc": "options.model", "available": list(served), "default": default}]
+
+
 def error_response(status: int, code: str, message: str, details: list | None = None,
                    headers: dict | None = None) -> JSONResponse:
     body: dict = {"code": code, "message": message}
@@ -63,11 +76,12 @@ async def validation_handler(request: Request, exc: RequestValidationError) -> J
 
 
 async def http_handler(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-    code = HTTP_CODES.get(exc.status_code, f"http_{exc.status_code}")
+    code = getattr(exc, "code", None) or HTTP_CODES.get(exc.status_code, f"http_{exc.status_code}")
     message = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
     if exc.status_code == 404 and message == "Not Found":
         message = f"no such endpoint: {request.method} {request.url.path}"
-    return error_response(exc.status_code, code, message, headers=getattr(exc, "headers", None))
+    return error_response(exc.status_code, code, message, getattr(exc, "details", None),
+                          headers=getattr(exc, "headers", None))
 
 
 async def planner_handler(request: Request, exc: PlannerError) -> JSONResponse:

@@ -19,7 +19,8 @@ READ: dict[int | str, dict] = {**AUTH, **NOT_READY}
 # an operation with a JSON body
 BODY: dict[int | str, dict] = {
     400: {"model": ErrorResponse, "description": "malformed JSON"},
-    404: {"model": ErrorResponse, "description": "unknown map"},
+    404: {"model": ErrorResponse, "description": "unknown map, or unknown options.model (unknown_model: the "
+                                                 "served names in the message and details)"},
     413: {"model": ErrorResponse, "description": "body over the limit"},
     415: {"model": ErrorResponse, "description": "not application/json"},
     422: {"model": ErrorResponse, "description": "invalid request (schema), or a request the map or model "

@@ -17,7 +17,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict, fiel
 from pydantic_core import PydanticCustomError
 
 from core.scene import DT_S
-from service.core.config import get_settings
+from service.core.config import MODEL_ID_PATTERN, get_settings
 
 _S = get_settings()
 COORD_BOUND_M = 1.0e5            # a map frame is a city, not a planet
@@ -138,6 +138,8 @@ Goal = Annotated[GoalPoint | GoalLane, Field(description="exactly one of: a poin
 
 
 class PlanOptions(_Strict):
+    model: str | None = Field(None, pattern=MODEL_ID_PATTERN,
+                              description="which served model plans (GET /models); default: the service's default")
     num_samples: JsonInt = Field(32, ge=1, le=_S.max_samples, description="trajectories sampled from the policy")
     horizon_s: float = Field(6.0, gt=0.0, le=_S.max_horizon_s, allow_inf_nan=False,
                              description="seconds; rounded to whole 1/15 s steps")
@@ -299,6 +301,7 @@ class CandidateOut(BaseModel):
 
 
 class ModelOut(BaseModel):
+    id: str = Field(description="the name the service serves it under (options.model, GET /models)")
     name: str
     version: str
     sha256: str
@@ -316,6 +319,16 @@ class PlanResponse(BaseModel):
     num_valid: int
     timing_ms: dict[str, float]
     meta: dict[str, Any] | None = None
+
+
+class ServedModelOut(ModelOut):
+    default: bool = Field(description="the model a /plan without options.model gets")
+    manifest: dict[str, Any] = Field(description="its manifest.json (I/O spec, limits, training, evaluation)")
+
+
+class ModelsOut(BaseModel):
+    default: str
+    models: list[ServedModelOut] = Field(description="in serving order (by name)")
 
 
 class ErrorBody(BaseModel):

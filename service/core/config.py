@@ -1,6 +1,7 @@
 """Service settings from environment variables (prefix ``PLANNER_``), validated at start-up.
 
     PLANNER_HOST=127.0.0.1 PLANNER_PORT=8000 PLANNER_MODEL_DIR=models/default
+    PLANNER_MODELS=models/  PLANNER_DEFAULT_MODEL=NAME   (several models: every model dir in models/, by name)
     PLANNER_MAP_CACHE=/tmp/mapcache  PLANNER_MAPS=carla_Town03,carla_Town01   (default: every fetched town)
     PLANNER_MAX_BODY_BYTES  PLANNER_MAX_AGENTS  PLANNER_MAX_HISTORY_STEPS  PLANNER_MAX_SAMPLES
     PLANNER_MAX_HORIZON_S  PLANNER_ONNX_THREADS  PLANNER_MAX_CONCURRENT_PLANS  PLANNER_WORKERS
@@ -30,6 +31,7 @@ from core.scene import DT_S
 MAX_BODY_BYTES_CEILING = 64 * 1024 * 1024     # beyond this a single planning request is a mistake or an attack
 _KEY_NAME = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 _SHA256_HEX = re.compile(r"^[0-9a-f]{64}$")
+MODEL_ID_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}$"     # a served model's name: its directory's name
 
 
 @dataclass(frozen=True)
@@ -70,7 +72,13 @@ class Settings(BaseSettings):
     host: str = Field("127.0.0.1", description="bind address (127.0.0.1: local only; the container sets 0.0.0.0)")
     port: int = Field(8000, ge=1, le=65535)
     workers: int = Field(1, ge=1, le=16, description="uvicorn worker processes (python -m service)")
-    model_dir: Path = Field(Path("models/default"), description="exported model: model.onnx + manifest.json")
+    model_dir: Path = Field(Path("models/default"), description="exported model: model.onnx + manifest.json "
+                                                                "(one model, served under its directory's name)")
+    models: Path | None = Field(None, description="a directory of exported model directories, each served under "
+                                                  "its name (options.model); when set, model_dir is not read")
+    default_model: str | None = Field(None, pattern=MODEL_ID_PATTERN,
+                                      description="the model a /plan without options.model gets; None: the first "
+                                                  "by name")
     map_cache: Path | None = Field(None, description="CARLA map cache (planner maps fetch); None: core's default")
     maps: Annotated[tuple[str, ...] | None, NoDecode] = Field(
         None, description="maps to serve, comma-separated ids; unset: every town in the map cache")

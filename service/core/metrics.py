@@ -1,4 +1,8 @@
-"""Prometheus metrics of one app (own registry: two apps in one process do not collide)."""
+"""Prometheus metrics of one app (own registry: two apps in one process do not collide).
+
+The HTTP metrics are by endpoint (the model is not known before the body is read, and a refused request has
+none); the /plan metrics carry the ``model`` that planned (its served name), so two models of one service
+can be told apart on a dashboard."""
 
 from __future__ import annotations
 
@@ -16,22 +20,27 @@ class Metrics:
                                 ("endpoint", "method", "status"), registry=r)
         self.latency = Histogram("planner_http_request_duration_seconds", "HTTP request latency by endpoint",
                                  ("endpoint", "method"), buckets=LATENCY_BUCKETS_S, registry=r)
-        self.stage = Histogram("planner_plan_stage_seconds", "time per /plan pipeline stage", ("stage",),
+        self.plans = Histogram("planner_plan_seconds", "/plan pipeline time (timing_ms.total) by model", ("model",),
+                               buckets=LATENCY_BUCKETS_S, registry=r)
+        self.stage = Histogram("planner_plan_stage_seconds", "time per /plan pipeline stage", ("model", "stage"),
                                buckets=STAGE_BUCKETS_S, registry=r)
-        self.candidates = Histogram("planner_plan_candidates", "sampled candidates per /plan request",
+        self.candidates = Histogram("planner_plan_candidates", "sampled candidates per /plan request", ("model",),
                                     buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256), registry=r)
         self.valid_fraction = Histogram("planner_plan_valid_fraction", "fraction of sampled candidates that pass "
-                                        "every check, per /plan request",
+                                        "every check, per /plan request", ("model",),
                                         buckets=(0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0), registry=r)
         self.fallbacks = Counter("planner_plan_fallbacks", "/plan answers whose selected plan is the fallback",
-                                 registry=r)
+                                 ("model",), registry=r)
 
     def observe_plan(self, body: dict) -> None:
+        model = body["model"]["id"]
         for name, ms in body["timing_ms"].items():
-            if name != "total":
-                self.stage.labels(name).observe(ms / 1e3)
+            if name == "total":
+                self.plans.labels(model).observe(ms / 1e3)
+            else:
+                self.stage.labels(model, name).observe(ms / 1e3)
         n = int(body["num_samples"])
-        self.candidates.observe(n)
-        self.valid_fraction.observe(body["num_valid"] / max(n, 1))
+        self.candidates.labels(model).observe(n)
+        self.valid_fraction.labels(model).observe(body["num_valid"] / max(n, 1))
         if body["fallback"]:
-            self.fallbacks.inc()
+            self.fallbacks.labels(model).inc()

@@ -6,7 +6,7 @@ from typing import Literal
 
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
 from service.api.deps import State
 from service.api.errors import error_response
@@ -28,7 +28,8 @@ class ModelId(BaseModel):
 class Ready(BaseModel):
     status: Literal["ready"]
     maps: list[str]
-    model: ModelId
+    model: ModelId = Field(description="the default model")
+    models: list[str] = Field(description="every served model's name (GET /models)")
 
 
 @router.get("/healthz", response_model=Alive)
@@ -42,4 +43,5 @@ def readyz(state: State) -> JSONResponse:
         return error_response(503, "not_ready", f"not ready: {state.status}")
     rt = state.runtime
     return JSONResponse({"status": "ready", "maps": sorted(state.maps),
-                         "model": {"name": rt.name, "version": rt.version, "sha256": rt.sha256}})
+                         "model": {"name": rt.name, "version": rt.version, "sha256": rt.sha256},
+                         "models": state.models.names if state.models is not None else []})

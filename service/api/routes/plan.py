@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 
-from service.api.deps import ReadyState, map_bundle
+from service.api.deps import ReadyState, map_bundle, served_model
 from service.api.responses import BODY
 from service.api.schemas import PlanRequest, PlanResponse
 from service.planning.pipeline import plan
@@ -15,12 +15,16 @@ router = APIRouter(tags=["planning"])
 @router.post("/plan", response_model=PlanResponse, responses=BODY)
 def plan_endpoint(req: PlanRequest, state: ReadyState, request: Request) -> JSONResponse:
     """Plan for the AV: candidates (best first), their checks, the selected plan. Coordinates: the map's
-    right-handed frame, metres, radians; states 1/15 s apart."""
+    right-handed frame, metres, radians; states 1/15 s apart. ``options.model`` picks the model (GET /models);
+    the answer's ``model.id`` names the one that planned."""
     bundle = map_bundle(state, req.map_id)
+    model_id, runtime = served_model(state, req.options.model)
     assert state.plan_slots is not None
     with state.plan_slots:
-        body = plan(req, bundle, state.runtime)
+        body = plan(req, bundle, runtime)
+    body["model"] = {"id": model_id, **body["model"]}
     state.metrics.observe_plan(body)
-    request.state.access = {"model": body["model"]["version"], "fallback": body["fallback"],
-                            "num_valid": body["num_valid"], "num_samples": body["num_samples"]}
+    request.state.access = {"model": model_id, "model_version": body["model"]["version"],
+                            "fallback": body["fallback"], "num_valid": body["num_valid"],
+                            "num_samples": body["num_samples"]}
     return JSONResponse(body)      # already plain JSON types; skips re-validating ~15k numbers
