@@ -526,9 +526,13 @@ def _run_table(args: argparse.Namespace) -> int:
 
 def _configure_loadtest(p: argparse.ArgumentParser) -> None:
     p.add_argument("--url", required=True, metavar="URL", help="the planning service, e.g. http://127.0.0.1:8000")
+    p.add_argument("--model", metavar="NAME",
+                   help="the model of --url to send to, by name (options.model; GET /models; default: its default)")
     p.add_argument("--compare", metavar="URL2",
-                   help="a second service (another model): the same snapshots go to both, the report puts them "
-                        "side by side")
+                   help="a second service: the same snapshots go to both, the report puts them side by side")
+    p.add_argument("--compare-model", metavar="NAME",
+                   help="the second target's model by name: on --compare, or without it on the same service as "
+                        "--url (two models of one service side by side)")
     p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (planner gen-data)")
     p.add_argument("--test-set", default="unbiased",
                    choices=("unbiased", "route_generalization", "interactive", "unseen_town"),
@@ -554,7 +558,12 @@ def _run_loadtest(args: argparse.Namespace) -> int:
     from core.data.storage import DatasetReader
     from service import loadtest as lt
 
-    urls = [args.url] + ([args.compare] if args.compare else [])
+    targets = [(args.url, args.model)]
+    if args.compare or args.compare_model:
+        targets.append((args.compare or args.url, args.compare_model))
+    if len(targets) == 2 and targets[0] == targets[1]:
+        raise PlannerError("--compare/--compare-model name the same service and model as --url/--model")
+    urls = [u for u, _ in targets]
     served = lt.served_maps(args.url)          # None: the service does not say; send everything
     snapshots = lt.load_snapshots(args.data, args.test_set, args.limit, args.seed, maps=served,
                                   num_samples=args.num_samples, horizon_s=args.horizon)
@@ -564,17 +573,19 @@ def _run_loadtest(args: argparse.Namespace) -> int:
     print(f"{len(snapshots)} {args.test_set} snapshots from {args.data}; {args.duration:g} s per service, "
           f"concurrency {args.concurrency}" + (f", {args.rate:g} req/s" if args.rate else ", closed loop"))
     results = []
-    for url in urls:
-        res = lt.run_load(url, snapshots, args.concurrency, args.duration, args.rate, args.timeout)
+    for url, model in targets:
+        res = lt.run_load(url, snapshots, args.concurrency, args.duration, args.rate, args.timeout, model=model)
         ld = lt.load_summary(res)
         lat = ld["latency_ms"]
-        print(f"{url}: {ld['requests']} requests, {ld['ok']} ok, {ld['achieved_rps']:.2f} req/s, "
+        print(f"{url}{f' model {model}' if model else ''}: {ld['requests']} requests, {ld['ok']} ok, "
+              f"{ld['achieved_rps']:.2f} req/s, "
               f"p50 {lat['p50']:.1f} ms, p99 {lat['p99']:.1f} ms, errors {ld['errors'] or 'none'}")
         results.append(res)
     settings = {"data": str(args.data), "dataset_id": DatasetReader(args.data).dataset_id, "test_set": args.test_set,
                 "limit": args.limit, "seed": args.seed, "concurrency": args.concurrency, "duration_s": args.duration,
                 "rate_hz": args.rate, "num_samples": args.num_samples, "horizon_s": args.horizon,
-                "timeout_s": args.timeout, "urls": urls, "served_maps": served}
+                "timeout_s": args.timeout, "urls": urls,
+                "targets": [{"url": u, "model": m} for u, m in targets], "served_maps": served}
     report = lt.build_report(snapshots, results, settings, shlex.join(["planner", *sys.argv[1:]]))
     for path in lt.write_report(report, args.out):
         print(path)

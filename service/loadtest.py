@@ -1,8 +1,10 @@
 """Load-test client for ``POST /plan`` that also judges the answers (``planner loadtest``).
 
 It replays real test-set snapshots (``core.data.test_sets.select`` + ``service.snapshot.plan_request_from_segment``)
-against one service, or the same snapshots against two (``compare_url``: two models side by side), with an
-async httpx client, and reports
+against one service, or the same snapshots against two targets side by side, with an async httpx client. A
+target is a service and optionally one of its models (``model``: sent as ``options.model``; every answer
+must name it, else it counts as ``wrong_model``), so two models can be compared on two services or on one
+service that serves both (``PLANNER_MODELS``). It reports
 
 * load: offered and achieved request rates, latency p50/p90/p99 (ms), errors by HTTP status (or transport
   error), the server's own per-stage ``timing_ms``;
@@ -79,13 +81,14 @@ class Sample:
 @dataclass
 class LoadResult:
     url: str
-    model: dict
+    model: dict                          # what the service says of the model: id, name, version, sha256
     samples: list[Sample] = field(default_factory=list)
     duration_s: float = 0.0              # the requested duration (sending window)
     wall_s: float = 0.0                  # start to the last answer
     rate_hz: float | None = None
     concurrency: int = 1
     host_loadavg_1m: tuple[float, float] = (math.nan, math.nan)     # this host's, at the start and the end
+    requested_model: str | None = None   # options.model sent (None: the service's default)
 
 
 # ---------------------------------------------------------------------------------------------- snapshots
@@ -129,6 +132,7 @@ def summarize_answer(answer: dict) -> dict:
     finals = np.array([[c["trajectory"]["x"][-1], c["trajectory"]["y"][-1]] for c in sampled if c["trajectory"]["x"]],
                       dtype=np.float64).reshape(-1, 2)
     return {
+        "model_id": (answer.get("model") or {}).get("id"),
         "selected": selected,
         "selected_valid": bool(chosen.get("valid")) if chosen is not None else False,
         "finals": finals,
@@ -234,7 +238,17 @@ def snapshot_quality(summary: dict, snap: Snapshot, index) -> dict[str, float | 
 
 
 # ---------------------------------------------------------------------------------------------- load
-async def _post(client, url: str, snap_i: int, body: bytes, t_ref: float, t_sched: float) -> Sample:
+def with_model(body: bytes, model: str | None) -> bytes:
+    """A /plan body with ``options.model`` set (unchanged for None: the service's default)."""
+    if model is None:
+        return body
+    req = json.loads(body)
+    req["options"] = {**(req.get("options") or {}), "model": model}
+    return json.dumps(req).encode()
+
+
+async def _post(client, url: str, snap_i: int, body: bytes, t_ref: float, t_sched: float,
+                expect_model: str | None = None) -> Sample:
     import httpx
 
     try:
@@ -246,6 +260,8 @@ async def _post(client, url: str, snap_i: int, body: bytes, t_ref: float, t_sche
                 answer = summarize_answer(r.json())
             except (ValueError, KeyError, TypeError, IndexError):
                 return Sample(snap_i, t_sched, latency_ms, "bad_answer")
+            if expect_model is not None and answer["model_id"] != expect_model:
+                return Sample(snap_i, t_sched, latency_ms, "wrong_model")
         return Sample(snap_i, t_sched, latency_ms, r.status_code, answer)
     except httpx.HTTPError as exc:
         return Sample(snap_i, t_sched, 1000.0 * (time.perf_counter() - t_ref - t_sched),
@@ -253,15 +269,16 @@ async def _post(client, url: str, snap_i: int, body: bytes, t_ref: float, t_sche
 
 
 async def _run_load(base_url: str, snapshots: Sequence[Snapshot], concurrency: int, duration_s: float,
-                    rate_hz: float | None, timeout_s: float) -> LoadResult:
+                    rate_hz: float | None, timeout_s: float, model: str | None) -> LoadResult:
     import httpx
 
     url = base_url.rstrip("/") + "/plan"
+    bodies = [with_model(s.body, model) for s in snapshots]
     limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
     order = itertools.cycle(range(len(snapshots)))
     samples: list[Sample] = []
     async with httpx.AsyncClient(timeout=timeout_s, limits=limits) as client:
-        model = await _model_info(client, base_url)
+        info = await _model_info(client, base_url, model)
         load_before = os.getloadavg()[0]
         t_ref = time.perf_counter()
 
@@ -269,7 +286,7 @@ async def _run_load(base_url: str, snapshots: Sequence[Snapshot], concurrency: i
             async def worker() -> None:
                 while (t := time.perf_counter() - t_ref) < duration_s:
                     i = next(order)
-                    samples.append(await _post(client, url, i, snapshots[i].body, t_ref, t))
+                    samples.append(await _post(client, url, i, bodies[i], t_ref, t, model))
 
             await asyncio.gather(*(worker() for _ in range(concurrency)))
         else:                                       # open loop: scheduled sends, at most `concurrency` in flight
@@ -277,7 +294,7 @@ async def _run_load(base_url: str, snapshots: Sequence[Snapshot], concurrency: i
 
             async def one(i: int, t_sched: float) -> None:
                 async with gate:
-                    samples.append(await _post(client, url, i, snapshots[i].body, t_ref, t_sched))
+                    samples.append(await _post(client, url, i, bodies[i], t_ref, t_sched, model))
 
             tasks = []
             for k in itertools.count():
@@ -289,34 +306,58 @@ async def _run_load(base_url: str, snapshots: Sequence[Snapshot], concurrency: i
             await asyncio.gather(*tasks)
         wall_s = time.perf_counter() - t_ref
     samples.sort(key=lambda s: s.t_s)
-    return LoadResult(base_url, model, samples, duration_s, wall_s, rate_hz, concurrency,
-                      (load_before, os.getloadavg()[0]))
+    return LoadResult(base_url, info, samples, duration_s, wall_s, rate_hz, concurrency,
+                      (load_before, os.getloadavg()[0]), model)
 
 
-async def _model_info(client, base_url: str) -> dict:
-    """``GET /model``'s name, version and sha256 (or the error, for a report that still says what it hit)."""
+async def _get_json(client, url: str) -> tuple[Any, str | None]:
+    """(the JSON body, None) of a 200 answer, else (None, what went wrong)."""
     import httpx
 
+    path = "/" + url.split("/")[-1]
     try:
-        r = await client.get(base_url.rstrip("/") + "/model")
+        r = await client.get(url)
     except httpx.HTTPError as exc:
-        return {"error": f"transport:{type(exc).__name__}"}
+        return None, f"transport:{type(exc).__name__}"
     if r.status_code != 200:
-        return {"error": f"GET /model: HTTP {r.status_code}"}
+        return None, f"GET {path}: HTTP {r.status_code}"
     try:
-        m = r.json()
+        return r.json(), None
     except ValueError:
-        return {"error": "GET /model: not JSON"}
-    return {k: m.get(k) for k in ("name", "version", "sha256", "created") if k in m}
+        return None, f"GET {path}: not JSON"
+
+
+async def _model_info(client, base_url: str, model: str | None = None) -> dict:
+    """The served name (``id``), name, version, sha256 and created of the model a target plans with: from
+    ``GET /models`` (``model``, or the default), else ``GET /model`` for the default of a service without
+    ``/models``; or the error, for a report that still says what it hit."""
+    keys = ("name", "version", "sha256", "created")
+    base = base_url.rstrip("/")
+    listing, err = await _get_json(client, base + "/models")
+    if listing is not None:
+        want = model if model is not None else listing.get("default")
+        for m in listing.get("models", []):
+            if m.get("id") == want:
+                manifest = m.get("manifest") or {}
+                return {"id": want, **{k: m.get(k, manifest.get(k)) for k in keys if k in m or k in manifest}}
+        return {"error": f"model {want!r} is not served (GET /models: "
+                         f"{', '.join(str(m.get('id')) for m in listing.get('models', []))})"}
+    if model is not None or (err or "").startswith("transport:"):
+        return {"error": err}
+    m, err = await _get_json(client, base + "/model")
+    if m is None:
+        return {"error": err}
+    return {k: m.get(k) for k in keys if k in m}
 
 
 def run_load(base_url: str, snapshots: Sequence[Snapshot], concurrency: int = 1, duration_s: float = 10.0,
-             rate_hz: float | None = None, timeout_s: float = 60.0) -> LoadResult:
+             rate_hz: float | None = None, timeout_s: float = 60.0, model: str | None = None) -> LoadResult:
+    """Send ``snapshots`` to ``base_url``'s /plan; ``model``: one of its models by name (None: its default)."""
     if not snapshots:
         raise ValueError("no snapshots to send")
     if concurrency < 1 or not duration_s > 0 or (rate_hz is not None and not rate_hz > 0):
         raise ValueError("concurrency >= 1, duration_s > 0 and rate_hz > 0 (or None) are required")
-    return asyncio.run(_run_load(base_url, snapshots, concurrency, duration_s, rate_hz, timeout_s))
+    return asyncio.run(_run_load(base_url, snapshots, concurrency, duration_s, rate_hz, timeout_s, model))
 
 
 # ---------------------------------------------------------------------------------------------- statistics
@@ -406,7 +447,7 @@ def build_report(snapshots: Sequence[Snapshot], results: Sequence[LoadResult], s
                 for i, a in sorted(first_answers(res).items())}
         per_service_rows.append(rows)
         services.append({
-            "url": res.url, "model": res.model, "load": load_summary(res),
+            "url": res.url, "requested_model": res.requested_model, "model": res.model, "load": load_summary(res),
             "quality": pool_quality(list(rows.values())), "snapshots_answered": len(rows),
             "per_snapshot": [{"snapshot": i, "segment_id": snapshots[i].segment_id, **_jsonable(r)}
                              for i, r in rows.items()],
@@ -470,10 +511,15 @@ def _metric_cell(q: dict, name: str) -> str:
     return f"{_fmt(m['mean'], 2)}{ci}"
 
 
+def _model_label(service: dict) -> str:
+    m = service["model"]
+    return str(m.get("id") or m.get("name") or service.get("requested_model") or m.get("error", "?"))
+
+
 def render_markdown(report: dict) -> str:
     s = report["settings"]
     svcs = report["services"]
-    heads = [f"{i + 1}: {sv['model'].get('name', sv['model'].get('error', '?'))}" for i, sv in enumerate(svcs)]
+    heads = [f"{i + 1}: {_model_label(sv)}" for i, sv in enumerate(svcs)]
     lines = [
         f"# Load test: {s['test_set']} snapshots against `POST /plan`",
         "",
@@ -485,12 +531,15 @@ def render_markdown(report: dict) -> str:
         f"Load: {svcs[0]['load']['mode']}, concurrency {s['concurrency']}, {s['duration_s']:g} s per service"
         + (f", {s['rate_hz']:g} req/s scheduled" if s.get("rate_hz") else "") + ".",
         "",
-        "Services:",
+        "Targets (service, model):",
         "",
     ]
     for h, sv in zip(heads, svcs, strict=True):
         m = sv["model"]
-        lines.append(f"- {h} at `{sv['url']}`: model {m.get('name', '-')} version {m.get('version', '-')}, "
+        asked = sv.get("requested_model")
+        lines.append(f"- {h} at `{sv['url']}`"
+                     + (f" with `options.model = {asked}`" if asked else "")
+                     + f": model {m.get('id', '-')} = {m.get('name', '-')} version {m.get('version', '-')}, "
                      f"sha256 `{m.get('sha256', m.get('error', '-'))}`")
     lines += ["", "## Load", "", "| | " + " | ".join(heads) + " |", "|---" * (len(svcs) + 1) + "|"]
 
@@ -522,9 +571,9 @@ def render_markdown(report: dict) -> str:
     quality_table("## Trajectories (each snapshot's first answer; mean ± 95 % half-width)",
                   [sv["quality"] for sv in svcs], [sv["snapshots_answered"] for sv in svcs])
     if "paired" in report and report["paired"]["snapshots"] == 0:
-        lines += ["", "## Paired", "", "No snapshot was answered by both services."]
+        lines += ["", "## Paired", "", "No snapshot was answered by both targets."]
     elif "paired" in report:
-        quality_table(f"## Paired: the {report['paired']['snapshots']} snapshots both services answered",
+        quality_table(f"## Paired: the {report['paired']['snapshots']} snapshots both targets answered",
                       report["paired"]["quality"], [report["paired"]["snapshots"]] * 2)
     lines += [
         "",
@@ -578,5 +627,5 @@ def served_maps(base_url: str, timeout_s: float = 30.0) -> list[str] | None:
 __all__ = [
     "ADE_HORIZONS_S", "LoadResult", "Sample", "Snapshot", "build_report", "expert_errors", "latency_stats",
     "load_snapshots", "load_summary", "mean_pairwise_distance", "pool_quality", "render_markdown", "replay_checks",
-    "run_load", "served_maps", "summarize_answer", "write_report",
+    "run_load", "served_maps", "summarize_answer", "with_model", "write_report",
 ]
