@@ -359,6 +359,11 @@ def test_serve_check_applies_options_over_variables_and_refuses_bad_settings():
             "PLANNER_HOST=127.0.0.1"} <= lines
     assert_user_error(planner("serve", "--check", "--port", "0"), 2, "PLANNER_PORT")
     assert_user_error(planner("serve", "--check", "--maps", "carla_Town99"), 2, "PLANNER_MAPS", "unknown map")
+    proc = planner("serve", "--check", "--models", "models", "--default-model", "default")
+    assert proc.returncode == 0, proc.stderr
+    assert {"PLANNER_MODELS=models", "PLANNER_DEFAULT_MODEL=default"} <= set(proc.stdout.splitlines())
+    proc = planner("serve", "--check", "--model", "models/default", "--models", "models")
+    assert proc.returncode == 2 and "not allowed with argument" in proc.stderr
 
 
 def test_api_key_makes_a_key_and_its_hashed_entry():
