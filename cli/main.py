@@ -439,6 +439,11 @@ def _configure_eval(p: argparse.ArgumentParser) -> None:
                    choices=("unbiased", "route_generalization", "interactive", "unseen_town", "validation"),
                    help="the paper's test sets, unseen_town, or validation (val split: model selection only)")
     p.add_argument("--route", choices=("logged", "novel"), default="logged", help="goal route (default logged)")
+    p.add_argument("--agents", choices=("log", "scripted", "learned"), default="log",
+                   help="other road users: 'log' playback (default); 'scripted': on the interactive set the 8 "
+                        "fully observed agents closest to the AV's logged trajectory are taken over by the "
+                        "scripted driver that generated the data (own route and parameters, reacting to the "
+                        "AV); 'learned': a learned agent policy (not built yet)")
     p.add_argument("--limit", type=_positive_int, metavar="N", help="at most N segments (seeded random draw)")
     p.add_argument("--seed", type=int, default=0, help="seed of the draw (default 0)")
     p.add_argument("--workers", type=_positive_int, default=1, metavar="N", help="scoring processes (default 1)")
@@ -474,7 +479,7 @@ def _run_eval(args: argparse.Namespace) -> int:
     elif args.encoder != "efficient" or args.actions != "sample":
         raise PlannerError("--encoder and --actions apply to trained runs only")
     report = evaluate(DatasetReader(args.data), name, args.test_set, route=args.route, limit=args.limit,
-                      seed=args.seed, workers=args.workers, batch_policy=batch_policy)
+                      seed=args.seed, workers=args.workers, batch_policy=batch_policy, agents=args.agents)
     if batch_policy is not None:            # what trained the policy, so the report can be reproduced
         info = batch_policy.run_info
         report["policy_run"] = {"dir": str(args.policy), "step": batch_policy.step,
@@ -482,7 +487,8 @@ def _run_eval(args: argparse.Namespace) -> int:
                                 "config": info.get("config"),
                                 "dataset_id": info.get("dataset_id"), "git_commit": info.get("git_commit"),
                                 "command": info.get("command")}
-    print(f"{args.policy} on {args.test_set} ({args.route} route), {report['n_segments']} segments, "
+    print(f"{args.policy} on {args.test_set} ({args.route} route, {args.agents} agents), "
+          f"{report['n_segments']} segments, "
           f"{report['seconds']:.1f} s")
     print(TABLE_HEADER)
     print(table_row(report))

@@ -26,6 +26,7 @@ from core.maps.lane_index import LaneIndex
 from core.metrics import aggregate, evaluate_segment
 from core.routing import LaneGraph
 from core.scene import RouteRef, Segment
+from core.sim.reactive import AGENT_KINDS, ReactiveAgents, react_to
 
 Policy = Callable[[Segment, RouteRef], Segment]
 TABLE_METRICS = ("success", "route_failure", "collision", "offroad", "route_progress_ratio")
@@ -58,17 +59,21 @@ def constant_velocity(segment: Segment, route: RouteRef) -> Segment:
     return dataclasses.replace(segment, agents=agents)
 
 
-def rule(segment: Segment, route: RouteRef) -> Segment:
+def rule(segment: Segment, route: RouteRef, world: ReactiveAgents | None = None) -> Segment:
     """The PDM-Closed-style rule planner (``core.planning.rule``) replanning at 5 Hz along ``route``, the
-    other agents on their log and forecast at constant velocity (``core.planning.drive``)."""
+    other agents on their log (or reacting to it in ``world``) and forecast at constant velocity
+    (``core.planning.drive``)."""
     from core.planning.drive import drive_rule
 
     graph, _ = _map_context(segment.map_id)
     _, road_lanes = graph.road_route(route.lane_ids)
-    return drive_rule(segment, route, graph.road_map, road_lanes, _fast_lanes(segment.map_id))
+    return drive_rule(segment, route, graph.road_map, road_lanes, _fast_lanes(segment.map_id), world=world)
 
 
 POLICIES: dict[str, Policy] = {"playback": playback, "constant_velocity": constant_velocity, "rule": rule}
+# Built-ins whose AV reacts to the other agents: they drive inside the reactive world step by step. The
+# others decide the AV's future without looking at anyone (open loop), so the agents react to it afterwards.
+CLOSED_LOOP = {"rule"}
 
 
 @functools.lru_cache(maxsize=8)
@@ -84,35 +89,56 @@ def _fast_lanes(map_id: str):
     return FastLaneQuery(_map_context(map_id)[1])
 
 
-def _score(reader: DatasetReader, policy: Policy, route: str, cases: list[TestCase]) -> tuple[list, dict[str, int]]:
+def _world(seg: Segment, case: TestCase, agents: str) -> ReactiveAgents | None:
+    """The reactive world of a case (None: every other agent on its log)."""
+    if agents == "log":
+        return None
+    from core.data.episodes import episode_scenario
+
+    return ReactiveAgents(seg, case.interactive_agents, episode_scenario(seg))
+
+
+def _score(reader: DatasetReader, policy_name: str, policy: Policy, route: str, cases: list[TestCase],
+           agents: str = "log") -> tuple[list, dict[str, int]]:
     rows = []
     per_map: dict[str, int] = {}
     for case in cases:
         seg = reader[case.index]
         goal = goal_route(seg, route)
         graph, index = _map_context(seg.map_id)
-        rows.append(evaluate_segment(policy(seg, goal), seg, graph, index, route=goal))
+        world = _world(seg, case, agents)
+        if world is None:
+            rollout = policy(seg, goal)
+        elif policy_name in CLOSED_LOOP:
+            rollout = rule(seg, goal, world)
+        else:
+            rollout = react_to(policy(seg, goal), world)
+        rows.append(evaluate_segment(rollout, seg, graph, index, route=goal))
         per_map[seg.map_id] = per_map.get(seg.map_id, 0) + 1
     return rows, per_map
 
 
-def _score_chunk(root: str, policy_name: str, route: str, cases: list[TestCase]) -> tuple[list, dict[str, int]]:
+def _score_chunk(root: str, policy_name: str, route: str, cases: list[TestCase],
+                 agents: str) -> tuple[list, dict[str, int]]:
     """Worker-process entry: built-in policies only (they are importable by name)."""
-    return _score(DatasetReader(root), POLICIES[policy_name], route, cases)
+    return _score(DatasetReader(root), policy_name, POLICIES[policy_name], route, cases, agents)
 
 
-BatchPolicy = Callable[[list[Segment], list[RouteRef]], list[Segment]]
+# segments, goal routes and (reactive agents) one world per segment or None -> rollouts
+BatchPolicy = Callable[[list[Segment], list[RouteRef], list[ReactiveAgents | None]], list[Segment]]
 
 
 def _score_batched(reader: DatasetReader, policy: BatchPolicy, route: str, cases: list[TestCase],
-                   batch_size: int) -> tuple[list, dict[str, int]]:
+                   batch_size: int, agents: str = "log") -> tuple[list, dict[str, int]]:
     """Learned policies roll out many segments at once (batched inference), then score each."""
     rows = []
     per_map: dict[str, int] = {}
     for k in range(0, len(cases), batch_size):
-        segs = [reader[c.index] for c in cases[k:k + batch_size]]
+        chunk = cases[k:k + batch_size]
+        segs = [reader[c.index] for c in chunk]
         goals = [goal_route(s, route) for s in segs]
-        for seg, goal, rollout in zip(segs, goals, policy(segs, goals), strict=True):
+        worlds = [_world(s, c, agents) for s, c in zip(segs, chunk, strict=True)]
+        for seg, goal, rollout in zip(segs, goals, policy(segs, goals, worlds), strict=True):
             graph, index = _map_context(seg.map_id)
             rows.append(evaluate_segment(rollout, seg, graph, index, route=goal))
             per_map[seg.map_id] = per_map.get(seg.map_id, 0) + 1
@@ -121,10 +147,20 @@ def _score_batched(reader: DatasetReader, policy: BatchPolicy, route: str, cases
 
 def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str = "logged",
              limit: int | None = None, seed: int = 0, policy: Policy | None = None, workers: int = 1,
-             batch_policy: BatchPolicy | None = None, batch_size: int = 32) -> dict:
+             batch_policy: BatchPolicy | None = None, batch_size: int = 32, agents: str = "log") -> dict:
     """Score ``policy`` (or the named built-in, or a ``batch_policy`` such as a trained run) on ``test_set``;
     returns the report dict. ``workers`` > 1 scores built-in policies in that many processes
-    (order-independent: the pooled numbers are the same)."""
+    (order-independent: the pooled numbers are the same). ``agents``: how the other road users move
+    (``core.sim.reactive``): ``log`` playback, or ``scripted`` for the Interactive set's 8 chosen agents."""
+    if agents not in AGENT_KINDS:
+        raise PlannerError(f"unknown agent kind {agents!r}; known: {', '.join(AGENT_KINDS)}")
+    if agents == "learned":
+        raise PlannerError("--agents learned: the learned agent policy is not built yet (use log or scripted)")
+    if agents != "log" and test_set != "interactive":
+        raise PlannerError(f"--agents {agents} controls the Interactive set's 8 chosen agents: use "
+                           f"--test-set interactive (got {test_set!r})")
+    if agents != "log" and policy is not None and batch_policy is None:
+        raise PlannerError(f"--agents {agents} needs a built-in policy or a trained run")
     if policy is None and batch_policy is None:
         if policy_name not in POLICIES:
             raise PlannerError(f"unknown policy {policy_name!r}; built in: {', '.join(POLICIES)} "
@@ -138,14 +174,14 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
         raise PlannerError(f"test set {test_set!r} is empty in {reader.root}")
     per_map: dict[str, int]
     if batch_policy is not None:
-        rows, per_map = _score_batched(reader, batch_policy, route, cases, batch_size)
+        rows, per_map = _score_batched(reader, batch_policy, route, cases, batch_size, agents)
     elif workers > 1 and policy_name in POLICIES:
         from concurrent.futures import ProcessPoolExecutor
 
         chunks = [cases[k::workers] for k in range(workers)]
         with ProcessPoolExecutor(workers) as pool:
             parts = list(pool.map(_score_chunk, [str(reader.root)] * workers, [policy_name] * workers,
-                                  [route] * workers, chunks))
+                                  [route] * workers, chunks, [agents] * workers))
         rows = [r for part in parts for r in part[0]]
         per_map = {}
         for part in parts:
@@ -153,12 +189,13 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
                 per_map[k] = per_map.get(k, 0) + v
     else:
         assert policy is not None
-        rows, per_map = _score(reader, policy, route, cases)
+        rows, per_map = _score(reader, policy_name, policy, route, cases, agents)
     pooled = aggregate(rows)
     return {
         "policy": policy_name,
         "test_set": test_set,
         "route": route,
+        "agents": agents,
         "n_segments": len(rows),
         "metrics": {REPORT_NAMES.get(k, k): {"mean": _num(v["mean"]), "ci95": _num(v["ci95"]), "n": v["n"]}
                     for k, v in pooled.items()},
@@ -167,6 +204,7 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
         # which segments were scored: reports with equal digests are comparable row by row (``table``)
         "cases_sha256": hashlib.sha256(json.dumps([c.index for c in cases]).encode()).hexdigest(),
         "seconds": round(time.perf_counter() - t0, 2),
+        "workers": workers if batch_policy is None else 1,
         "expert": "scripted driver on CARLA towns",
     }
 
@@ -192,7 +230,8 @@ def write_report(report: dict, out: Path, command: str) -> tuple[Path, Path]:
     report = {**report, "command": command}
     json_path, md_path = out.with_suffix(".json"), out.with_suffix(".md")
     json_path.write_text(json.dumps(report, indent=2) + "\n")
-    md = (f"# {report['policy']} on the {report['test_set']} test set, {report['route']} route\n\n"
+    md = (f"# {report['policy']} on the {report['test_set']} test set, {report['route']} route, "
+          f"{report.get('agents', 'log')} agents\n\n"
           f"Command: `{command}`  \nDataset: `{report['dataset']['dataset_id']}` ({report['n_segments']} segments; "
           f"expert = {report['expert']}); mean ± 95 % CI (normal approximation).\n\n"
           f"{TABLE_HEADER}\n{table_row(report)}\n\n"

@@ -1,5 +1,6 @@
 """A trained run as a closed-loop policy for ``core.evaluation``: batched rollouts of the AV over whole
-segments, other agents on log playback (the paper's Table 1 setting).
+segments, other agents on log playback (the paper's Table 1 setting) or, with reactive agents
+(``core.sim.reactive``), stepped together with the AV.
 
 ``LearnedPolicy(run_dir)`` loads ``config.json`` + ``best.pt`` (the checkpoint chosen by closed-loop
 validation; ``checkpoint="last"``: ``checkpoint.pt``, the latest step; a run without ``best.pt`` uses
@@ -20,13 +21,14 @@ import numpy as np
 import torch
 
 from core.errors import PlannerError
-from core.features import FeatureConfig, feature_config_from_dict, from_frame
+from core.features import FeatureConfig, feature_config_from_dict, from_frame, to_frame
 from core.maps import load_map
 from core.scene import CURRENT_STEP, DT_S, SEGMENT_STEPS, RouteRef, Segment
+from core.sim.reactive import ReactiveAgents
 from training.batch import collate, segment_example
 from training.gmm import draw_noise
 from training.losses import policy_rollout
-from training.model import EncoderConfig, Policy, PolicyConfig
+from training.model import EncoderConfig, Policy, PolicyConfig, StepInputs, delta_step
 
 HORIZON = SEGMENT_STEPS - CURRENT_STEP - 1          # the whole 9 s future
 
@@ -74,18 +76,84 @@ class LearnedPolicy:
         self.generator = torch.Generator().manual_seed(seed)
         self.features = features
 
-    def __call__(self, segments: list[Segment], routes: list[RouteRef]) -> list[Segment]:
+    def __call__(self, segments: list[Segment], routes: list[RouteRef],
+                 worlds: list[ReactiveAgents | None] | None = None) -> list[Segment]:
+        """One rollout per segment along its goal route. ``worlds`` (reactive agents, one per segment or
+        None): the AV is stepped inside them, the packed agents they control seen where they are."""
         examples = []
         for seg, route in zip(segments, routes, strict=True):
             conditioned = dataclasses.replace(seg, logged_route=route)   # the goal route the policy follows
             examples.append(segment_example(conditioned, load_map(seg.map_id), HORIZON, self.features))
         batch = collate(examples)
         noise = draw_noise((len(examples), 1, HORIZON), self.policy.cfg.num_components, self.generator)
+        reactive = worlds is not None and any(w is not None for w in worlds)
         with torch.no_grad():
-            rollout = policy_rollout(self.policy, batch, noise, naive=self.naive, mode=self.actions == "mode")
-        poses = rollout.poses[:, 0].double().numpy()                                     # (B, T + 1, 3)
-        return [_with_av_future(seg, ex.packed.frame, p) for seg, ex, p in zip(segments, examples, poses,
-                                                                                   strict=True)]
+            if reactive:
+                assert worlds is not None
+                poses = self._reactive_rollout(segments, examples, batch, noise, worlds)
+            else:
+                rollout = policy_rollout(self.policy, batch, noise, naive=self.naive, mode=self.actions == "mode")
+                poses = rollout.poses[:, 0].double().numpy()                             # (B, T + 1, 3)
+        out = [_with_av_future(seg, ex.packed.frame, p) for seg, ex, p in zip(segments, examples, poses,
+                                                                                  strict=True)]
+        if reactive:
+            assert worlds is not None
+            out = [w.segment(o) if w is not None else o for o, w in zip(out, worlds, strict=True)]
+        return out
+
+    def _reactive_rollout(self, segments: list[Segment], examples: list, batch, noise,
+                          worlds: list[ReactiveAgents | None]) -> np.ndarray:
+        """``Policy.rollout`` one step at a time (one sample per scene), the worlds stepped with the AV's
+        new pose after each step and the agents they control re-packed into the next step's inputs.
+        Without controlled agents it is the same computation as ``Policy.rollout`` (tested)."""
+        policy = self.policy
+        gumbel, normal = noise
+        h_len = batch.history
+        cache = policy.encode_static(batch.static, naive=self.naive)
+        history = batch.history_track
+        if h_len > 1:
+            warm = policy.encode_dynamic(cache, batch.steps.steps(0, h_len - 1))
+            state = policy.warm_up(cache, warm, history.steps(0, h_len - 1))
+        else:
+            state = policy.initial_state(len(examples), 1, normal)
+        pose, motion = history.pose[:, -1:], history.motion[:, -1:]
+        agents, mask, lights = batch.steps.agents.clone(), batch.steps.agents_mask, batch.steps.light_states
+        # (scene, packed slot, segment row) for every packed agent a world controls
+        controlled = []
+        for b, (seg, ex, w) in enumerate(zip(segments, examples, worlds, strict=True)):
+            if w is None:
+                continue
+            row_of_id = {int(i): r for r, i in enumerate(seg.agent_ids.tolist())}
+            for slot, aid in enumerate(ex.packed.agent_ids.tolist()):
+                if aid >= 0 and row_of_id[aid] in w.rows:
+                    controlled.append((b, slot, row_of_id[aid]))
+        poses = [pose[:, 0].double().numpy()]
+        for k in range(HORIZON):
+            t = h_len - 1 + k                                    # the inputs' index of segment step CURRENT + k
+            step = StepInputs(agents[:, t:t + 1], mask[:, t:t + 1], lights[:, t:t + 1])
+            gmm, state = policy.step(cache, policy.encode_dynamic(cache, step), pose, motion, history.size, state)
+            action = (gmm.mode_of_best_component() if self.actions == "mode"
+                      else gmm.sample(gumbel[:, :, k], normal[:, :, k]))
+            pose, motion = delta_step(pose, action), action
+            now = pose[:, 0].double().numpy()
+            for b, (ex, w) in enumerate(zip(examples, worlds, strict=True)):
+                if w is None:
+                    continue
+                frame = ex.packed.frame
+                xy, before = from_frame(now[b, :2], frame), from_frame(poses[-1][b, :2], frame)
+                w.step(float(xy[0]), float(xy[1]), float(now[b, 2] + frame[2]),
+                       float(np.linalg.norm(xy - before)) / DT_S)
+            poses.append(now)
+            if k + 1 < HORIZON:
+                for b, slot, row in controlled:
+                    w = worlds[b]
+                    assert w is not None
+                    st, frame = w.states(CURRENT_STEP + k + 1), examples[b].packed.frame
+                    xy = to_frame(np.array([st.x[row], st.y[row]]), frame)
+                    dh = st.heading[row] - frame[2]
+                    agents[b, t + 1, slot] = torch.tensor([xy[0], xy[1], np.cos(dh), np.sin(dh), st.speed[row],
+                                                           st.length[row], st.width[row]], dtype=agents.dtype)
+        return np.stack(poses, 1)                                                        # (B, T + 1, 3)
 
 
 def _with_av_future(seg: Segment, frame: np.ndarray, poses: np.ndarray) -> Segment:

@@ -21,7 +21,7 @@ from core.geometry import project_to_polyline
 from core.maps import load_map
 from core.routing import AlternativeBounds, LaneGraph, Route, Router
 from core.scene import CURRENT_STEP, SEGMENT_STEPS, AgentTrajectories, RouteRef, Segment
-from core.sim.scenario import ScenarioConfig, spawn_scenario
+from core.sim.scenario import Scenario, ScenarioConfig, spawn_scenario
 
 
 @dataclass(frozen=True)
@@ -42,11 +42,34 @@ def router_for_map(map_id: str) -> Router:
     return Router(LaneGraph(load_map(map_id)), cost="time")
 
 
-def run_episode(map_id: str, seed: int, config: EpisodeConfig) -> list[Segment]:
-    router = router_for_map(map_id)
+def _spawn(map_id: str, seed: int, config: EpisodeConfig) -> tuple[Scenario, np.random.Generator]:
+    """The episode's traffic before its first step (routes, driver parameters, lights) and the generator
+    in the state the rest of the episode draws from."""
     rng = np.random.default_rng(seed)
-    scenario = spawn_scenario(router, rng, ScenarioConfig(num_agents=config.num_agents,
-                                                          spawn_radius_m=config.spawn_radius_m), seed=seed)
+    scenario = spawn_scenario(router_for_map(map_id), rng, ScenarioConfig(num_agents=config.num_agents,
+                                                                          spawn_radius_m=config.spawn_radius_m),
+                              seed=seed)
+    return scenario, rng
+
+
+@functools.lru_cache(maxsize=64)
+def _episode_scenario(map_id: str, seed: int, config: EpisodeConfig) -> Scenario:
+    return _spawn(map_id, seed, config)[0]
+
+
+def episode_scenario(segment: Segment) -> Scenario:
+    """The scripted traffic a segment was cut from, re-spawned from its map, seed and episode config
+    (deterministic): every agent's own route and driver parameters, indexed by ``segment.agent_ids``.
+    Read it, do not step it (it is cached; a test set's segments share few episodes)."""
+    if "episode" not in segment.meta:
+        raise PlannerError(f"segment {segment.segment_id} records no episode config: its traffic cannot be "
+                           "re-spawned (a dataset from planner gen-data has one)")
+    return _episode_scenario(segment.map_id, int(segment.seed), EpisodeConfig(**segment.meta["episode"]))
+
+
+def run_episode(map_id: str, seed: int, config: EpisodeConfig) -> list[Segment]:
+    scenario, rng = _spawn(map_id, seed, config)
+    router = router_for_map(map_id)
     sim = scenario.sim
     sim.run(config.num_steps)
     traj = sim.trajectories()

@@ -4,7 +4,8 @@ Every ``replan_steps`` (3: 5 Hz) the planner sees what a car would: its own pose
 agents' current states (each predicted at constant velocity and heading over the horizon, as PDM-Closed
 forecasts) and the lights' current states; the AV then follows the chosen proposal (a kinematically
 simulated trajectory) until the next replan. Other agents stay on their log (the paper's Table 1
-setting); nothing of their future is shown to the planner.
+setting) or, with a ``ReactiveAgents`` world, some of them react to the AV; nothing of their future is shown to
+the planner.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from core.maps.types import RoadMap
 from core.metrics.lane_query import FastLaneQuery
 from core.planning.rule import DEFAULT_CONFIG, Centerline, RuleConfig, centerline, plan, stop_lines_to_obey
 from core.scene import CURRENT_STEP, DT_S, LIGHT_UNKNOWN, RouteRef, Segment
+from core.sim.reactive import ReactiveAgents
 
 REPLAN_STEPS = 3               # 5 Hz
 HORIZON_STEPS = 60             # 4 s, PDM-Closed's proposal horizon
@@ -72,8 +74,11 @@ def constant_velocity(x: np.ndarray, y: np.ndarray, heading: np.ndarray, speed: 
 
 def drive_rule(segment: Segment, route: RouteRef, road_map: RoadMap, road_lanes: frozenset[int],
                lanes: FastLaneQuery, cfg: RuleConfig = DEFAULT_CONFIG, replan_steps: int = REPLAN_STEPS,
-               horizon: int = HORIZON_STEPS, collision_rule: str = "at_fault") -> Segment:
-    """The segment with the AV's future replaced by the rule planner's closed-loop drive."""
+               horizon: int = HORIZON_STEPS, collision_rule: str = "at_fault",
+               world: ReactiveAgents | None = None) -> Segment:
+    """The segment with the AV's future replaced by the rule planner's closed-loop drive; with a ``world``
+    (reactive agents) the other agents move in it, reacting to each executed AV step, and the planner
+    sees them where they are."""
     ctx = route_context(road_map, road_lanes, route, cfg)
     tr = segment.agents
     e, n_steps = segment.ego_index, tr.num_steps
@@ -103,6 +108,12 @@ def drive_rule(segment: Segment, route: RouteRef, road_map: RoadMap, road_lanes:
         y[e, t + 1:t + 1 + k] = rp.proposals.poses[best, 1:k + 1, 1]
         h[e, t + 1:t + 1 + k] = rp.proposals.poses[best, 1:k + 1, 2]
         v[e, t + 1:t + 1 + k] = rp.proposals.speed_mps[best, 1:k + 1]
+        if world is not None:
+            for j in range(t + 1, t + 1 + k):
+                world.step(x[e, j], y[e, j], h[e, j], v[e, j])
+                now = world.states(j)
+                x[others, j], y[others, j] = now.x[others], now.y[others]
+                h[others, j], v[others, j] = now.heading[others], now.speed[others]
         t += k
     agents = dataclasses.replace(tr, x=x, y=y, heading=h, speed=v)
     return dataclasses.replace(segment, agents=agents)

@@ -49,7 +49,7 @@ class AgentState:
 class Simulator:
     def __init__(self, state: AgentState, controller: np.ndarray, paths: list[AgentPath | None],
                  params: DriverParams, lights: LightSchedule, speed_limits: list[np.ndarray | None],
-                 logs: AgentTrajectories | None = None, t0_step: int = 0):
+                 logs: AgentTrajectories | None = None, t0_step: int = 0, log_arc: np.ndarray | None = None):
         self.state = state
         self.controller = np.asarray(controller)
         self.paths = paths
@@ -57,6 +57,9 @@ class Simulator:
         self.lights = lights
         self.speed_limits = speed_limits          # per scripted agent: (M,) m/s at each path point
         self.logs = logs
+        # (A, steps of logs) arc length of each LOG agent along its path in ``paths`` (NaN: no path): others
+        # then see it where it really goes (a log follows its route), not at constant velocity
+        self.log_arc = log_arc
         self.t = t0_step
         n = len(controller)
         self.s = np.zeros(n)                      # arc length along own path (scripted agents)
@@ -142,9 +145,14 @@ class Simulator:
         hd = np.empty((len(rows), len(offsets)))
         arc = np.empty((len(rows), len(offsets)))
         for k, i in enumerate(rows):
-            path = self.paths[i] if self.controller[i] == SCRIPTED else None
+            path, s_now = self.paths[i], self.s[i]
+            if self.controller[i] == LOG and path is not None:
+                s_now = self.log_arc[i, self.t] if self.log_arc is not None else np.nan
+                path = path if np.isfinite(s_now) else None
+            elif self.controller[i] != SCRIPTED:
+                path = None
             if path is not None:
-                s = self.s[i] + offsets
+                s = s_now + offsets
                 xy[k], hd[k] = path.at(s)
                 arc[k] = np.where(s <= path.length_m, offsets, np.inf)   # past the end: nothing
             else:  # constant-velocity extrapolation for agents we cannot read the mind of
@@ -277,6 +285,11 @@ class Simulator:
         lo, hi = _bbox(win, ok)
         has = (lo[:, None] <= hi[None] + thr[..., None]).all(-1) & (hi[:, None] >= lo[None] - thr[..., None]).all(-1)
         np.fill_diagonal(has, False)
+        # only the scripted rows decide (log and external agents do what they do): their decisions alone
+        # are computed and remembered, so a log agent's notional "yield" never lets anyone ignore it
+        deciding = np.zeros(len(others), dtype=bool)
+        deciding[row_pos] = True
+        has &= deciding[:, None]
         # car-following pairs: j on my path or me on j's path (rows of on_path are the scripted agents)
         follow = np.zeros_like(has)
         follow[row_pos] |= on_path
