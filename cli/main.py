@@ -501,6 +501,10 @@ def _run_eval(args: argparse.Namespace) -> int:
 def _configure_table(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reports", required=True, nargs="+", type=Path, metavar="R.json",
                    help="evaluation reports (planner eval --out) of the same segments, one row each, in order")
+    p.add_argument("--layout", choices=("table1", "table2", "table3"), default="table1",
+                   help="table1: one row per report (default); table2: per policy its logged and novel route "
+                        "reports side by side (Route Generalization); table3: per policy its reports with log "
+                        "and with reactive agents side by side (Interactive)")
     p.add_argument("--title", required=True, help="the table's heading")
     p.add_argument("--notes", type=Path, metavar="FILE", help="markdown to print under the table")
     p.add_argument("--out", required=True, type=Path, metavar="reports/NAME", help="write NAME.json and NAME.md")
@@ -520,7 +524,8 @@ def _run_table(args: argparse.Namespace) -> int:
         except (OSError, ValueError) as exc:
             raise PlannerError(f"cannot read report {path}: {exc}") from exc
     notes = args.notes.read_text().strip() if args.notes else ""
-    table, md = comparison_table(reports, args.title, shlex.join(["planner", *sys.argv[1:]]), notes)
+    table, md = comparison_table(reports, args.title, shlex.join(["planner", *sys.argv[1:]]), notes,
+                                 layout=args.layout)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     for path, text in ((args.out.with_suffix(".json"), json.dumps(table, indent=2) + "\n"),
                        (args.out.with_suffix(".md"), md)):

@@ -242,34 +242,130 @@ def write_report(report: dict, out: Path, command: str) -> tuple[Path, Path]:
     return json_path, md_path
 
 
-def comparison_table(reports: list[dict], title: str, command: str, notes: str = "") -> tuple[dict, str]:
+LAYOUTS = ("table1", "table2", "table3")
+# the report field a layout puts side by side (None: one row per report) and its columns' order
+_COLUMNS = {"table1": (None, ()), "table2": ("route", ("logged", "novel")),
+            "table3": ("agents", AGENT_KINDS)}
+_SAME_SEGMENTS = ("test_set", "n_segments", "cases_sha256")
+
+
+def comparison_table(reports: list[dict], title: str, command: str, notes: str = "",
+                     layout: str = "table1") -> tuple[dict, str]:
     """One table (JSON + markdown) from several evaluation reports of the *same* segments: refuses reports
-    of different test sets, routes, datasets or segment draws (a row-by-row comparison would be wrong)."""
+    of different test sets, datasets or segment draws (a row-by-row comparison would be wrong).
+
+    ``table1``: one row per report (route and agents the same for all). ``table2``: one row per policy, its
+    logged and novel route reports side by side (the paper's Table 2). ``table3``: one row per policy, its
+    reports with log and with reactive agents side by side (the paper's Table 3)."""
     if not reports:
         raise PlannerError("no reports to tabulate")
-    keys = ("test_set", "route", "n_segments", "cases_sha256")
+    if layout not in LAYOUTS:
+        raise PlannerError(f"unknown layout {layout!r}; known: {', '.join(LAYOUTS)}")
+    column, order = _COLUMNS[layout]
+    fixed = tuple(k for k in ("route", "agents") if k != column)
     ref = reports[0]
     for r in reports[1:]:
-        for k in keys:
-            if r.get(k) != ref.get(k):
+        for k in _SAME_SEGMENTS + fixed:
+            if r.get(k, _DEFAULTS.get(k)) != ref.get(k, _DEFAULTS.get(k)):
                 raise PlannerError(f"report {r['policy']!r} differs from {ref['policy']!r} in {k}: "
                                    f"{r.get(k)!r} != {ref.get(k)!r} (evaluate both on the same segments)")
         if r["dataset"]["dataset_id"] != ref["dataset"]["dataset_id"]:
             raise PlannerError(f"report {r['policy']!r} is on dataset {r['dataset']['dataset_id']}, "
                                f"{ref['policy']!r} on {ref['dataset']['dataset_id']}")
-    table = {"title": title, "command": command, **{k: ref[k] for k in keys}, "dataset": ref["dataset"],
-             "expert": ref["expert"],
+    if column is None:
+        return _row_table(reports, title, command, notes)
+    return _side_by_side(reports, column, order, fixed, title, command, notes, layout)
+
+
+_DEFAULTS = {"agents": "log"}            # reports made before a field existed
+
+
+def _row_table(reports: list[dict], title: str, command: str, notes: str) -> tuple[dict, str]:
+    ref = reports[0]
+    table = {"title": title, "command": command, **{k: ref[k] for k in ("test_set", "route", *_SAME_SEGMENTS[1:])},
+             "agents": ref.get("agents", "log"), "dataset": ref["dataset"], "expert": ref["expert"],
              "rows": [{"policy": r["policy"], "metrics": r["metrics"], "command": r.get("command"),
                        "policy_run": r.get("policy_run")} for r in reports]}
     lines = [f"# {title}", "",
              f"Test set `{ref['test_set']}`, {ref['route']} route, {ref['n_segments']} segments of dataset "
              f"`{ref['dataset']['dataset_id']}` (segment draw `{ref['cases_sha256'][:12]}`, the same for every "
-             f"row); expert = {ref['expert']}; other agents on log playback; mean ± 95 % CI.", "",
+             f"row); expert = {ref['expert']}; other agents on {_agents_words(ref.get('agents', 'log'))}; "
+             "mean ± 95 % CI.", "",
              TABLE_HEADER, *(table_row(r) for r in reports), ""]
+    return table, "\n".join(_footer(lines, reports, notes, command))
+
+
+def _agents_words(kind: str) -> str:
+    return {"log": "log playback", "scripted": "log playback except the Interactive set's 8 chosen agents, "
+            "driven by the scripted driver and reacting to the AV"}.get(kind, kind)
+
+
+def _footer(lines: list[str], reports: list[dict], notes: str, command: str) -> list[str]:
     if notes:
         lines += [notes, ""]
-    lines += ["Rows and the commands that made them:", ""]
+    lines += ["Reports and the commands that made them:", ""]
     lines += [f"- {r['policy']}: `{r.get('command')}`"
               + (f" (trained by `{r['policy_run']['command']}`)" if r.get("policy_run") else "") for r in reports]
     lines += ["", f"Table: `{command}`", ""]
-    return table, "\n".join(lines)
+    return lines
+
+
+def _side_by_side(reports: list[dict], column: str, order: tuple[str, ...], fixed: tuple[str, ...], title: str,
+                  command: str, notes: str, layout: str) -> tuple[dict, str]:
+    by_policy: dict[str, dict[str, dict]] = {}
+    for r in reports:
+        cells = by_policy.setdefault(r["policy"], {})
+        value = str(r.get(column, _DEFAULTS.get(column)))
+        if value in cells:
+            raise PlannerError(f"two reports of {r['policy']!r} with {column} {value!r}")
+        cells[value] = r
+    columns = [c for c in order if any(c in cells for cells in by_policy.values())]
+    for policy, cells in by_policy.items():
+        missing = [c for c in columns if c not in cells]
+        if missing:
+            raise PlannerError(f"{layout}: {policy!r} has no report with {column} {', '.join(missing)} "
+                               "(every row needs every column)")
+    ref = reports[0]
+    table = {"title": title, "command": command, "layout": layout, "columns_by": column, "columns": columns,
+             **{k: ref.get(k, _DEFAULTS.get(k)) for k in _SAME_SEGMENTS + fixed}, "dataset": ref["dataset"],
+             "expert": ref["expert"],
+             "rows": [{"policy": p, "policy_run": next(iter(cells.values())).get("policy_run"),
+                       "cells": {c: {"metrics": cells[c]["metrics"], "command": cells[c].get("command"),
+                                     "seconds": cells[c].get("seconds"), "workers": cells[c].get("workers")}
+                                 for c in columns}} for p, cells in by_policy.items()]}
+    names = [(k, REPORT_NAMES.get(k, k)) for k in TABLE_METRICS]
+    head = "| method | " + " | ".join(f"{_LABELS[k]} ({c})" for c in columns for k, _ in names) + " |"
+    rule = "|---|" + "---:|" * (len(columns) * len(names))
+    body = ["| " + p + " | " + " | ".join(_cell(cells[c]["metrics"][n]) for c in columns for _, n in names) + " |"
+            for p, cells in by_policy.items()]
+    where = ", ".join(f"{k} {table[k]}" if k != "agents" else f"other agents on {_agents_words(table[k])}"
+                      for k in fixed)
+    lines = [f"# {title}", "",
+             f"Test set `{ref['test_set']}`, {where}; {ref['n_segments']} segments of dataset "
+             f"`{ref['dataset']['dataset_id']}` (segment draw `{ref['cases_sha256'][:12]}`, the same for every "
+             f"cell); columns by {column}: {', '.join(columns)}; expert = {ref['expert']}; mean ± 95 % CI.", "",
+             head, rule, *body, "", "Evaluation cost (this machine; `seconds` of each report, segment selection "
+             "included):", "", "| method | " + column + " | segments | workers | seconds | s / segment | "
+             "2,000 segments (extrapolated) |", "|---|---|---:|---:|---:|---:|---:|"]
+    for p, cells in by_policy.items():
+        for c in columns:
+            r = cells[c]
+            s = r.get("seconds")
+            per = s / r["n_segments"] if s else None
+            lines.append(f"| {p} | {c} | {r['n_segments']} | {r.get('workers', '?')} | {s} | "
+                         f"{'n/a' if per is None else f'{per:.3f}'} | "
+                         f"{'n/a' if per is None else f'{per * 2000 / 60:.1f} min'} |")
+    lines.append("")
+    models = [(p, next(iter(cells.values())).get("policy_run")) for p, cells in by_policy.items()]
+    lines += ["Models:", ""] + [f"- {p}: " + (f"run `{run['dir']}` ({run['checkpoint_file']}, step {run['step']}, "
+                                              f"{run['actions']} actions; trained on dataset `{run['dataset_id']}`)"
+                                              if run else "no trained model") for p, run in models] + [""]
+    return table, "\n".join(_footer(lines, reports, notes, command))
+
+
+_LABELS = {"success": "success %", "route_failure": "route failure %", "collision": "collision %",
+           "offroad": "off-road %", "route_progress_ratio": "progress ratio %"}
+
+
+def _cell(m: dict) -> str:
+    return "n/a" if m["mean"] is None else f"{m['mean']:.2f} ± {(m['ci95'] or 0.0):.2f}"
