@@ -12,6 +12,7 @@ import functools
 import hashlib
 import json
 import math
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -166,7 +167,7 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
             raise PlannerError(f"unknown policy {policy_name!r}; built in: {', '.join(POLICIES)} "
                                "(a trained run directory needs the training extra)")
         policy = POLICIES[policy_name]
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), _cpu_s()
     cases: list[TestCase] = select(reader, test_set, limit=limit, seed=seed)
     if route == "novel" and test_set != "route_generalization":
         cases = [c for c in cases if reader[c.index].alternative_routes]
@@ -204,9 +205,17 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
         # which segments were scored: reports with equal digests are comparable row by row (``table``)
         "cases_sha256": hashlib.sha256(json.dumps([c.index for c in cases]).encode()).hexdigest(),
         "seconds": round(time.perf_counter() - t0, 2),
+        # CPU time of this process and its finished workers: the cost on a shared machine, where wall time
+        # depends on everyone else's load
+        "cpu_seconds": round(_cpu_s() - cpu0, 2),
         "workers": workers if batch_policy is None else 1,
         "expert": "scripted driver on CARLA towns",
     }
+
+
+def _cpu_s() -> float:
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
 
 
 def _num(x) -> float | None:
@@ -331,9 +340,11 @@ def _side_by_side(reports: list[dict], column: str, order: tuple[str, ...], fixe
              "expert": ref["expert"],
              "rows": [{"policy": p, "policy_run": next(iter(cells.values())).get("policy_run"),
                        "cells": {c: {"metrics": cells[c]["metrics"], "command": cells[c].get("command"),
-                                     "seconds": cells[c].get("seconds"), "workers": cells[c].get("workers")}
+                                     "seconds": cells[c].get("seconds"), "cpu_seconds": cells[c].get("cpu_seconds"),
+                                     "workers": cells[c].get("workers")}
                                  for c in columns}} for p, cells in by_policy.items()]}
-    names = [(k, REPORT_NAMES.get(k, k)) for k in TABLE_METRICS]
+    # the paper's Tables 2 and 3 show these four per column (the JSON keeps every metric)
+    names = [(k, REPORT_NAMES.get(k, k)) for k in ("success", "route_failure", "collision", "offroad")]
     head = "| method | " + " | ".join(f"{_LABELS[k]} ({c})" for c in columns for k, _ in names) + " |"
     rule = "|---|" + "---:|" * (len(columns) * len(names))
     body = ["| " + p + " | " + " | ".join(_cell(cells[c]["metrics"][n]) for c in columns for _, n in names) + " |"
@@ -344,17 +355,20 @@ def _side_by_side(reports: list[dict], column: str, order: tuple[str, ...], fixe
              f"Test set `{ref['test_set']}`, {where}; {ref['n_segments']} segments of dataset "
              f"`{ref['dataset']['dataset_id']}` (segment draw `{ref['cases_sha256'][:12]}`, the same for every "
              f"cell); columns by {column}: {', '.join(columns)}; expert = {ref['expert']}; mean ± 95 % CI.", "",
-             head, rule, *body, "", "Evaluation cost (this machine; `seconds` of each report, segment selection "
-             "included):", "", "| method | " + column + " | segments | workers | seconds | s / segment | "
-             "2,000 segments (extrapolated) |", "|---|---|---:|---:|---:|---:|---:|"]
+             head, rule, *body, "", "Evaluation cost: wall and CPU seconds of each report (segment selection and map "
+             "set-up included; CPU = the process and its workers). The budget column is CPU time per segment "
+             "x 2,000 / 2 cores: what 2,000 segments take with `--workers 2` on an otherwise idle 2-core "
+             "machine (wall time on a shared one is longer).", "",
+             "| method | " + column + " | segments | workers | wall s | CPU s | CPU s / segment | "
+             "2,000 segments, 2 cores |", "|---|---|---:|---:|---:|---:|---:|---:|"]
     for p, cells in by_policy.items():
         for c in columns:
             r = cells[c]
-            s = r.get("seconds")
-            per = s / r["n_segments"] if s else None
-            lines.append(f"| {p} | {c} | {r['n_segments']} | {r.get('workers', '?')} | {s} | "
-                         f"{'n/a' if per is None else f'{per:.3f}'} | "
-                         f"{'n/a' if per is None else f'{per * 2000 / 60:.1f} min'} |")
+            cpu = r.get("cpu_seconds")
+            per = cpu / r["n_segments"] if cpu else None
+            lines.append(f"| {p} | {c} | {r['n_segments']} | {r.get('workers', '?')} | {r.get('seconds')} | "
+                         f"{'n/a' if cpu is None else cpu} | {'n/a' if per is None else f'{per:.3f}'} | "
+                         f"{'n/a' if per is None else f'{per * 2000 / 2 / 60:.1f} min'} |")
     lines.append("")
     models = [(p, next(iter(cells.values())).get("policy_run")) for p, cells in by_policy.items()]
     lines += ["Models:", ""] + [f"- {p}: " + (f"run `{run['dir']}` ({run['checkpoint_file']}, step {run['step']}, "

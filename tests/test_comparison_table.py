@@ -32,7 +32,7 @@ def test_refuses_reports_of_different_segments(other):
 
 
 def _cell(policy: str, success: float, **fields) -> dict:
-    return {**_report(policy, success), "seconds": 2.0, "workers": 2, **fields}
+    return {**_report(policy, success), "seconds": 2.0, "cpu_seconds": 3.0, "workers": 2, **fields}
 
 
 def test_table2_puts_logged_and_novel_side_by_side_per_policy():
@@ -44,7 +44,7 @@ def test_table2_puts_logged_and_novel_side_by_side_per_policy():
     row = next(line for line in md.splitlines() if line.startswith("| bc |"))
     assert row.startswith("| bc | 60.00 ± 0.50 |") and "| 50.00 ± 0.50 |" in row
     assert "success % (logged)" in md and "success % (novel)" in md
-    assert "| bc | novel | 10 | 2 | 2.0 | 0.200 | 6.7 min |" in md           # cost, extrapolated to 2,000
+    assert "| bc | novel | 10 | 2 | 2.0 | 3.0 | 0.300 | 5.0 min |" in md     # cost: 0.3 s x 2,000 / 2 cores
 
 
 def test_table3_columns_by_agent_kind_and_the_same_segments_guard():
