@@ -358,7 +358,8 @@ def _side_by_side(reports: list[dict], column: str, order: tuple[str, ...], fixe
              head, rule, *body, "", "Evaluation cost: wall and CPU seconds of each report (segment selection and map "
              "set-up included; CPU = the process and its workers). The budget column is CPU time per segment "
              "x 2,000 / 2 cores: what 2,000 segments take with `--workers 2` on an otherwise idle 2-core "
-             "machine (wall time on a shared one is longer).", "",
+             "machine (wall time on a shared one is longer). The per-process set-up (maps, lane graphs, "
+             "routers) is in every cell, so on a small run it is an upper bound.", "",
              "| method | " + column + " | segments | workers | wall s | CPU s | CPU s / segment | "
              "2,000 segments, 2 cores |", "|---|---|---:|---:|---:|---:|---:|---:|"]
     for p, cells in by_policy.items():
