@@ -21,7 +21,8 @@ from pathlib import Path
 def describe(cfg: dict) -> str:
     c = cfg["config"]
     parts = [c["variant"], f"batch {c['batch_size']}", f"horizon {c['horizon']}", f"lr {c['lr']:g}"]
-    for key, label in (("perturb", "perturb"), ("dart", "DART"), ("ema", "EMA"), ("residual_actions", "residual actions"),
+    for key, label in (("perturb", "perturb"), ("dart", "DART"), ("ema", "EMA"),
+                       ("residual_actions", "residual actions"),
                        ("route_frame", "route frame"), ("balance_bc", "balanced BC"),
                        ("val_closed_loop", "validation segments"),
                        ("curriculum_steps", "curriculum")):
