@@ -432,8 +432,8 @@ def _run_gen_data(args: argparse.Namespace) -> int:
 def _configure_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", required=True,
                    help="'playback' (the logged expert), 'constant_velocity' (a sanity baseline), 'rule' (the "
-                        "PDM-Closed-style rule planner, core.planning.rule) or a trained run "
-                        "directory (planner train --out)")
+                        "PDM-Closed-style rule planner, core.planning.rule), 'service' (the AV driven by POST "
+                        "/plan of the service at --url) or a trained run directory (planner train --out)")
     p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (planner gen-data)")
     p.add_argument("--test-set", required=True,
                    choices=("unbiased", "route_generalization", "interactive", "unseen_town", "validation"),
@@ -450,7 +450,41 @@ def _configure_eval(p: argparse.ArgumentParser) -> None:
                         "of its most likely component (a deterministic reference)")
     p.add_argument("--checkpoint-file", choices=("best", "last"), default="best",
                    help="a trained run's best.pt (closed-loop validation; default) or checkpoint.pt (last step)")
+    p.add_argument("--url", metavar="URL", help="--policy service: the service's base URL (planner serve)")
+    p.add_argument("--planner", choices=("learned", "rule", "hybrid"),
+                   help="--policy service: options.planner of every request (default: the service's default)")
+    p.add_argument("--replan-hz", type=_positive_float, default=5.0, metavar="HZ",
+                   help="--policy service: requests per simulated second (default 5; 15 Hz simulation)")
+    p.add_argument("--num-samples", type=_positive_int, default=32, metavar="N",
+                   help="--policy service: options.num_samples (default 32)")
+    p.add_argument("--horizon-s", type=_positive_float, default=6.0, metavar="S",
+                   help="--policy service: options.horizon_s (default 6)")
     p.add_argument("--out", type=Path, metavar="reports/NAME", help="write NAME.json and NAME.md")
+
+
+def _served_policy(args: argparse.Namespace):
+    """--policy service: the HTTP client that drives the AV (service.drive) and the name of its row."""
+    from service.drive import ServedPolicy, http_planner, replan_steps
+
+    if not args.url:
+        raise PlannerError("--policy service needs --url (the base URL of a running service: planner serve)")
+    try:
+        replan_steps(args.replan_hz)
+    except ValueError as exc:
+        raise PlannerError(f"--replan-hz: {exc}") from exc
+    import httpx
+
+    plan_fn, client = http_planner(args.url)
+    try:
+        r = client.get("/model")
+        model = r.json() if r.status_code == 200 else {}
+    except (httpx.HTTPError, ValueError) as exc:
+        client.close()
+        raise PlannerError(f"--url {args.url}: no service answers there ({type(exc).__name__})") from exc
+    policy = ServedPolicy(plan_fn, args.planner, args.replan_hz, args.num_samples, args.horizon_s, args.seed)
+    return policy, client, {"url": args.url, "model": {k: model.get(k) for k in ("name", "version", "sha256")},
+                            "planner": args.planner or "service default", "replan_hz": args.replan_hz,
+                            "num_samples": args.num_samples, "horizon_s": args.horizon_s}
 
 
 def _run_eval(args: argparse.Namespace) -> int:
@@ -461,7 +495,20 @@ def _run_eval(args: argparse.Namespace) -> int:
 
     batch_policy = None
     name = args.policy
-    if Path(args.policy).is_dir():          # a trained run (planner train): torch, imported only here
+    served = None
+    if args.policy == "service":
+        served, client, served_info = _served_policy(args)
+        name = f"served {served_info['planner']}"
+    elif args.url or args.planner:
+        raise PlannerError("--url and --planner apply to --policy service only")
+    if served is not None:
+        try:
+            report = evaluate(DatasetReader(args.data), name, args.test_set, route=args.route, limit=args.limit,
+                              seed=args.seed, policy=served)
+        finally:
+            client.close()
+        report["served"] = {**served_info, **served.summary()}
+    elif Path(args.policy).is_dir():          # a trained run (planner train): torch, imported only here
         from training.closed_loop import LearnedPolicy
 
         batch_policy = LearnedPolicy(args.policy, seed=args.seed, naive=args.encoder == "naive",
@@ -473,8 +520,9 @@ def _run_eval(args: argparse.Namespace) -> int:
             name += ", mode actions"
     elif args.encoder != "efficient" or args.actions != "sample":
         raise PlannerError("--encoder and --actions apply to trained runs only")
-    report = evaluate(DatasetReader(args.data), name, args.test_set, route=args.route, limit=args.limit,
-                      seed=args.seed, workers=args.workers, batch_policy=batch_policy)
+    if served is None:
+        report = evaluate(DatasetReader(args.data), name, args.test_set, route=args.route, limit=args.limit,
+                          seed=args.seed, workers=args.workers, batch_policy=batch_policy)
     if batch_policy is not None:            # what trained the policy, so the report can be reproduced
         info = batch_policy.run_info
         report["policy_run"] = {"dir": str(args.policy), "step": batch_policy.step,

@@ -13,6 +13,14 @@ Each failure metric is computed per timestep and a failure at any evaluated step
   expert (logged AV), defined only where neither had a route failure and the expert moved at least
   ``MIN_EXPERT_PROGRESS_M`` (NaN otherwise, and left out of the pooled mean).
 * ``ade`` / ``fde``: mean / final distance (m) of the AV to its logged positions over the future steps.
+* ``at_fault_collision`` (beyond the paper): a collision the AV causes, judged at each agent's first
+  contact by nuPlan's rules as ``core.planning.verify.collision_fault`` judges candidates (the AV runs into
+  an agent ahead or beside it, or into a stopped one; being hit while standing or from behind is not its
+  fault); speeds from the boxes' displacements. With logged agents that do not react, a follower of the
+  logged expert can run into a slower AV: ``collision`` counts that, this does not.
+* ``stall`` (beyond the paper): the AV covers less than ``STALL_FRACTION`` of the distance the expert
+  covered, where the expert covered at least ``MIN_EXPERT_PROGRESS_M`` (a stop that leaves the AV standing
+  where the expert drove on: a failure a planner can hide behind "no collision").
 
 Evaluated steps are ``start_step .. T-1`` (the current state included: a segment that starts in a
 collision fails for every policy, the playback too); ADE/FDE use ``start_step + 1 .. T-1`` (the current
@@ -44,6 +52,7 @@ from core.metrics.registry import METRICS, get_metric, register
 from core.scene import CURRENT_STEP, RouteRef, Segment
 
 Z_95 = 1.96
+STALL_FRACTION = 0.5
 
 
 @dataclass(frozen=True)
@@ -153,6 +162,32 @@ def ade(c: SegmentChecks) -> float:
 def fde(c: SegmentChecks) -> float:
     """Distance of the AV to its logged position at the last step."""
     return displacement_errors(c.ego_boxes[1:, :2], c.logged_ego_boxes[1:, :2])[1]
+
+
+@register("at_fault_collision", kind="rate")
+def at_fault_collision(c: SegmentChecks) -> bool:
+    """The AV caused a collision (ran into an agent ahead or beside it, or into a stopped one)."""
+    hit = c.collision_agents                                                          # (A, T)
+    if not hit.any():
+        return False
+    from core.planning.verify import collision_fault, speeds_from_boxes  # core.planning imports core.metrics
+
+    ego_valid = np.ones((1, len(c.ego_boxes)), bool)
+    ego_speed = speeds_from_boxes(c.ego_boxes[None], ego_valid)
+    other_speed = speeds_from_boxes(c.other_boxes, c.other_valid)
+    _, fault = collision_fault(hit[None], c.ego_boxes[None], ego_speed, c.other_boxes, other_speed)
+    return bool(fault.any())
+
+
+def _distance_m(xy: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum())
+
+
+@register("stall", kind="rate")
+def stall(c: SegmentChecks) -> bool:
+    """The AV covered < STALL_FRACTION of the expert's distance although the expert moved."""
+    expert = _distance_m(c.logged_ego_boxes[:, :2])
+    return expert >= c.min_expert_progress_m and _distance_m(c.ego_boxes[:, :2]) < STALL_FRACTION * expert
 
 
 # ---------------------------------------------------------------------------------------------- entry points

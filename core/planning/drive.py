@@ -17,7 +17,8 @@ import numpy as np
 from core.geometry import interpolate_polyline, project_to_polyline
 from core.maps.types import RoadMap
 from core.metrics.lane_query import FastLaneQuery
-from core.planning.rule import DEFAULT_CONFIG, Centerline, RuleConfig, centerline, plan, stop_lines_to_obey
+from core.planning.rule import DEFAULT_CONFIG, Centerline, RuleConfig, RulePlan, centerline, plan, stop_lines_to_obey
+from core.routing.router import Route
 from core.scene import CURRENT_STEP, DT_S, LIGHT_UNKNOWN, RouteRef, Segment
 
 REPLAN_STEPS = 3               # 5 Hz
@@ -39,7 +40,7 @@ class RouteContext:
     stop_light: np.ndarray
 
 
-def route_context(road_map: RoadMap, road_lanes: frozenset[int], route: RouteRef,
+def route_context(road_map: RoadMap, road_lanes: frozenset[int], route: RouteRef | Route,
                   cfg: RuleConfig = DEFAULT_CONFIG) -> RouteContext:
     lanes = {int(i) for i in route.lane_ids}
     limit = min(road_map.lanes[i].speed_limit_mps for i in lanes if i in road_map.lanes)
@@ -70,6 +71,23 @@ def constant_velocity(x: np.ndarray, y: np.ndarray, heading: np.ndarray, speed: 
     return boxes, np.broadcast_to(speed[:, None], shape).copy()
 
 
+def plan_step(ctx: RouteContext, pose: np.ndarray, speed_mps: float, length_m: float, width_m: float,
+              agent_boxes: np.ndarray, agent_valid: np.ndarray, agent_speed_mps: np.ndarray, agent_ids: np.ndarray,
+              light_states: dict[int, int], lanes: FastLaneQuery, horizon: int, cfg: RuleConfig = DEFAULT_CONFIG,
+              collision_rule: str = "at_fault") -> RulePlan:
+    """One replanning instant, as ``planner eval --policy rule`` and ``POST /plan`` (``options.planner`` rule
+    or hybrid) both run it: the route's centerline windowed around the AV, the light stop lines to obey
+    (``light_states``: stop-line id -> LIGHT_* code now; missing: unknown), the proposals verified against
+    the agents' forecast ``agent_boxes`` (A, T + 1, 5), valid and speeds (A, T + 1), index 0 = now."""
+    speed = max(0.0, float(speed_mps))
+    (s_av,), _ = project_to_polyline(np.asarray(pose, float)[None, :2], ctx.line.xy)
+    line = ctx.line.window(s_av - WINDOW_BEHIND_M, s_av + WINDOW_AHEAD_M + speed * horizon * DT_S)
+    state = np.array([light_states.get(int(i), LIGHT_UNKNOWN) for i in ctx.stop_light.tolist()], dtype=np.int64)
+    stops = stop_lines_to_obey(line, pose, speed, length_m, ctx.stops_xy, state, cfg)
+    return plan(pose, speed, length_m, width_m, line, ctx.polyline, ctx.speed_limit_mps, agent_boxes, agent_valid,
+                agent_speed_mps, agent_ids, stops, lanes, ctx.road_lanes, horizon, cfg, collision_rule=collision_rule)
+
+
 def drive_rule(segment: Segment, route: RouteRef, road_map: RoadMap, road_lanes: frozenset[int],
                lanes: FastLaneQuery, cfg: RuleConfig = DEFAULT_CONFIG, replan_steps: int = REPLAN_STEPS,
                horizon: int = HORIZON_STEPS, collision_rule: str = "at_fault") -> Segment:
@@ -80,23 +98,16 @@ def drive_rule(segment: Segment, route: RouteRef, road_map: RoadMap, road_lanes:
     x, y, h, v = (np.array(getattr(tr, f), dtype=np.float64) for f in ("x", "y", "heading", "speed"))
     length, width = float(tr.length[e, CURRENT_STEP]), float(tr.width[e, CURRENT_STEP])
     others = np.flatnonzero(np.arange(tr.num_agents) != e)
-    light_row = {int(i): r for r, i in enumerate(segment.light_ids.tolist())}
     t = CURRENT_STEP
     while t < n_steps - 1:
         pose = np.array([x[e, t], y[e, t], h[e, t]])
-        speed = max(0.0, float(v[e, t]))
-        (s_av,), _ = project_to_polyline(pose[None, :2], ctx.line.xy)
-        line = ctx.line.window(s_av - WINDOW_BEHIND_M, s_av + WINDOW_AHEAD_M + speed * horizon * DT_S)
         rows = others[tr.valid[others, t]]
         boxes, speeds = constant_velocity(x[rows, t], y[rows, t], h[rows, t], np.maximum(v[rows, t], 0.0),
                                           tr.length[rows, t].astype(np.float64), tr.width[rows, t].astype(np.float64),
                                           horizon)
-        state = np.array([segment.light_states[light_row[i], t] if i in light_row else LIGHT_UNKNOWN
-                          for i in ctx.stop_light.tolist()], dtype=np.int64)
-        stops = stop_lines_to_obey(line, pose, speed, length, ctx.stops_xy, state, cfg)
-        rp = plan(pose, speed, length, width, line, ctx.polyline, ctx.speed_limit_mps, boxes,
-                  np.ones(boxes.shape[:2], bool), speeds, segment.agent_ids[rows], stops, lanes, ctx.road_lanes,
-                  horizon, cfg, collision_rule=collision_rule)
+        lights = {int(i): int(segment.light_states[r, t]) for r, i in enumerate(segment.light_ids.tolist())}
+        rp = plan_step(ctx, pose, float(v[e, t]), length, width, boxes, np.ones(boxes.shape[:2], bool), speeds,
+                       segment.agent_ids[rows], lights, lanes, horizon, cfg, collision_rule)
         k = min(replan_steps, n_steps - 1 - t)
         best = rp.best
         x[e, t + 1:t + 1 + k] = rp.proposals.poses[best, 1:k + 1, 0]

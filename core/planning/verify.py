@@ -31,6 +31,7 @@ checked: the AV is where it is), A other agents. Boxes ``(..., 5)`` = [x, y, len
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -293,3 +294,23 @@ def verify(poses: np.ndarray, length_m: float, width_m: float, speed0_mps: float
     return Verification(collision_step, collision_agent, at_fault_step, at_fault_agent, offroad_step, route_step,
                         kin["step"], kin["reason"], progress, kin["speed"], kin["max_accel"], kin["max_decel"],
                         kin["max_lat"], kin["max_curv"], kin["accel_rms"], kin["jerk_rms"], collision_rule)
+
+
+def concat(*parts: Verification) -> Verification:
+    """One Verification of several candidate sets (e.g. the policy's samples and the rule planner's
+    proposals of one request), in order; they must share the horizon and the collision rule."""
+    import dataclasses
+
+    rules = {p.collision_rule for p in parts}
+    if len(rules) != 1:
+        raise ValueError(f"verifications under different collision rules: {sorted(rules)}")
+    fields: dict[str, Any] = {}
+    for f in dataclasses.fields(Verification):
+        vals = [getattr(p, f.name) for p in parts]
+        if isinstance(vals[0], np.ndarray):
+            fields[f.name] = np.concatenate(vals)
+        elif isinstance(vals[0], list):
+            fields[f.name] = [v for vs in vals for v in vs]
+        else:
+            fields[f.name] = vals[0]
+    return Verification(**fields)

@@ -30,6 +30,11 @@ Speed = Annotated[float, Field(ge=-SPEED_BOUND_MPS, le=SPEED_BOUND_MPS, allow_in
 Size = Annotated[float, Field(gt=0.0, le=SIZE_BOUND_M, allow_inf_nan=False)]
 MapId = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\-]+$")]
 LightState = Literal["unknown", "off", "red", "yellow", "green"]
+PlannerName = Literal["learned", "rule", "hybrid"]
+CandidateSource = Literal["learned", "rule", "fallback"]
+# The default planner: the one that measured best driven through the service in closed loop
+# (reports/served_drive.md).
+DEFAULT_PLANNER: PlannerName = "learned"
 AgentType = Literal["vehicle", "cyclist", "pedestrian"]
 STOP_LINE_KEY_PATTERN = r"^(0|[1-9][0-9]{0,14})$"           # JSON object keys are strings: decimal ids
 _STOP_LINE_KEY = re.compile(STOP_LINE_KEY_PATTERN)
@@ -146,6 +151,9 @@ class PlanOptions(_Strict):
     alternatives: JsonInt = Field(1, ge=1, le=_S.max_alternatives,
                               description="routes to look for, the best included (1: the best only; each "
                                           "alternative costs a penalty search of the lane graph, ~10-50 ms)")
+    planner: PlannerName = Field(
+        DEFAULT_PLANNER, description="learned: the policy's samples; rule: the PDM-Closed-style rule planner's "
+                                     "proposals (core.planning.rule); hybrid: both, verified and ranked together")
     return_candidates: Literal["all", "valid", "selected"] | Annotated[
         int, Field(ge=1, le=_S.max_samples + 1), Strict(False), BeforeValidator(_json_integer)] = (
         Field("all", description="'all', 'valid', 'selected' or the top-k by rank"))
@@ -289,10 +297,14 @@ class TrajectoryOut(BaseModel):
 
 class CandidateOut(BaseModel):
     rank: int
-    sample_index: int | None = Field(description="index of the policy sample (None: the fallback)")
+    sample_index: int | None = Field(description="index of the candidate within its source: the policy "
+                                                  "sample or the rule proposal (None: the fallback)")
+    source: CandidateSource = Field(description="where the candidate came from: the policy (learned), the rule "
+                                                "planner (rule) or the fallback stop")
     fallback: bool
     trajectory: TrajectoryOut
-    log_prob: float | None = Field(description="sum over steps of log pi(a_t | s_t); None for the fallback")
+    log_prob: float | None = Field(description="sum over steps of log pi(a_t | s_t); None for the rule "
+                                               "proposals and the fallback")
     checks: ChecksOut
     valid: bool
     score: float
@@ -311,9 +323,11 @@ class PlanResponse(BaseModel):
     alternatives: list[RouteOut]
     candidates: list[CandidateOut]
     selected_index: int | None = Field(description="index into candidates of the plan to drive")
-    fallback: bool = Field(description="no sampled candidate was valid: the selected plan is the fallback stop")
-    num_samples: int
-    num_valid: int
+    fallback: bool = Field(description="no candidate was valid: the selected plan is the fallback stop")
+    planner: PlannerName = Field(description="the planner that answered (options.planner)")
+    num_samples: int = Field(description="policy samples drawn (0 for the rule planner)")
+    num_proposals: int = Field(description="rule proposals (0 for the learned planner)")
+    num_valid: int = Field(description="valid candidates among the samples and proposals")
     timing_ms: dict[str, float]
     meta: dict[str, Any] | None = None
 

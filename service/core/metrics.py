@@ -30,7 +30,7 @@ class Metrics:
         for name, ms in body["timing_ms"].items():
             if name != "total":
                 self.stage.labels(name).observe(ms / 1e3)
-        n = int(body["num_samples"])
+        n = int(body["num_samples"]) + int(body.get("num_proposals", 0))
         self.candidates.observe(n)
         self.valid_fraction.observe(body["num_valid"] / max(n, 1))
         if body["fallback"]:

@@ -1,5 +1,9 @@
 """The /plan pipeline: route -> pack -> roll the policy out -> verify -> rank -> (fallback) -> response.
 
+``options.planner``: ``learned`` samples the policy; ``rule`` runs the PDM-Closed-style rule planner
+(``core.planning.drive.plan_step``); ``hybrid`` does both and ranks the samples and the proposals together
+(``core.planning.rank.hybrid_scores``). Every candidate says its ``source``.
+
 Each stage is timed (``timing_ms``). Errors a client can cause are ``core.errors.PlannerError``s
 (``OffMapError``: the AV or the goal is not on the map or the AV faces against traffic; ``NoRouteError``:
 the goal cannot be reached, with the reason; ``PlanRequestError``: anything else about the request), which
@@ -23,11 +27,13 @@ from core.maps.types import RoadMap
 from core.metrics.lane_query import FastLaneQuery
 from core.planning import fallback as fallback_mod
 from core.planning import rank as rank_mod
-from core.planning.verify import NO_FAILURE, Verification, verify
+from core.planning.drive import plan_step, route_context
+from core.planning.rule import RulePlan
+from core.planning.verify import NO_FAILURE, Verification, concat, verify
 from core.routing import LaneGraph, Route, Router
 from core.scene import DT_S
 from service.api.schemas import Goal, GoalLane, PlanRequest
-from service.planning.scene import agent_boxes, agent_futures, light_one_hot, model_futures, scene_arrays
+from service.planning.scene import SceneArrays, agent_boxes, agent_futures, light_one_hot, model_futures, scene_arrays
 
 DIGITS = 3                       # mm, mrad in responses
 
@@ -93,20 +99,36 @@ def _check_dict(step: int, dt_s: float) -> dict:
     return {"ok": step == NO_FAILURE, "first_failure_s": None if step == NO_FAILURE else round(step * dt_s, 4)}
 
 
-def _candidate_dicts(poses: np.ndarray, ver: Verification, log_prob_sum: np.ndarray | None, score: np.ndarray,
-                     order: np.ndarray, t_s: list[float], is_fallback: bool, rank_offset: int) -> list[dict]:
+@dataclass(frozen=True)
+class Pool:
+    """Candidates of one request in one set: poses (N, T + 1, 3), their verification, log-prob sums (N,)
+    (NaN: none), score (N,), source and index within it per candidate; ``order``: best first."""
+
+    poses: np.ndarray
+    ver: Verification
+    log_prob_sum: np.ndarray
+    score: np.ndarray
+    source: list[str]
+    index: list[int | None]
+    order: np.ndarray
+
+
+def _candidate_dicts(pool: Pool, keep: np.ndarray, t_s: list[float], rank_offset: int) -> list[dict]:
     out = []
+    ver, poses = pool.ver, pool.poses
     xs, ys = np.round(poses[..., 0], DIGITS), np.round(poses[..., 1], DIGITS)
     hs, vs = np.round(poses[..., 2], DIGITS + 1), np.round(ver.speed_mps, DIGITS)
     valid = ver.valid
-    for r, i in enumerate(order.tolist()):
+    for r, i in enumerate(keep.tolist()):
+        lp = float(pool.log_prob_sum[i])
         out.append({
             "rank": rank_offset + r,
-            "sample_index": None if is_fallback else i,
-            "fallback": is_fallback,
+            "sample_index": pool.index[i],
+            "source": pool.source[i],
+            "fallback": pool.source[i] == "fallback",
             "trajectory": {"t_s": t_s, "x": xs[i].tolist(), "y": ys[i].tolist(), "heading": hs[i].tolist(),
                            "speed_mps": vs[i].tolist()},
-            "log_prob": None if log_prob_sum is None else round(float(log_prob_sum[i]), 4),
+            "log_prob": None if np.isnan(lp) else round(lp, 4),
             "checks": {
                 "collision": {**_check_dict(int(ver.at_fault_step[i]), DT_S),
                               "agent_id": None if ver.at_fault_agent[i] < 0 else int(ver.at_fault_agent[i]),
@@ -124,9 +146,25 @@ def _candidate_dicts(poses: np.ndarray, ver: Verification, log_prob_sum: np.ndar
                 "jerk_rms_mps3": round(float(ver.jerk_rms_mps3[i]), 3),
             },
             "valid": bool(valid[i]),
-            "score": round(float(score[i]), 4),
+            "score": round(float(pool.score[i]), 4),
         })
     return out
+
+
+def rule_plan(scene: SceneArrays, route: Route, bundle: MapBundle, fut_states: np.ndarray, fut_valid: np.ndarray,
+              boxes: np.ndarray, length_m: float, width_m: float, horizon: int) -> RulePlan:
+    """The rule planner's proposals for a request (``core.planning.drive.plan_step``, as in ``planner eval
+    --policy rule``), against the same agent futures as the samples: the current states prepended."""
+    ctx = route_context(bundle.road_map, route.road_lanes, route)
+    now = scene.others_hist[:, -1]                                           # (A, 6) [x, y, h, v, l, w]
+    now_boxes = np.stack([now[:, 0], now[:, 1], now[:, 4], now[:, 5], now[:, 2]], axis=-1)[:, None]
+    all_boxes = np.concatenate([now_boxes, boxes], axis=1)                   # (A, T + 1, 5)
+    valid = np.concatenate([scene.others_valid[:, -1:], fut_valid], axis=1)
+    speeds = np.concatenate([now[:, None, 3], fut_states[..., 3]], axis=1)
+    lights = {int(i): int(c) for i, c in zip(scene.light_ids.tolist(), scene.light_states.tolist(), strict=True)}
+    cur = scene.ego_hist[-1]
+    return plan_step(ctx, cur[:3], float(cur[3]), length_m, width_m, all_boxes, valid, speeds, scene.others_ids,
+                     lights, bundle.lanes, horizon)
 
 
 def _check_current_states(req: PlanRequest) -> None:
@@ -143,6 +181,7 @@ def plan(req: PlanRequest, bundle: MapBundle, runtime: Any) -> dict:
     t_start = time.perf_counter()
     opts = req.options
     horizon = opts.horizon_steps
+    learned, rule = opts.planner in ("learned", "hybrid"), opts.planner in ("rule", "hybrid")
     if horizon > runtime.max_horizon_steps:
         raise PlanRequestError(f"horizon {opts.horizon_s} s = {horizon} steps exceeds the model's "
                                f"{runtime.max_horizon_steps} steps")
@@ -160,30 +199,38 @@ def plan(req: PlanRequest, bundle: MapBundle, runtime: Any) -> dict:
             raise PlanRequestError(f"route_index {opts.route_index} asked for, but only {len(routes)} route(s) "
                                    f"found to the goal")
         route = routes[opts.route_index]
-    with timer.stage("pack"):
-        packed = pack(bundle.road_map, scene.ego_hist, scene.others_hist, scene.others_valid, scene.others_ids,
-                      scene.light_ids, scene.light_states, route.polyline, runtime.feature_config)
     with timer.stage("futures"):
         fut_states, fut_valid = agent_futures(req, horizon)
         boxes = agent_boxes(req, fut_states)
-        m_fut, m_mask = model_futures(packed, scene, fut_states, fut_valid)
-        lights = light_one_hot(packed, scene, horizon)
-    with timer.stage("rollout"):
-        result = runtime.rollout(packed, m_fut, m_mask, lights, opts.num_samples, horizon, seed=opts.seed)
-    with timer.stage("transform"):
-        scene_poses = np.asarray(result.poses, dtype=np.float64)                 # (S, T + 1, 3)
-        poses = np.concatenate([from_frame(scene_poses[..., :2], packed.frame),
-                                (scene_poses[..., 2:3] + packed.frame[2])], axis=-1)
-        poses[:, 0] = cur[:3]                                                     # exactly the given pose
-        log_probs = np.asarray(result.log_probs, dtype=np.float64)                # (S, T)
     length_m, width_m, speed0 = float(req.ego.length_m), float(req.ego.width_m), float(cur[3])
-    with timer.stage("verify"):
-        ver = verify(poses, length_m, width_m, speed0, boxes, fut_valid, scene.others_ids, bundle.lanes,
-                     route.road_lanes, route.polyline, agent_speed_mps=fut_states[..., 3])
+    parts: list[tuple[str, np.ndarray, Verification, np.ndarray]] = []      # source, poses, verification, log p
+    result = None
+    if learned:
+        with timer.stage("pack"):
+            packed = pack(bundle.road_map, scene.ego_hist, scene.others_hist, scene.others_valid, scene.others_ids,
+                          scene.light_ids, scene.light_states, route.polyline, runtime.feature_config)
+            m_fut, m_mask = model_futures(packed, scene, fut_states, fut_valid)
+            lights = light_one_hot(packed, scene, horizon)
+        with timer.stage("rollout"):
+            result = runtime.rollout(packed, m_fut, m_mask, lights, opts.num_samples, horizon, seed=opts.seed)
+        with timer.stage("transform"):
+            scene_poses = np.asarray(result.poses, dtype=np.float64)                 # (S, T + 1, 3)
+            poses = np.concatenate([from_frame(scene_poses[..., :2], packed.frame),
+                                    (scene_poses[..., 2:3] + packed.frame[2])], axis=-1)
+            poses[:, 0] = cur[:3]                                                     # exactly the given pose
+            log_probs = np.asarray(result.log_probs, dtype=np.float64)                # (S, T)
+        with timer.stage("verify"):
+            ver = verify(poses, length_m, width_m, speed0, boxes, fut_valid, scene.others_ids, bundle.lanes,
+                         route.road_lanes, route.polyline, agent_speed_mps=fut_states[..., 3])
+        parts.append(("learned", poses, ver, log_probs))
+    rp = None
+    if rule:
+        with timer.stage("rule"):
+            rp = rule_plan(scene, route, bundle, fut_states, fut_valid, boxes, length_m, width_m, horizon)
+        parts.append(("rule", rp.proposals.poses, rp.verification, np.full((len(rp.score), horizon), np.nan)))
     with timer.stage("rank"):
-        score = rank_mod.scores(ver.progress_m, ver.accel_rms_mps2, ver.jerk_rms_mps3, log_probs.mean(axis=1))
-        order = rank_mod.rank(ver.valid, score)
-        num_valid = int(ver.valid.sum())
+        pool = _rank(opts.planner, parts, rp)
+        num_valid = int(pool.ver.valid.sum())
     fallback_cand: list[dict] = []
     t_s = np.round(np.arange(horizon + 1) * DT_S, 4).tolist()
     if num_valid == 0:
@@ -192,21 +239,20 @@ def plan(req: PlanRequest, bundle: MapBundle, runtime: Any) -> dict:
             fb_ver = verify(fb_poses, length_m, width_m, speed0, boxes, fut_valid, scene.others_ids, bundle.lanes,
                             route.road_lanes, route.polyline, agent_speed_mps=fut_states[..., 3])
             fb_score = rank_mod.scores(fb_ver.progress_m, fb_ver.accel_rms_mps2, fb_ver.jerk_rms_mps3, None)
-            fallback_cand = _candidate_dicts(fb_poses, fb_ver, None, fb_score, np.zeros(1, np.int64), t_s, True, 0)
+            fb = Pool(fb_poses, fb_ver, np.full(1, np.nan), fb_score, ["fallback"], [None], np.zeros(1, np.int64))
+            fallback_cand = _candidate_dicts(fb, fb.order, t_s, 0)
     with timer.stage("serialize"):
-        which = opts.return_candidates
+        which, order = opts.return_candidates, pool.order
         if which == "all":
             keep = order
         elif which == "valid":
-            keep = order[ver.valid[order]]
+            keep = order[pool.ver.valid[order]]
         elif which == "selected":
             keep = order[:0] if fallback_cand else order[:1]
         else:
             keep = order[:int(which)]
-        sampled = _candidate_dicts(poses, ver, log_probs.sum(axis=1), score, keep, t_s, False,
-                                   1 if fallback_cand else 0)
-        candidates = fallback_cand + sampled            # the fallback, when there is one, is selected: first
-        selected = 0 if candidates else None
+        candidates = fallback_cand + _candidate_dicts(pool, keep, t_s, 1 if fallback_cand else 0)
+        selected = 0 if candidates else None            # the fallback, when there is one, is selected: first
     timing = dict(timer.ms)
     for k, v in getattr(result, "timing_ms", {}).items():
         timing[f"rollout.{k}"] = float(v)
@@ -219,8 +265,32 @@ def plan(req: PlanRequest, bundle: MapBundle, runtime: Any) -> dict:
         "candidates": candidates,
         "selected_index": selected,
         "fallback": bool(fallback_cand),
-        "num_samples": int(opts.num_samples),
+        "planner": opts.planner,
+        "num_samples": int(opts.num_samples) if learned else 0,
+        "num_proposals": 0 if rp is None else len(rp.score),
         "num_valid": num_valid,
         "timing_ms": {k: round(v, 3) for k, v in timing.items()},
         "meta": req.meta,
     }
+
+
+def _rank(planner: str, parts: list[tuple[str, np.ndarray, Verification, np.ndarray]], rp: RulePlan | None) -> Pool:
+    """learned: the service's score (progress, comfort, likelihood); rule: the rule planner's own PDM-style
+    score and order (as in ``planner eval --policy rule``); hybrid: every candidate on one score
+    (``core.planning.rank.hybrid_scores``), valid first."""
+    source = [name for name, poses, _, _ in parts for _ in range(len(poses))]
+    index: list[int | None] = [i for _, poses, _, _ in parts for i in range(len(poses))]
+    poses = np.concatenate([p for _, p, _, _ in parts])
+    ver = concat(*(v for _, _, v, _ in parts))
+    log_probs = [lp for _, _, _, lp in parts]
+    log_prob_sum = np.concatenate([lp.sum(axis=1) for lp in log_probs])
+    if planner == "learned":
+        score = rank_mod.scores(ver.progress_m, ver.accel_rms_mps2, ver.jerk_rms_mps3, log_probs[0].mean(axis=1))
+        order = rank_mod.rank(ver.valid, score)
+    elif planner == "rule":
+        assert rp is not None
+        score, order = rp.score, rp.order
+    else:
+        score = rank_mod.hybrid_scores(ver.progress_m, ver.accel_rms_mps2, ver.jerk_rms_mps3)
+        order = rank_mod.rank(ver.valid, score)
+    return Pool(poses, ver, log_prob_sum, np.asarray(score, np.float64), source, index, np.asarray(order))
