@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cli import drive_report as _drive_report
 from cli import render_plan as _render_plan
 from cli import serve as cli_serve
 from core.errors import NoRouteError, PlannerError
@@ -777,6 +778,8 @@ COMMANDS: tuple[Command, ...] = (
             _configure_gen_data, _run_gen_data),
     Command(("eval",), "score a policy in closed loop on a test set with the paper's metrics",
             _configure_eval, _run_eval),
+    Command(("drive-report",), "drive the AV on the same segments by log, raw policy, rule planner and served /plan "
+            "(learned / rule / hybrid): one table", _drive_report.configure, _drive_report.run),
     Command(("table",), "put evaluation reports of the same segments side by side (e.g. the paper's Table 1)",
             _configure_table, _run_table),
     Command(("train",), "train a policy variant (BC / MGAIL / MGAIL + BC, with or without route)",

@@ -171,3 +171,53 @@ class ServedPolicy:
         out["plans"] = sum(lg.plans for _, lg in self.logs)
         out["refused_by_code"] = refused
         return out
+
+
+# ---------------------------------------------------------------------------------------------- report
+TABLE_COLUMNS = (("success", "success %"), ("collision", "collision %"),
+                 ("at_fault_collision", "AV-at-fault collision %"), ("offroad", "off-road %"), ("stall", "stall %"),
+                 ("route_failure", "route failure %"), ("progress_ratio", "progress ratio %"))
+SERVED_COLUMNS = (("fallback_rate", "fallback %"), ("plans_per_s", "plans / s"))
+
+
+def _cell(m: dict | None, digits: int = 2) -> str:
+    if not m or m.get("mean") is None:
+        return "-"
+    ci = m.get("ci95")
+    return f"{m['mean']:.{digits}f}" + (f" ± {ci:.{digits}f}" if ci is not None else "")
+
+
+def served_table(rows: list[tuple[str, dict]], title: str, command: str, notes: str = "") -> tuple[dict, str]:
+    """One table of evaluation reports (``core.evaluation.evaluate``, served ones with their ``served``
+    summary) of the same segments: the paper's metrics, AV-at-fault collisions, stall, fallback rate and
+    plans per simulated second. ``rows``: (label, report). Refuses reports of different segment draws."""
+    ref = rows[0][1]
+    for label, r in rows[1:]:
+        for k in ("test_set", "route", "n_segments", "cases_sha256"):
+            if r.get(k) != ref.get(k):
+                raise ValueError(f"row {label!r} differs in {k}: {r.get(k)!r} != {ref.get(k)!r}")
+    cols = TABLE_COLUMNS + SERVED_COLUMNS
+    lines = [f"# {title}", "", f"Command: `{command}`", "",
+             f"Test set `{ref['test_set']}`, {ref['route']} route, {ref['n_segments']} segments of dataset "
+             f"`{ref['dataset']['dataset_id']}` (segment draw `{ref['cases_sha256'][:12]}`, the same for every row; "
+             f"segments per map {ref['segments_per_map']}); other agents on log playback; expert = "
+             f"{ref['expert']}; mean ± 95 % CI.", "",
+             "| method | " + " | ".join(c for _, c in cols) + " | seconds |", "|---" + "|---:" * (len(cols) + 1) + "|"]
+    for label, r in rows:
+        served = r.get("served") or {}
+        cells = ([_cell(r["metrics"].get(k)) for k, _ in TABLE_COLUMNS]
+                 + [_cell(served.get(k)) for k, _ in SERVED_COLUMNS])
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {r['seconds']:.0f} |")
+    if notes:
+        lines += ["", notes]
+    lines += ["", "Rows and what made them:", ""]
+    for label, r in rows:
+        s = r.get("served")
+        extra = (f": `POST /plan` at {s['url']}, planner {s['planner']}, {s['num_samples']} samples x "
+                 f"{s['horizon_s']:g} s, replanning at {s['replan_hz']:g} Hz, model {s['model'].get('name')} "
+                 f"{s['model'].get('version')}; "
+                 f"{s['plans']} plans, refused {s['refused_by_code'] or 'none'}") if s else ""
+        run = r.get("policy_run")
+        lines.append(f"- {label} (`{r['policy']}`){extra}" + (f"; run {run['dir']} step {run['step']}" if run else ""))
+    table = {"title": title, "command": command, "rows": [{"label": label, **r} for label, r in rows]}
+    return table, "\n".join(lines) + "\n"
