@@ -1,12 +1,15 @@
 """Benchmark POST /plan end to end against a real uvicorn server, with a naive torch baseline.
 
     python bench/plan.py --out bench/results/plan.json [--duration-s 20] [--concurrency 1 8] [--segments 16]
+        [--planners learned rule hybrid]
 
 Server: ``uvicorn service.main:app`` in a subprocess (``PLANNER_MAPS=carla_Town03``, ``models/default``,
 ``PLANNER_ONNX_THREADS=--onnx-threads``), started and loaded before anything is timed. Requests: real
 snapshots (``service.snapshot.plan_request_from_segment``) of the first ``--segments`` Town03 segments of
 the unbiased test set of ``--data``, 32 samples x 6 s, all candidates returned (the default). Each
-concurrency level runs ``--duration-s`` seconds after ``--warmup`` requests: C client threads, one
+concurrency level runs ``--duration-s`` seconds after ``--warmup`` requests for each ``options.planner`` of
+``--planners`` (the learned policy, the rule planner, both ranked together), in the same run against the
+same server and snapshots, so their latencies are comparable as ratios: C client threads, one
 keep-alive httpx client each, cycling through the snapshots. Latency = wall time around ``client.post``
 (serialisation, HTTP, the whole pipeline, the response's JSON parse). Per-stage times: the server's
 ``timing_ms`` (p50 and mean over the requests of the 1-client run).
@@ -100,9 +103,12 @@ def wait_ready(proc: subprocess.Popen, url: str, log: Path, timeout_s: float = 3
     raise SystemExit(f"server not ready after {timeout_s} s:\n{log.read_text()}")
 
 
-def load_level(url: str, bodies: list[dict], clients: int, duration_s: float, warmup: int) -> dict:
+def load_level(url: str, bodies: list[dict], clients: int, duration_s: float, warmup: int,
+               planner: str = "learned") -> dict:
     """C threads posting snapshots for duration_s; latency per request and the server's stage times."""
     import httpx
+
+    bodies = [{**b, "options": {**b["options"], "planner": planner}} for b in bodies]
 
     with httpx.Client(base_url=url, timeout=120) as c:
         for i in range(warmup):
@@ -124,7 +130,7 @@ def load_level(url: str, bodies: list[dict], clients: int, duration_s: float, wa
                     if r.status_code == 200:
                         lat.append(ms)
                         stages.append(out["timing_ms"])
-                        valid_fraction.append(out["num_valid"] / out["num_samples"])
+                        valid_fraction.append(out["num_valid"] / (out["num_samples"] + out.get("num_proposals", 0)))
                         fallbacks.append(out["fallback"])
                     else:
                         errors.append(r.status_code)
@@ -138,7 +144,7 @@ def load_level(url: str, bodies: list[dict], clients: int, duration_s: float, wa
         t.join()
     wall = time.perf_counter() - t0
     names = sorted({k for s in stages for k in s})
-    return {"clients": clients, "requests": len(lat), "errors": errors, "wall_s": wall,
+    return {"planner": planner, "clients": clients, "requests": len(lat), "errors": errors, "wall_s": wall,
             "throughput_rps": len(lat) / wall, "latency_ms": percentiles(lat),
             "valid_fraction_mean": float(np.mean(valid_fraction)) if valid_fraction else None,
             "fallback_rate": float(np.mean(fallbacks)) if fallbacks else None,
@@ -235,6 +241,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--concurrency", type=int, nargs="+", default=[1, 8])
     p.add_argument("--duration-s", type=float, default=20.0)
     p.add_argument("--warmup", type=int, default=5)
+    p.add_argument("--planners", nargs="+", choices=("learned", "rule", "hybrid"),
+                   default=["learned", "rule", "hybrid"], help="options.planner, each at every concurrency")
     p.add_argument("--onnx-threads", type=int, default=1)
     p.add_argument("--max-concurrent-plans", type=int, default=2)
     p.add_argument("--torch-threads", type=int, default=1)
@@ -248,13 +256,15 @@ def main(argv: list[str] | None = None) -> int:
     proc, url, log = start_server(args.onnx_threads, args.max_concurrent_plans)
     try:
         wait_ready(proc, url, log)
-        levels = [load_level(url, bodies, c, args.duration_s, args.warmup) for c in args.concurrency]
+        levels = [load_level(url, bodies, c, args.duration_s, args.warmup, planner)
+                  for planner in args.planners for c in args.concurrency]
     finally:
         proc.terminate()
         proc.wait(30)
         log.unlink(missing_ok=True)
     base = baseline(bodies[0], args.run, args.baseline_repeats, args.torch_threads)
-    one = next((lv for lv in levels if lv["clients"] == 1), levels[0])
+    one = next((lv for lv in levels if lv["clients"] == 1 and lv["planner"] == args.planners[0]), levels[0])
+    p50 = {lv["planner"]: lv["latency_ms"]["p50"] for lv in levels if lv["clients"] == one["clients"]}
     out = {
         "command": shlex.join([Path(sys.executable).name, *sys.argv]),
         "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
@@ -265,6 +275,7 @@ def main(argv: list[str] | None = None) -> int:
                      "return_candidates": "all"},
         "levels": levels,
         "baseline": base,
+        "planner_p50_over_learned": ({k: v / p50["learned"] for k, v in p50.items()} if "learned" in p50 else {}),
         "ratios": {"torch_naive_rollout_over_plan_p50": base["torch_naive_rollout_ms"] / one["latency_ms"]["p50"],
                    "torch_naive_over_onnx_rollout": base["torch_naive_rollout_ms"] / base["onnx_rollout_ms"],
                    "torch_efficient_over_onnx_rollout": base["torch_efficient_rollout_ms"] / base["onnx_rollout_ms"]},
@@ -286,19 +297,27 @@ def render(out: dict) -> str:
              f"shared: other processes' load inflates every time here); onnxruntime {m['onnxruntime']}.\n",
              f"Requests: {len(out['requests']['segments'])} Town03 snapshots of the unbiased test set, "
              f"{out['config']['samples']} samples x {out['config']['horizon_s']} s, all candidates returned.\n",
-             "| clients | requests | req/s | p50 ms | p90 ms | p99 ms | errors |",
-             "|---:|---:|---:|---:|---:|---:|---:|"]
+             "| planner | clients | requests | req/s | p50 ms | p90 ms | p99 ms | p50 / learned p50 | valid % | "
+             "fallback % | errors |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for lv in out["levels"]:
         q = lv["latency_ms"]
-        lines.append(f"| {lv['clients']} | {lv['requests']} | {lv['throughput_rps']:.1f} | {q['p50']:.1f} | "
-                     f"{q['p90']:.1f} | {q['p99']:.1f} | {len(lv['errors'])} |")
+        base = next((b for b in out["levels"] if b["planner"] == "learned" and b["clients"] == lv["clients"]), None)
+        ratio = f"{q['p50'] / base['latency_ms']['p50']:.2f}" if base else "-"
+        lines.append(f"| {lv.get('planner', 'learned')} | {lv['clients']} | {lv['requests']} | "
+                     f"{lv['throughput_rps']:.1f} | {q['p50']:.1f} | {q['p90']:.1f} | {q['p99']:.1f} | {ratio} | "
+                     f"{100 * lv['valid_fraction_mean']:.0f} | {100 * lv['fallback_rate']:.0f} | {len(lv['errors'])} |")
     one = next((lv for lv in out["levels"] if lv["clients"] == 1), out["levels"][0])
-    lines += ["", f"Candidates (1 client): {100 * one['valid_fraction_mean']:.0f} % of the samples pass every check "
+    lines += ["", f"Candidates ({one['planner']}, 1 client): {100 * one['valid_fraction_mean']:.0f} % pass every check "
               f"on average; the fallback is selected in {100 * one['fallback_rate']:.0f} % of the requests.", "",
-              f"Per stage, {one['clients']} client (server's timing_ms):", "",
-              "| stage | p50 ms | mean ms |", "|---|---:|---:|"]
-    for name, v in one["stages_ms"].items():
-        lines.append(f"| {name} | {v['p50']:.2f} | {v['mean']:.2f} |")
+              f"Per stage, {one['clients']} client (server's timing_ms, p50 / mean ms):", ""]
+    per = [lv for lv in out["levels"] if lv["clients"] == one["clients"]]
+    lines += ["| stage | " + " | ".join(lv.get("planner", "learned") for lv in per) + " |",
+              "|---" + "|---:" * len(per) + "|"]
+    for name in sorted({k for lv in per for k in lv["stages_ms"]}):
+        cells = [f"{lv['stages_ms'][name]['p50']:.2f} / {lv['stages_ms'][name]['mean']:.2f}"
+                 if name in lv["stages_ms"] else "-" for lv in per]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     b, r = out["baseline"], out["ratios"]
     lines += ["", f"Baseline ({b['run']}, torch eager, {b['torch_threads']} threads, {b['samples']} x "
               f"{b['horizon_steps']} steps, median of {b['repeats']}): naive per-step rollout "

@@ -133,7 +133,7 @@ def summarize_answer(answer: dict) -> dict:
         "selected_valid": bool(chosen.get("valid")) if chosen is not None else False,
         "finals": finals,
         "num_candidates": len(cands),
-        "num_samples": int(answer.get("num_samples", len(sampled))),
+        "num_samples": int(answer.get("num_samples", len(sampled))) + int(answer.get("num_proposals", 0)),
         "num_valid": int(answer.get("num_valid", sum(bool(c.get("valid")) for c in sampled))),
         "fallback": bool(answer.get("fallback")),
         "timing_ms": {k: float(v) for k, v in (answer.get("timing_ms") or {}).items()},

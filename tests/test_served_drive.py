@@ -119,6 +119,17 @@ def test_hybrid_falls_back_only_when_no_candidate_of_either_source_is_valid(clie
     assert all(c["checks"]["collision"]["agent_id"] in wall for c in others)
 
 
+@pytest.mark.parametrize("planner", ["learned", "rule", "hybrid"])
+def test_a_goal_just_ahead_is_answered_not_a_500(client, body, planner):
+    # the route is one waypoint (no length): no progress to rank by, no centreline for the rule planner
+    h = body["ego"]["history"]
+    b = copy.deepcopy(body)
+    b["goal"] = {"x": h["x"][-1] + 0.5 * math.cos(h["heading"][-1]), "y": h["y"][-1] + 0.5 * math.sin(h["heading"][-1])}
+    out = _plan(client, b, planner)
+    assert out["candidates"] and out["route"]["length_m"] < 1.0
+    assert all(c["checks"]["progress_m"] == 0.0 for c in out["candidates"])
+
+
 def test_unknown_planner_is_a_422_naming_the_choices(client, body):
     b = copy.deepcopy(body)
     b["options"]["planner"] = "magic"

@@ -88,6 +88,15 @@ class Verification:
     jerk_rms_mps3: np.ndarray
     collision_rule: str = "at_fault"
 
+    @classmethod
+    def empty(cls, horizon: int, collision_rule: str = "at_fault") -> Verification:
+        """The verification of no candidates."""
+        import dataclasses
+
+        vals: dict[str, Any] = {f.name: np.zeros(0, np.int64) for f in dataclasses.fields(cls)}
+        vals.update(speed_mps=np.zeros((0, horizon + 1)), kinematics_reason=[], collision_rule=collision_rule)
+        return cls(**vals)
+
     @property
     def counted_collision_step(self) -> np.ndarray:
         """(S,) the collision step that decides validity under ``collision_rule``."""
@@ -97,6 +106,11 @@ class Verification:
     def valid(self) -> np.ndarray:
         return ((self.counted_collision_step == NO_FAILURE) & (self.offroad_step == NO_FAILURE)
                 & (self.route_step == NO_FAILURE) & (self.kinematics_step == NO_FAILURE))
+
+
+def has_length(polyline: np.ndarray, min_step_m: float = 1e-3) -> bool:
+    """The polyline (P, 2) has two points at least ``min_step_m`` apart (a route of one waypoint has not)."""
+    return len(polyline) >= 2 and bool(np.any(np.linalg.norm(np.diff(polyline, axis=0), axis=1) > min_step_m))
 
 
 def first_true(flags: np.ndarray, offset: int = 1) -> np.ndarray:
@@ -288,8 +302,11 @@ def verify(poses: np.ndarray, length_m: float, width_m: float, speed0_mps: float
     offroad_step, route_step = lane_checks(boxes, lanes, road_lanes)
 
     poly = np.asarray(route_polyline, dtype=np.float64)
-    ends, _ = project_to_polyline(poses[:, [0, -1], :2].reshape(-1, 2), poly)
-    progress = ends.reshape(s, 2) @ np.array([-1.0, 1.0])
+    if has_length(poly):
+        ends, _ = project_to_polyline(poses[:, [0, -1], :2].reshape(-1, 2), poly)
+        progress = ends.reshape(s, 2) @ np.array([-1.0, 1.0])
+    else:                       # a route of one waypoint (the AV is at its goal): nothing to progress along
+        progress = np.zeros(s)
 
     return Verification(collision_step, collision_agent, at_fault_step, at_fault_agent, offroad_step, route_step,
                         kin["step"], kin["reason"], progress, kin["speed"], kin["max_accel"], kin["max_decel"],

@@ -29,7 +29,7 @@ from core.planning import fallback as fallback_mod
 from core.planning import rank as rank_mod
 from core.planning.drive import plan_step, route_context
 from core.planning.rule import RulePlan
-from core.planning.verify import NO_FAILURE, Verification, concat, verify
+from core.planning.verify import NO_FAILURE, Verification, concat, has_length, verify
 from core.routing import LaneGraph, Route, Router
 from core.scene import DT_S
 from service.api.schemas import Goal, GoalLane, PlanRequest
@@ -152,9 +152,12 @@ def _candidate_dicts(pool: Pool, keep: np.ndarray, t_s: list[float], rank_offset
 
 
 def rule_plan(scene: SceneArrays, route: Route, bundle: MapBundle, fut_states: np.ndarray, fut_valid: np.ndarray,
-              boxes: np.ndarray, length_m: float, width_m: float, horizon: int) -> RulePlan:
+              boxes: np.ndarray, length_m: float, width_m: float, horizon: int) -> RulePlan | None:
     """The rule planner's proposals for a request (``core.planning.drive.plan_step``, as in ``planner eval
-    --policy rule``), against the same agent futures as the samples: the current states prepended."""
+    --policy rule``), against the same agent futures as the samples: the current states prepended. None
+    when the route has no length to follow (the AV is at its goal): no proposals."""
+    if not has_length(np.asarray(route.polyline, dtype=np.float64)):
+        return None
     ctx = route_context(bundle.road_map, route.road_lanes, route)
     now = scene.others_hist[:, -1]                                           # (A, 6) [x, y, h, v, l, w]
     now_boxes = np.stack([now[:, 0], now[:, 1], now[:, 4], now[:, 5], now[:, 2]], axis=-1)[:, None]
@@ -227,9 +230,10 @@ def plan(req: PlanRequest, bundle: MapBundle, runtime: Any) -> dict:
     if rule:
         with timer.stage("rule"):
             rp = rule_plan(scene, route, bundle, fut_states, fut_valid, boxes, length_m, width_m, horizon)
-        parts.append(("rule", rp.proposals.poses, rp.verification, np.full((len(rp.score), horizon), np.nan)))
+        if rp is not None:
+            parts.append(("rule", rp.proposals.poses, rp.verification, np.full((len(rp.score), horizon), np.nan)))
     with timer.stage("rank"):
-        pool = _rank(opts.planner, parts, rp)
+        pool = _rank(opts.planner, parts, rp, horizon)
         num_valid = int(pool.ver.valid.sum())
     fallback_cand: list[dict] = []
     t_s = np.round(np.arange(horizon + 1) * DT_S, 4).tolist()
@@ -274,10 +278,15 @@ def plan(req: PlanRequest, bundle: MapBundle, runtime: Any) -> dict:
     }
 
 
-def _rank(planner: str, parts: list[tuple[str, np.ndarray, Verification, np.ndarray]], rp: RulePlan | None) -> Pool:
+def _rank(planner: str, parts: list[tuple[str, np.ndarray, Verification, np.ndarray]], rp: RulePlan | None,
+          horizon: int) -> Pool:
     """learned: the service's score (progress, comfort, likelihood); rule: the rule planner's own PDM-style
     score and order (as in ``planner eval --policy rule``); hybrid: every candidate on one score
     (``core.planning.rank.hybrid_scores``), valid first."""
+    if not parts:                   # the rule planner alone, with no route to follow: only the fallback
+        empty = np.zeros(0)
+        return Pool(np.zeros((0, horizon + 1, 3)), Verification.empty(horizon), empty, empty, [], [],
+                    np.zeros(0, np.int64))
     source = [name for name, poses, _, _ in parts for _ in range(len(poses))]
     index: list[int | None] = [i for _, poses, _, _ in parts for i in range(len(poses))]
     poses = np.concatenate([p for _, p, _, _ in parts])
@@ -287,8 +296,7 @@ def _rank(planner: str, parts: list[tuple[str, np.ndarray, Verification, np.ndar
     if planner == "learned":
         score = rank_mod.scores(ver.progress_m, ver.accel_rms_mps2, ver.jerk_rms_mps3, log_probs[0].mean(axis=1))
         order = rank_mod.rank(ver.valid, score)
-    elif planner == "rule":
-        assert rp is not None
+    elif planner == "rule" and rp is not None:
         score, order = rp.score, rp.order
     else:
         score = rank_mod.hybrid_scores(ver.progress_m, ver.accel_rms_mps2, ver.jerk_rms_mps3)

@@ -34,7 +34,7 @@ export function renderPanels(s, pub, hooks) {
       `${pub.numCandidates} sampled, ${r.num_valid} valid. `,
       sel === null ? "nothing selected" : sel.fallback
         ? el("b", { className: "fallback" }, "FALLBACK selected (no valid sample): a comfortable stop")
-        : `selected: rank ${sel.rank} (sample ${sel.sample_index})`,
+        : `selected: rank ${sel.rank} (${sel.source ?? "learned"} ${sel.sample_index})`,
       el("br"), `route ${r.route.length_m.toFixed(0)} m, ETA ${r.route.eta_s.toFixed(0)} s; ${r.alternatives.length} alternative(s)`);
   } else {
     $("summary").replaceChildren(s.request ? "Press Plan." : "Load a scene.");
@@ -67,7 +67,7 @@ export function renderDetails(s) {
   });
   $("details").replaceChildren(
     el("div", {}, chip(c.fallback ? C.fallback : C.status[st]), el("b", {}, c.fallback ? " fallback" : ` rank ${c.rank}`),
-       c.fallback ? "" : ` (sample ${c.sample_index})`, i === r.selected_index ? el("b", {}, " — selected") : "",
+       c.fallback ? "" : ` (${c.source ?? "learned"} ${c.sample_index})`, i === r.selected_index ? el("b", {}, " — selected") : "",
        s.inspected === i ? " [pinned]" : ""),
     el("div", {}, `${c.valid ? "valid" : "invalid: " + C.status_labels[st] + " first"}; score ${c.score.toFixed(3)}, `
        + `log p ${c.log_prob === null ? "–" : c.log_prob.toFixed(1)}, progress ${c.checks.progress_m.toFixed(1)} m`),
