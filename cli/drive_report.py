@@ -20,6 +20,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -42,6 +43,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--url", metavar="URL", help="a running service to drive with (default: start one)")
     p.add_argument("--planners", nargs="+", choices=PLANNERS, default=list(PLANNERS), help="served rows")
     p.add_argument("--skip", nargs="*", default=[], choices=("playback", "raw", "rule"), help="rows to leave out")
+    p.add_argument("--workers", type=int, default=2, metavar="N",
+                   help="processes for the in-process playback and rule rows (default 2); the served rows run side by "
+                        "side, one client each, against a service with one uvicorn worker per served row")
     p.add_argument("--out", type=Path, default=Path("reports/served_drive"), metavar="reports/NAME",
                    help="NAME.json, NAME.md and one report per row under NAME/ (default reports/served_drive)")
 
@@ -53,16 +57,16 @@ def _free_port() -> int:
 
 
 @contextmanager
-def _service(model: Path, maps: list[str], timeout_s: float = 900.0):
+def _service(model: Path, maps: list[str], workers: int = 1, timeout_s: float = 1800.0):
     """``uvicorn service.main:app`` serving ``model`` on ``maps``; yields its URL once /readyz is 200."""
     import httpx
 
     port = _free_port()
     env = {**os.environ, "PLANNER_MAPS": ",".join(maps), "PLANNER_MODEL_DIR": str(model), "PLANNER_ONNX_THREADS": "1"}
     log = tempfile.NamedTemporaryFile("w+", suffix=".log", delete=False)
-    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "service.main:app", "--host", "127.0.0.1", "--port",
-                             str(port), "--log-level", "warning"], cwd=ROOT, env=env, stdout=log,
-                            stderr=subprocess.STDOUT)
+    argv = ["uvicorn", "service.main:app", "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning",
+            "--workers", str(workers)]
+    proc = subprocess.Popen([sys.executable, "-m", *argv], cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + timeout_s
@@ -106,11 +110,11 @@ def run(args: argparse.Namespace) -> int:
     maps = sorted({reader[c.index].map_id for c in cases})
     manifest = json.loads((args.model / "manifest.json").read_text())
     raw = args.raw or Path(manifest["training"]["run"])          # relative to the repository root
-    rows: list[tuple[str, dict]] = []
+    done: dict[str, dict] = {}
 
     def row(label: str, report: dict) -> None:
         report["command"] = command
-        rows.append((label, report))
+        done[label] = report
         out = args.out / label.replace(" ", "_").replace("/", "_")
         out.parent.mkdir(parents=True, exist_ok=True)
         out.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
@@ -120,37 +124,48 @@ def run(args: argparse.Namespace) -> int:
               flush=True)
 
     common = {"test_set": args.test_set, "limit": args.limit, "seed": args.seed}
-    if "playback" not in args.skip:
-        row("playback", evaluate(reader, "playback", **common))
-    if "raw" not in args.skip:
-        from training.closed_loop import LearnedPolicy
 
-        learned = LearnedPolicy(raw if raw.is_absolute() else ROOT / raw, seed=args.seed)
-        report = evaluate(reader, f"{learned.name} (step {learned.step})", batch_policy=learned, **common)
-        report["policy_run"] = {"dir": str(raw), "step": learned.step, "checkpoint_file": learned.checkpoint_file}
-        row("raw learned policy", report)
-    if "rule" not in args.skip:
-        row("rule (in process)", evaluate(reader, "rule", **common))
+    def in_process_rows() -> None:
+        if "playback" not in args.skip:
+            row("playback", evaluate(reader, "playback", workers=args.workers, **common))
+        if "raw" not in args.skip:
+            from training.closed_loop import LearnedPolicy
+
+            learned = LearnedPolicy(raw if raw.is_absolute() else ROOT / raw, seed=args.seed)
+            report = evaluate(reader, f"{learned.name} (step {learned.step})", batch_policy=learned, **common)
+            report["policy_run"] = {"dir": str(raw), "step": learned.step, "checkpoint_file": learned.checkpoint_file}
+            row("raw learned policy", report)
+        if "rule" not in args.skip:
+            row("rule (in process)", evaluate(reader, "rule", workers=args.workers, **common))
+
+    def served_row(url: str, planner: str) -> None:
+        plan_fn, client = http_planner(url)
+        try:
+            model = client.get("/model").json()
+            policy = ServedPolicy(plan_fn, planner, seed=args.seed, progress_every=10)
+            report = evaluate(DatasetReader(args.data), f"served {planner}", policy=policy, **common)
+        finally:
+            client.close()
+        report["served"] = {"url": url, "model": {k: model.get(k) for k in ("name", "version", "sha256")},
+                            "planner": planner, "replan_hz": 5.0, "num_samples": policy.num_samples,
+                            "horizon_s": policy.horizon_s, **policy.summary()}
+        row(f"served {planner}", report)
 
     def served_rows(url: str) -> None:
-        for planner in args.planners:
-            plan_fn, client = http_planner(url)
-            try:
-                model = client.get("/model").json()
-                policy = ServedPolicy(plan_fn, planner, seed=args.seed)
-                report = evaluate(reader, f"served {planner}", policy=policy, **common)
-            finally:
-                client.close()
-            report["served"] = {"url": url, "model": {k: model.get(k) for k in ("name", "version", "sha256")},
-                                "planner": planner, "replan_hz": 5.0, "num_samples": policy.num_samples,
-                                "horizon_s": policy.horizon_s, **policy.summary()}
-            row(f"served {planner}", report)
+        with ThreadPoolExecutor(len(args.planners)) as pool:           # the work is the service's: its workers
+            for f in [pool.submit(served_row, url, p) for p in args.planners]:
+                f.result()
 
-    if args.url:
-        served_rows(args.url)
-    else:
-        with _service(args.model, maps) as url:
-            served_rows(url)
+    with ThreadPoolExecutor(1) as local:          # the in-process rows while the service loads and drives
+        local_rows = local.submit(in_process_rows)
+        if args.url:
+            served_rows(args.url)
+        else:
+            with _service(args.model, maps, workers=len(args.planners)) as url:
+                served_rows(url)
+        local_rows.result()
+    order = ["playback", "raw learned policy", "rule (in process)"] + [f"served {p}" for p in args.planners]
+    rows = [(label, done[label]) for label in order if label in done]
     title = f"Driving the AV on {len(cases)} {args.test_set} segments: log, raw policy, rule planner, served /plan"
     table, md = served_table(rows, title, command, NOTES)
     for path, text in ((args.out.with_suffix(".json"), json.dumps(table, indent=1) + "\n"),

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 from collections.abc import Callable
 from typing import Any
 
@@ -142,8 +143,8 @@ class ServedPolicy:
     seeds each segment's requests by its order (segment i: seeds 1000 i, 1000 i + 1, ...)."""
 
     def __init__(self, plan_fn: PlanFn, planner: str | None = None, replan_hz: float = 5.0, num_samples: int = 32,
-                 horizon_s: float = 6.0, seed: int = 0):
-        self.plan_fn, self.planner = plan_fn, planner
+                 horizon_s: float = 6.0, seed: int = 0, progress_every: int = 0):
+        self.plan_fn, self.planner, self.progress_every = plan_fn, planner, progress_every
         self.replan = replan_steps(replan_hz)
         self.num_samples, self.horizon_s, self.seed = num_samples, horizon_s, seed
         self.logs: list[tuple[str, DriveLog]] = []
@@ -152,6 +153,8 @@ class ServedPolicy:
         out, log = drive_served(segment, route, self.plan_fn, self.planner, self.replan, self.num_samples,
                                 self.horizon_s, self.seed + 1000 * len(self.logs))
         self.logs.append((segment.segment_id, log))
+        if self.progress_every and len(self.logs) % self.progress_every == 0:
+            print(f"served {self.planner or 'default'}: {len(self.logs)} segments", file=sys.stderr, flush=True)
         return out
 
     def summary(self) -> dict:
