@@ -43,9 +43,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--url", metavar="URL", help="a running service to drive with (default: start one)")
     p.add_argument("--planners", nargs="+", choices=PLANNERS, default=list(PLANNERS), help="served rows")
     p.add_argument("--skip", nargs="*", default=[], choices=("playback", "raw", "rule"), help="rows to leave out")
-    p.add_argument("--workers", type=int, default=2, metavar="N",
-                   help="processes for the in-process playback and rule rows (default 2); the served rows run side by "
-                        "side, one client each, against a service with one uvicorn worker per served row")
+    p.add_argument("--chunk", type=int, default=10, metavar="N",
+                   help="segments per step: after each, the reports and the table so far are written (default 10)")
     p.add_argument("--out", type=Path, default=Path("reports/served_drive"), metavar="reports/NAME",
                    help="NAME.json, NAME.md and one report per row under NAME/ (default reports/served_drive)")
 
@@ -99,10 +98,8 @@ def _write(data: bytes, f) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from core.data.storage import DatasetReader
-    from core.data.test_sets import select
-    from core.evaluation import evaluate
-    from core.fileio import atomic_write
-    from service.drive import ServedPolicy, http_planner, served_table
+    from core.data.test_sets import goal_route, select
+    from core.evaluation import playback, report_from_rows, rule, score_segment
 
     command = shlex.join(["planner", *sys.argv[1:]])
     reader = DatasetReader(args.data)
@@ -110,69 +107,108 @@ def run(args: argparse.Namespace) -> int:
     maps = sorted({reader[c.index].map_id for c in cases})
     manifest = json.loads((args.model / "manifest.json").read_text())
     raw = args.raw or Path(manifest["training"]["run"])          # relative to the repository root
-    done: dict[str, dict] = {}
+    if args.url:
+        _drive(args, reader, cases, raw, args.url, command, goal_route, playback, rule, score_segment,
+               report_from_rows)
+    else:
+        with _service(args.model, maps, workers=len(args.planners)) as url:
+            _drive(args, reader, cases, raw, url, command, goal_route, playback, rule, score_segment,
+                   report_from_rows)
+    return 0
 
-    def row(label: str, report: dict) -> None:
-        report["command"] = command
-        done[label] = report
-        out = args.out / label.replace(" ", "_").replace("/", "_")
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
-        m = report["metrics"]
-        print(f"{label}: success {m['success']['mean']:.2f} %, at-fault collision "
-              f"{m['at_fault_collision']['mean']:.2f} %, stall {m['stall']['mean']:.2f} % ({report['seconds']:.0f} s)",
-              flush=True)
 
-    common = {"test_set": args.test_set, "limit": args.limit, "seed": args.seed}
+def _drive(args, reader, cases, raw: Path, url: str, command: str, goal_route, playback, rule, score_segment,
+           report_from_rows) -> None:
+    """Every row on every segment, ``--chunk`` segments at a time; after each chunk the reports and the
+    table of the segments so far are written (a run cut short still leaves a table of what it did)."""
+    from service.drive import ServedPolicy, http_planner
 
-    def in_process_rows() -> None:
-        if "playback" not in args.skip:
-            row("playback", evaluate(reader, "playback", workers=args.workers, **common))
-        if "raw" not in args.skip:
-            from training.closed_loop import LearnedPolicy
+    row_names = [n for n in ("playback", "raw learned policy", "rule (in process)")
+                 if {"playback": "playback", "raw learned policy": "raw", "rule (in process)": "rule"}[n]
+                 not in args.skip] + [f"served {p}" for p in args.planners]
+    learned = None
+    if "raw" not in args.skip:
+        from training.closed_loop import LearnedPolicy
 
-            learned = LearnedPolicy(raw if raw.is_absolute() else ROOT / raw, seed=args.seed)
-            report = evaluate(reader, f"{learned.name} (step {learned.step})", batch_policy=learned, **common)
-            report["policy_run"] = {"dir": str(raw), "step": learned.step, "checkpoint_file": learned.checkpoint_file}
-            row("raw learned policy", report)
-        if "rule" not in args.skip:
-            row("rule (in process)", evaluate(reader, "rule", workers=args.workers, **common))
+        learned = LearnedPolicy(raw if raw.is_absolute() else ROOT / raw, seed=args.seed)
+    clients = {p: http_planner(url) for p in args.planners}
+    model = clients[args.planners[0]][1].get("/model").json() if args.planners else {}
+    served = {p: ServedPolicy(clients[p][0], p, seed=args.seed) for p in args.planners}
+    rows: dict[str, list] = {n: [] for n in row_names}
+    per_map: dict[str, dict[str, int]] = {n: {} for n in row_names}
+    seconds = dict.fromkeys(row_names, 0.0)
 
-    def served_row(url: str, planner: str) -> None:
-        plan_fn, client = http_planner(url)
-        try:
-            model = client.get("/model").json()
-            policy = ServedPolicy(plan_fn, planner, seed=args.seed, progress_every=10)
-            report = evaluate(DatasetReader(args.data), f"served {planner}", policy=policy, **common)
-        finally:
+    def timed(name: str, fn, segs, goals) -> list:
+        t0 = time.perf_counter()
+        out = fn(segs, goals)
+        seconds[name] += time.perf_counter() - t0
+        return out
+
+    def one_by_one(policy):
+        return lambda segs, goals: [policy(s, g) for s, g in zip(segs, goals, strict=True)]
+
+    try:
+        for lo in range(0, len(cases), args.chunk):
+            chunk = cases[lo:lo + args.chunk]
+            segs = [reader[c.index] for c in chunk]
+            goals = [goal_route(s, "logged") for s in segs]
+            rollouts: dict[str, list] = {}
+            with ThreadPoolExecutor(max(1, len(served))) as pool:       # the served rows' work is the service's
+                pending = {f"served {p}": pool.submit(timed, f"served {p}", one_by_one(pol), segs, goals)
+                           for p, pol in served.items()}
+                if "playback" in rows:
+                    rollouts["playback"] = timed("playback", one_by_one(playback), segs, goals)
+                if learned is not None:
+                    rollouts["raw learned policy"] = timed("raw learned policy", learned, segs, goals)
+                if "rule (in process)" in rows:
+                    rollouts["rule (in process)"] = timed("rule (in process)", one_by_one(rule), segs, goals)
+                rollouts.update({k: f.result() for k, f in pending.items()})
+            for name, outs in rollouts.items():
+                for seg, goal, out in zip(segs, goals, outs, strict=True):
+                    rows[name].append(score_segment(out, seg, goal))
+                    per_map[name][seg.map_id] = per_map[name].get(seg.map_id, 0) + 1
+            done = cases[:lo + len(chunk)]
+            reports = []
+            for name in row_names:
+                policy_name = {"playback": "playback", "rule (in process)": "rule"}.get(name, name)
+                if name == "raw learned policy" and learned is not None:
+                    policy_name = f"{learned.name} (step {learned.step})"
+                rep = report_from_rows(policy_name, args.test_set, "logged", rows[name], per_map[name], reader, done,
+                                       seconds[name])
+                rep["command"] = command
+                if name == "raw learned policy" and learned is not None:
+                    rep["policy_run"] = {"dir": str(raw), "step": learned.step,
+                                         "checkpoint_file": learned.checkpoint_file}
+                if name.startswith("served "):
+                    pol = served[name.removeprefix("served ")]
+                    rep["served"] = {"url": url, "model": {k: model.get(k) for k in ("name", "version", "sha256")},
+                                     "planner": pol.planner, "replan_hz": 5.0, "num_samples": pol.num_samples,
+                                     "horizon_s": pol.horizon_s, **pol.summary()}
+                reports.append((name, rep))
+            _write_all(args, reports, command, len(cases))
+    finally:
+        for _, client in clients.values():
             client.close()
-        report["served"] = {"url": url, "model": {k: model.get(k) for k in ("name", "version", "sha256")},
-                            "planner": planner, "replan_hz": 5.0, "num_samples": policy.num_samples,
-                            "horizon_s": policy.horizon_s, **policy.summary()}
-        row(f"served {planner}", report)
 
-    def served_rows(url: str) -> None:
-        with ThreadPoolExecutor(len(args.planners)) as pool:           # the work is the service's: its workers
-            for f in [pool.submit(served_row, url, p) for p in args.planners]:
-                f.result()
 
-    with ThreadPoolExecutor(1) as local:          # the in-process rows while the service loads and drives
-        local_rows = local.submit(in_process_rows)
-        if args.url:
-            served_rows(args.url)
-        else:
-            with _service(args.model, maps, workers=len(args.planners)) as url:
-                served_rows(url)
-        local_rows.result()
-    order = ["playback", "raw learned policy", "rule (in process)"] + [f"served {p}" for p in args.planners]
-    rows = [(label, done[label]) for label in order if label in done]
-    title = f"Driving the AV on {len(cases)} {args.test_set} segments: log, raw policy, rule planner, served /plan"
-    table, md = served_table(rows, title, command, NOTES)
+def _write_all(args, reports: list[tuple[str, dict]], command: str, n_cases: int) -> None:
+    from core.fileio import atomic_write
+    from service.drive import served_table
+
+    n = reports[0][1]["n_segments"]
+    for name, rep in reports:
+        out = args.out / name.replace(" ", "_")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(out.with_suffix(".json"), functools.partial(_write, (json.dumps(rep, indent=2) + "\n").encode()))
+    title = f"Driving the AV on {n} {args.test_set} segments: log, raw policy, rule planner, served /plan"
+    notes = NOTES + ("" if n == n_cases else f"\n\nPartial: {n} of the {n_cases} segments drawn (the run was cut "
+                                               "short; every row covers the same first segments of the draw).")
+    table, md = served_table(reports, title, command, notes)
     for path, text in ((args.out.with_suffix(".json"), json.dumps(table, indent=1) + "\n"),
                        (args.out.with_suffix(".md"), md)):
         atomic_write(path, functools.partial(_write, text.encode()))
-        print(path)
-    return 0
+    m = {name: rep["metrics"] for name, rep in reports}
+    print(f"{n} segments: " + "; ".join(f"{k} {v['success']['mean']:.1f} %" for k, v in m.items()), flush=True)
 
 
 NOTES = """Definitions. Success, collision, off-road, route failure and progress ratio: the paper's metrics

@@ -154,6 +154,19 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
     else:
         assert policy is not None
         rows, per_map = _score(reader, policy, route, cases)
+    return report_from_rows(policy_name, test_set, route, rows, per_map, reader, cases,
+                            time.perf_counter() - t0)
+
+
+def score_segment(rollout: Segment, logged: Segment, route: RouteRef) -> dict:
+    """The registered metrics of one rollout against its log on ``route`` (the map's context cached)."""
+    graph, index = _map_context(logged.map_id)
+    return evaluate_segment(rollout, logged, graph, index, route=route)
+
+
+def report_from_rows(policy_name: str, test_set: str, route: str, rows: list, per_map: dict[str, int],
+                     reader: DatasetReader, cases: list[TestCase], seconds: float) -> dict:
+    """The report dict of per-segment metric rows (``evaluate``'s answer)."""
     pooled = aggregate(rows)
     return {
         "policy": policy_name,
@@ -166,7 +179,7 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
         "dataset": {"root": str(reader.root), "dataset_id": reader.dataset_id},
         # which segments were scored: reports with equal digests are comparable row by row (``table``)
         "cases_sha256": hashlib.sha256(json.dumps([c.index for c in cases]).encode()).hexdigest(),
-        "seconds": round(time.perf_counter() - t0, 2),
+        "seconds": round(seconds, 2),
         "expert": "scripted driver on CARLA towns",
     }
 
