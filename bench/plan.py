@@ -14,8 +14,8 @@ keep-alive httpx client each, cycling through the snapshots. Latency = wall time
 (serialisation, HTTP, the whole pipeline, the response's JSON parse). Per-stage times: the server's
 ``timing_ms`` (p50 and mean over the requests of the 1-client run).
 
-Baseline, same run, same machine: the checkpoint the model was exported from (``runs/mgail_bc_route``,
-``training.model.Policy``), torch eager, the *naive* encoder form (everything re-encoded in the AV frame
+Baseline, same run, same machine: the checkpoint the model was exported from (``--run``, default the
+manifest's ``training.run``; ``training.model.Policy``), torch eager, the *naive* encoder form (everything re-encoded in the AV frame
 at every step), a Python loop over the 90 steps (``Policy.rollout``), 32 samples, ``--torch-threads``
 threads, on the same packed inputs and noise as the service's rollout of one snapshot (median of
 ``--baseline-repeats``); the efficient torch form and the ONNX runtime on the same inputs are timed too.
@@ -247,9 +247,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-concurrent-plans", type=int, default=2)
     p.add_argument("--torch-threads", type=int, default=1)
     p.add_argument("--baseline-repeats", type=int, default=3)
-    p.add_argument("--run", type=Path, default=ROOT / "runs" / "mgail_bc_route")
+    p.add_argument("--run", type=Path, help="the torch baseline's run (default: the one models/default was "
+                                           "exported from, its manifest's training.run)")
     args = p.parse_args(argv)
     sys.path.insert(0, str(ROOT))
+    if args.run is None:
+        args.run = Path(json.loads((ROOT / "models" / "default" / "manifest.json").read_text())["training"]["run"])
+    args.run = (ROOT / args.run).resolve()
 
     machine = _machine.machine_info("onnxruntime", "fastapi", "uvicorn", "torch")
     bodies = snapshots(args.data, args.segments, args.samples, args.horizon_s)

@@ -91,7 +91,8 @@ def warm_up_plan(bundle, runtime) -> None:
                       ego=Ego(history=History(x=[float(xy[0, 0])], y=[float(xy[0, 1])], heading=[float(h[0])],
                                               speed_mps=[5.0])),
                       goal=GoalPoint(x=float(xy[1, 0]), y=float(xy[1, 1])),
-                      options=PlanOptions(num_samples=min(4, runtime.max_samples), horizon_s=1.0, alternatives=1))
+                      options=PlanOptions(num_samples=min(4, runtime.max_samples), horizon_s=1.0, alternatives=1,
+                                          planner="hybrid"))       # both paths: the policy and the rule planner
     try:
         run_plan(req, bundle, runtime)
     except PlannerError as exc:      # a map where the chosen lane cannot be planned on: not fatal
