@@ -260,7 +260,8 @@ def test_cli_against_a_real_server_and_a_404_path(server, dataset, tmp_path):
         upto = t[fut] <= h + 1e-6
         assert row[f"ade_{h}s"] == pytest.approx(d[upto].mean(), abs=1e-6)
         assert row[f"fde_{h}s"] == pytest.approx(d[upto][-1], abs=1e-6)
-    assert row["valid_fraction"] == pytest.approx(answer["num_valid"] / answer["num_samples"])
+    pool = answer["num_samples"] + answer.get("num_proposals", 0)        # the default planner's candidates
+    assert row["valid_fraction"] == pytest.approx(answer["num_valid"] / pool)
     assert row["fallback"] == answer["fallback"]
     finals = [(c["trajectory"]["x"][-1], c["trajectory"]["y"][-1]) for c in answer["candidates"] if not c["fallback"]]
     want = np.mean([math.dist(a, b) for a, b in itertools.combinations(finals, 2)]) if len(finals) > 1 else None

@@ -119,6 +119,20 @@ def test_hybrid_falls_back_only_when_no_candidate_of_either_source_is_valid(clie
     assert all(c["checks"]["collision"]["agent_id"] in wall for c in others)
 
 
+def test_the_default_planner_is_the_documented_one(client, body):
+    from service.api.schemas import DEFAULT_PLANNER
+
+    b = copy.deepcopy(body)
+    b["options"].pop("planner", None)
+    out = client.post("/plan", json=b).json()
+    assert out["planner"] == DEFAULT_PLANNER
+    assert {c["source"] for c in out["candidates"]} <= {*{"hybrid": ["learned", "rule"]}.get(DEFAULT_PLANNER,
+                                                                                            [DEFAULT_PLANNER]),
+                                                         "fallback"}
+    spec = client.get("/openapi.json").json()
+    assert spec["components"]["schemas"]["PlanOptions"]["properties"]["planner"]["default"] == DEFAULT_PLANNER
+
+
 @pytest.mark.parametrize("planner", ["learned", "rule", "hybrid"])
 def test_a_goal_just_ahead_is_answered_not_a_500(client, body, planner):
     # the route is one waypoint (no length): no progress to rank by, no centreline for the rule planner

@@ -33,8 +33,8 @@ LightState = Literal["unknown", "off", "red", "yellow", "green"]
 PlannerName = Literal["learned", "rule", "hybrid"]
 CandidateSource = Literal["learned", "rule", "fallback"]
 # The default planner: the one that measured best driven through the service in closed loop
-# (reports/served_drive.md).
-DEFAULT_PLANNER: PlannerName = "learned"
+# (reports/served_drive.md: the rule planner's success, AV-at-fault collisions and stalls beat hybrid and learned).
+DEFAULT_PLANNER: PlannerName = "rule"
 AgentType = Literal["vehicle", "cyclist", "pedestrian"]
 STOP_LINE_KEY_PATTERN = r"^(0|[1-9][0-9]{0,14})$"           # JSON object keys are strings: decimal ids
 _STOP_LINE_KEY = re.compile(STOP_LINE_KEY_PATTERN)
@@ -153,7 +153,8 @@ class PlanOptions(_Strict):
                                           "alternative costs a penalty search of the lane graph, ~10-50 ms)")
     planner: PlannerName = Field(
         DEFAULT_PLANNER, description="learned: the policy's samples; rule: the PDM-Closed-style rule planner's "
-                                     "proposals (core.planning.rule); hybrid: both, verified and ranked together")
+                                     "proposals (core.planning.rule); hybrid: both, verified and ranked together. "
+                                     "Default: the one that drove best through the service (reports/served_drive.md)")
     return_candidates: Literal["all", "valid", "selected"] | Annotated[
         int, Field(ge=1, le=_S.max_samples + 1), Strict(False), BeforeValidator(_json_integer)] = (
         Field("all", description="'all', 'valid', 'selected' or the top-k by rank"))
