@@ -126,9 +126,8 @@ def test_the_default_planner_is_the_documented_one(client, body):
     b["options"].pop("planner", None)
     out = client.post("/plan", json=b).json()
     assert out["planner"] == DEFAULT_PLANNER
-    assert {c["source"] for c in out["candidates"]} <= {*{"hybrid": ["learned", "rule"]}.get(DEFAULT_PLANNER,
-                                                                                            [DEFAULT_PLANNER]),
-                                                         "fallback"}
+    sources = {"learned": {"learned"}, "rule": {"rule"}, "hybrid": {"learned", "rule"}}[DEFAULT_PLANNER]
+    assert {c["source"] for c in out["candidates"]} <= sources | {"fallback"}
     spec = client.get("/openapi.json").json()
     assert spec["components"]["schemas"]["PlanOptions"]["properties"]["planner"]["default"] == DEFAULT_PLANNER
 
