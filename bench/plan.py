@@ -16,8 +16,8 @@ keep-alive httpx client each, cycling through the snapshots. Latency = wall time
 
 Baseline, same run, same machine: the checkpoint the model was exported from (``--run``, default the
 manifest's ``training.run``; ``training.model.Policy``), torch eager, the *naive* encoder form (everything
-re-encoded in the AV frame at every step), a Python loop over the 90 steps (``Policy.rollout``), 32 samples, ``--torch-threads``
-threads, on the same packed inputs and noise as the service's rollout of one snapshot (median of
+re-encoded in the AV frame at every step), a Python loop over the 90 steps (``Policy.rollout``), 32 samples,
+``--torch-threads`` threads, on the same packed inputs and noise as the service's rollout of one snapshot (median of
 ``--baseline-repeats``); the efficient torch form and the ONNX runtime on the same inputs are timed too.
 Reported: the baseline over the service's /plan p50 (1 client), and the rollout alone (ONNX vs torch).
 The trajectories of all three are compared (max |difference| of the poses).
