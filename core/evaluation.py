@@ -191,6 +191,22 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
     else:
         assert policy is not None
         rows, per_map = _score(reader, policy_name, policy, route, cases, agents)
+    return report_from_rows(policy_name, test_set, route, rows, per_map, reader, cases,
+                            time.perf_counter() - t0, agents=agents, cpu_seconds=_cpu_s() - cpu0,
+                            workers=workers if batch_policy is None else 1)
+
+
+def score_segment(rollout: Segment, logged: Segment, route: RouteRef) -> dict:
+    """The registered metrics of one rollout against its log on ``route`` (the map's context cached)."""
+    graph, index = _map_context(logged.map_id)
+    return evaluate_segment(rollout, logged, graph, index, route=route)
+
+
+def report_from_rows(policy_name: str, test_set: str, route: str, rows: list, per_map: dict[str, int],
+                     reader: DatasetReader, cases: list[TestCase], seconds: float, agents: str = "log",
+                     cpu_seconds: float | None = None, workers: int = 1) -> dict:
+    """The report dict of per-segment metric rows (``evaluate``'s answer); ``cpu_seconds``: this process's
+    and its finished workers' CPU time (the cost on a shared machine), None where not measured."""
     pooled = aggregate(rows)
     return {
         "policy": policy_name,
@@ -204,11 +220,11 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
         "dataset": {"root": str(reader.root), "dataset_id": reader.dataset_id},
         # which segments were scored: reports with equal digests are comparable row by row (``table``)
         "cases_sha256": hashlib.sha256(json.dumps([c.index for c in cases]).encode()).hexdigest(),
-        "seconds": round(time.perf_counter() - t0, 2),
+        "seconds": round(seconds, 2),
         # CPU time of this process and its finished workers: the cost on a shared machine, where wall time
         # depends on everyone else's load
-        "cpu_seconds": round(_cpu_s() - cpu0, 2),
-        "workers": workers if batch_policy is None else 1,
+        "cpu_seconds": None if cpu_seconds is None else round(cpu_seconds, 2),
+        "workers": workers,
         "expert": "scripted driver on CARLA towns",
     }
 

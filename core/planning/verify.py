@@ -31,6 +31,7 @@ checked: the AV is where it is), A other agents. Boxes ``(..., 5)`` = [x, y, len
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -87,6 +88,15 @@ class Verification:
     jerk_rms_mps3: np.ndarray
     collision_rule: str = "at_fault"
 
+    @classmethod
+    def empty(cls, horizon: int, collision_rule: str = "at_fault") -> Verification:
+        """The verification of no candidates."""
+        import dataclasses
+
+        vals: dict[str, Any] = {f.name: np.zeros(0, np.int64) for f in dataclasses.fields(cls)}
+        vals.update(speed_mps=np.zeros((0, horizon + 1)), kinematics_reason=[], collision_rule=collision_rule)
+        return cls(**vals)
+
     @property
     def counted_collision_step(self) -> np.ndarray:
         """(S,) the collision step that decides validity under ``collision_rule``."""
@@ -96,6 +106,11 @@ class Verification:
     def valid(self) -> np.ndarray:
         return ((self.counted_collision_step == NO_FAILURE) & (self.offroad_step == NO_FAILURE)
                 & (self.route_step == NO_FAILURE) & (self.kinematics_step == NO_FAILURE))
+
+
+def has_length(polyline: np.ndarray, min_step_m: float = 1e-3) -> bool:
+    """The polyline (P, 2) has two points at least ``min_step_m`` apart (a route of one waypoint has not)."""
+    return len(polyline) >= 2 and bool(np.any(np.linalg.norm(np.diff(polyline, axis=0), axis=1) > min_step_m))
 
 
 def first_true(flags: np.ndarray, offset: int = 1) -> np.ndarray:
@@ -287,9 +302,32 @@ def verify(poses: np.ndarray, length_m: float, width_m: float, speed0_mps: float
     offroad_step, route_step = lane_checks(boxes, lanes, road_lanes)
 
     poly = np.asarray(route_polyline, dtype=np.float64)
-    ends, _ = project_to_polyline(poses[:, [0, -1], :2].reshape(-1, 2), poly)
-    progress = ends.reshape(s, 2) @ np.array([-1.0, 1.0])
+    if has_length(poly):
+        ends, _ = project_to_polyline(poses[:, [0, -1], :2].reshape(-1, 2), poly)
+        progress = ends.reshape(s, 2) @ np.array([-1.0, 1.0])
+    else:                       # a route of one waypoint (the AV is at its goal): nothing to progress along
+        progress = np.zeros(s)
 
     return Verification(collision_step, collision_agent, at_fault_step, at_fault_agent, offroad_step, route_step,
                         kin["step"], kin["reason"], progress, kin["speed"], kin["max_accel"], kin["max_decel"],
                         kin["max_lat"], kin["max_curv"], kin["accel_rms"], kin["jerk_rms"], collision_rule)
+
+
+def concat(*parts: Verification) -> Verification:
+    """One Verification of several candidate sets (e.g. the policy's samples and the rule planner's
+    proposals of one request), in order; they must share the horizon and the collision rule."""
+    import dataclasses
+
+    rules = {p.collision_rule for p in parts}
+    if len(rules) != 1:
+        raise ValueError(f"verifications under different collision rules: {sorted(rules)}")
+    fields: dict[str, Any] = {}
+    for f in dataclasses.fields(Verification):
+        vals = [getattr(p, f.name) for p in parts]
+        if isinstance(vals[0], np.ndarray):
+            fields[f.name] = np.concatenate(vals)
+        elif isinstance(vals[0], list):
+            fields[f.name] = [v for vs in vals for v in vs]
+        else:
+            fields[f.name] = vals[0]
+    return Verification(**fields)

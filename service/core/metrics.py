@@ -39,7 +39,7 @@ class Metrics:
                 self.plans.labels(model).observe(ms / 1e3)
             else:
                 self.stage.labels(model, name).observe(ms / 1e3)
-        n = int(body["num_samples"])
+        n = int(body["num_samples"]) + int(body.get("num_proposals", 0))     # learned samples + rule proposals
         self.candidates.labels(model).observe(n)
         self.valid_fraction.labels(model).observe(body["num_valid"] / max(n, 1))
         if body["fallback"]:
