@@ -590,6 +590,9 @@ def _configure_loadtest(p: argparse.ArgumentParser) -> None:
                    help="the model of --url to send to, by name (options.model; GET /models; default: its default)")
     p.add_argument("--compare", metavar="URL2",
                    help="a second service: the same snapshots go to both, the report puts them side by side")
+    p.add_argument("--planner", choices=("learned", "rule", "hybrid"),
+                   help="options.planner of every request (default: the service's default, rule); comparing "
+                        "models needs learned or hybrid")
     p.add_argument("--compare-model", metavar="NAME",
                    help="the second target's model by name: on --compare, or without it on the same service as "
                         "--url (two models of one service side by side)")
@@ -626,7 +629,7 @@ def _run_loadtest(args: argparse.Namespace) -> int:
     urls = [u for u, _ in targets]
     served = lt.served_maps(args.url)          # None: the service does not say; send everything
     snapshots = lt.load_snapshots(args.data, args.test_set, args.limit, args.seed, maps=served,
-                                  num_samples=args.num_samples, horizon_s=args.horizon)
+                                  num_samples=args.num_samples, horizon_s=args.horizon, planner=args.planner)
     if not snapshots:
         raise PlannerError(f"no {args.test_set} snapshots in {args.data}"
                            + (f" on the maps {args.url} serves ({', '.join(served)})" if served else ""))

@@ -93,10 +93,11 @@ class LoadResult:
 
 # ---------------------------------------------------------------------------------------------- snapshots
 def load_snapshots(data: str | Path, test_set: str = "unbiased", limit: int = 50, seed: int = 0,
-                   maps: Sequence[str] | None = None, num_samples: int = 32, horizon_s: float = 6.0) -> list[Snapshot]:
+                   maps: Sequence[str] | None = None, num_samples: int = 32, horizon_s: float = 6.0,
+                   planner: str | None = None) -> list[Snapshot]:
     """Up to ``limit`` cases of ``test_set`` (seeded draw, ``core.data.test_sets.select``) on ``maps`` (all maps
     when None), as /plan bodies with per-snapshot seeds (the case's dataset index), so a rerun sends the same
-    requests."""
+    requests; ``planner`` sets ``options.planner`` (None: the service's default)."""
     from core.data.storage import DatasetReader
     from core.data.test_sets import select
     from service.snapshot import plan_request_from_segment
@@ -111,6 +112,8 @@ def load_snapshots(data: str | Path, test_set: str = "unbiased", limit: int = 50
         if wanted is not None and seg.map_id not in wanted:
             continue
         body = plan_request_from_segment(seg, num_samples=num_samples, horizon_s=horizon_s, seed=case.index)
+        if planner is not None:
+            body["options"] = {**body.get("options", {}), "planner": planner}
         out.append(Snapshot(case.index, seg, json.dumps(body).encode()))
     return out
 

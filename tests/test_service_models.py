@@ -145,7 +145,8 @@ def test_metrics_and_access_log_carry_the_model(server, client):
     before = client.get("/metrics").text
     rid = "models-" + uuid.uuid4().hex[:8]
     r = client.post("/plan", json={**json.loads(EXAMPLE.read_text()),
-                                   "options": {"model": "bc_route", "num_samples": 4, "horizon_s": 2.0}},
+                                   "options": {"model": "bc_route", "planner": "learned", "num_samples": 4,
+                                               "horizon_s": 2.0}},
                     headers={"X-Request-ID": rid})
     assert r.status_code == 200, r.text
     text = client.get("/metrics").text
@@ -168,6 +169,7 @@ dataset = test_loadtest.dataset      # three short Town03 episodes (a few second
 def test_loadtest_compares_two_models_of_one_service(server, client, repo, dataset, tmp_path):
     out = tmp_path / "lt"
     proc = subprocess.run([sys.executable, "-m", "cli", "loadtest", "--url", server.url, "--compare-model", "bc_route",
+                           "--planner", "learned",
                            "--data", str(dataset), "--limit", "2", "--duration", "2", "--num-samples", "4",
                            "--horizon", "2", "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
