@@ -27,7 +27,7 @@ from core.data.storage import DatasetReader  # noqa: E402
 from core.features import FeatureConfig  # noqa: E402
 from training.batch import collate  # noqa: E402
 from training.data import SegmentExamples  # noqa: E402
-from training.model import ROUTE_OFFSET_SCALE_M, route_frame_features  # noqa: E402
+from training.route_frame import ROUTE_OFFSET_SCALE_M, route_frame_features  # noqa: E402
 
 
 def measure(data: str, segments: int) -> dict:

@@ -457,7 +457,7 @@ def _configure_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint-file", choices=("best", "last"), default="best",
                    help="a trained run's best.pt (closed-loop validation; default) or checkpoint.pt (last step)")
     p.add_argument("--url", metavar="URL", help="--policy service: the service's base URL (planner serve)")
-    p.add_argument("--planner", choices=("learned", "rule", "hybrid"),
+    p.add_argument("--planner", choices=PLANNER_NAMES,
                    help="--policy service: options.planner of every request (default: the service's default)")
     p.add_argument("--replan-hz", type=_positive_float, default=5.0, metavar="HZ",
                    help="--policy service: requests per simulated second (default 5; 15 Hz simulation)")
@@ -590,7 +590,7 @@ def _configure_loadtest(p: argparse.ArgumentParser) -> None:
                    help="the model of --url to send to, by name (options.model; GET /models; default: its default)")
     p.add_argument("--compare", metavar="URL2",
                    help="a second service: the same snapshots go to both, the report puts them side by side")
-    p.add_argument("--planner", choices=("learned", "rule", "hybrid"),
+    p.add_argument("--planner", choices=PLANNER_NAMES,
                    help="options.planner of every request (default: the service's default, rule); comparing "
                         "models needs learned or hybrid")
     p.add_argument("--compare-model", metavar="NAME",
@@ -654,6 +654,9 @@ def _run_loadtest(args: argparse.Namespace) -> int:
         print(path)
     return EXIT_OK
 
+
+# /plan's options.planner (service.api.schemas.PlannerName; kept literal: tests/test_cli.py checks them).
+PLANNER_NAMES = ("learned", "rule", "hybrid")
 
 # Kept literal so `planner --help` needs no torch; tests/test_train.py checks them against training.train.
 TRAIN_VARIANTS = ("bc", "bc_route", "mgail", "mgail_route", "mgail_bc", "mgail_bc_route", "bc_traj_route",

@@ -27,7 +27,8 @@ from onnx import NodeProto, TensorProto, helper, numpy_helper
 
 from core.scene import DT_S
 from training.gmm import ACTION_DIM
-from training.model import ROUTE_FRAME_FEATURES, ROUTE_OFFSET_SCALE_M, STATIC_GROUPS, Policy, _frame_bases
+from training.model import STATIC_GROUPS, Policy, _frame_bases
+from training.route_frame import ROUTE_FRAME_FEATURES, ROUTE_OFFSET_SCALE_M
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -238,7 +239,7 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
 
 
 def route_frame_nodes(b: Builder, pose: str, curvature: bool = True) -> str:
-    """``training.model.route_frame_features`` for pose (S, 1, 3) against the outer-scope model inputs
+    """``training.route_frame.route_frame_features`` for pose (S, 1, 3) against the outer-scope model inputs
     ``route`` (P, 4) and ``route_mask`` (P,): (S, 3)."""
     ax1, ax2 = b.const([1], "ax", np.int64), b.const([2], "ax", np.int64)
     xy = b.op("Slice", ["route", b.const([0], "st", np.int64), b.const([2], "en", np.int64), ax1])   # (P, 2)

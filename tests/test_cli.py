@@ -382,3 +382,12 @@ def test_api_key_makes_a_key_and_its_hashed_entry():
     bad = subprocess.run([*CLI, "serve", "--check"], capture_output=True, text=True, cwd=REPO, env=env)
     assert_user_error(bad, 2, "PLANNER_API_KEYS", "sha256")
     assert key not in bad.stderr + bad.stdout
+
+
+def test_cli_planner_names_are_the_services():
+    import typing
+
+    from cli.main import PLANNER_NAMES
+    from service.api.schemas import PlannerName
+
+    assert PLANNER_NAMES == typing.get_args(PlannerName)

@@ -434,7 +434,7 @@ def test_step_api_matches_the_rollout(batch):
 def test_route_frame_features_match_a_direct_geometric_reference():
     """Lateral offset and heading error of the AV against the nearest route point, from shapely-free
     hand geometry on a straight and a rotated route; padding points are never the nearest."""
-    from training.model import route_frame_features
+    from training.route_frame import route_frame_features
 
     angle = 0.7
     rot = torch.tensor([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]], dtype=torch.float64)
@@ -465,7 +465,7 @@ def test_route_frame_on_a_curve_reads_the_offset_from_the_route_polygon(turn):
     read an AV on the polygon as off by ~u^2 / (2R) and its heading as off."""
     from shapely.geometry import LineString, Point
 
-    from training.model import route_frame_features
+    from training.route_frame import route_frame_features
 
     r, n = 20.0, 12
     a = torch.arange(n, dtype=torch.float64) * 4.0 / r
@@ -514,6 +514,6 @@ def test_route_frame_policy_efficient_equals_naive_and_steers_with_the_offset(ba
 
 
 def route_frame_of(policy, cache, pose):
-    from training.model import route_frame_features
+    from training.route_frame import route_frame_features
 
     return route_frame_features(pose.unsqueeze(1), *cache.route_points)
