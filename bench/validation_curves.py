@@ -23,7 +23,7 @@ def describe(cfg: dict) -> str:
     parts = [c["variant"], f"batch {c['batch_size']}", f"horizon {c['horizon']}", f"lr {c['lr']:g}"]
     for key, label in (("perturb", "perturb"), ("dart", "DART"), ("ema", "EMA"),
                        ("residual_actions", "residual actions"),
-                       ("route_frame", "route frame"), ("balance_bc", "balanced BC"),
+                       ("route_frame", "route frame"), ("lane_prior", "lane prior"), ("balance_bc", "balanced BC"),
                        ("val_closed_loop", "validation segments"),
                        ("curriculum_steps", "curriculum")):
         if c.get(key):

@@ -662,7 +662,8 @@ PLANNER_NAMES = ("learned", "rule", "hybrid")
 TRAIN_VARIANTS = ("bc", "bc_route", "mgail", "mgail_route", "mgail_bc", "mgail_bc_route", "bc_traj_route",
                   "mgail_bc_traj_route")
 TRAIN_DEFAULTS = {"steps": 1000, "batch_size": 8, "horizon": 30, "seed": 0, "eval_every": 100, "workers": 0,
-                  "lr": 3e-4, "perturb": 0.0, "dart": 0.0, "curriculum_steps": 0, "val_closed_loop": 0}
+                  "lr": 3e-4, "perturb": 0.0, "dart": 0.0, "curriculum_steps": 0, "val_closed_loop": 0,
+                  "lane_prior": 0.0}
 
 
 def _configure_train(p: argparse.ArgumentParser) -> None:
@@ -710,6 +711,9 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--route-frame", action="store_true",
                    help="route variants: the AV's lateral offset and heading error against the route join its "
                         "own features")
+    p.add_argument("--lane-prior", type=float, default=d["lane_prior"], metavar="GAIN",
+                   help="the mixture means are offsets from a lane-keeping prior action (gain in 1/m, e.g. 0.1; "
+                        "needs --residual-actions --route-frame; default: off)")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the rollout step (faster closed-loop steps after ~1-2 min of compiling)")
     p.add_argument("--init-from", type=Path, metavar="runs/NAME",
@@ -727,7 +731,7 @@ def _run_train(args: argparse.Namespace) -> int:
                       lr=args.lr, perturb=args.perturb, dart=args.dart, ema=args.ema, balance_bc=args.balance_bc,
                       curriculum_steps=args.curriculum_steps, val_closed_loop=args.val_closed_loop,
                       residual_actions=args.residual_actions, route_frame=args.route_frame, compile=args.compile,
-                      init_from=str(args.init_from) if args.init_from else None)
+                      lane_prior=args.lane_prior, init_from=str(args.init_from) if args.init_from else None)
     last = train(cfg, ["planner", *sys.argv[1:]])
     if os.environ.get("RANK", "0") != "0":                          # under torchrun, rank 0 speaks
         return EXIT_OK

@@ -28,7 +28,7 @@ from onnx import NodeProto, TensorProto, helper, numpy_helper
 from core.scene import DT_S
 from training.gmm import ACTION_DIM
 from training.model import STATIC_GROUPS, Policy, _frame_bases
-from training.route_frame import ROUTE_FRAME_FEATURES, ROUTE_OFFSET_SCALE_M
+from training.route_frame import PRIOR_MAX_CURVATURE, ROUTE_FRAME_FEATURES, ROUTE_OFFSET_SCALE_M
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -211,8 +211,9 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
     raw = b.op("Reshape", [b.gemm(new_state, wh, bh, "head"), b.shape(-1, k, 1 + 2 * ACTION_DIM)])
     logits, means, ls_raw = b.op("Split", [raw, b.const([1, ACTION_DIM, ACTION_DIM], "split", np.int64)], "gmm",
                                  n_out=3, axis=2)
-    if policy.cfg.residual_actions:                                              # means += previous action
-        means = b.op("Add", [means, b.op("Reshape", [motion, b.shape(-1, 1, ACTION_DIM)])])
+    if policy.cfg.residual_actions:                           # means += previous action or the lane prior
+        base = lane_prior_nodes(b, pose, motion, policy.cfg.lane_prior_gain) if policy.cfg.lane_prior_gain else motion
+        means = b.op("Add", [means, b.op("Reshape", [base, b.shape(-1, 1, ACTION_DIM)])])
     lo, hi = _np(policy.log_scale_min), _np(policy.log_scale_max)
     log_scales = b.op("Add", [b.op("Mul", [b.op("Sigmoid", [ls_raw]), b.const(hi - lo)]), b.const(lo)])
     scores = b.op("Add", [logits, gumbel])                                       # (S, K, 1)
@@ -241,6 +242,32 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
 def route_frame_nodes(b: Builder, pose: str, curvature: bool = True) -> str:
     """``training.route_frame.route_frame_features`` for pose (S, 1, 3) against the outer-scope model inputs
     ``route`` (P, 4) and ``route_mask`` (P,): (S, 3)."""
+    st = route_state_nodes(b, pose, curvature)
+    feats = b.op("Concat", [b.op("Tanh", [b.op("Mul", [st["offset"], b.const(1.0 / ROUTE_OFFSET_SCALE_M)])]),
+                            st["sin_err"], b.op("Sub", [st["cos_err"], b.const(1.0)])], axis=2)     # (S, 1, 3)
+    return b.op("Reshape", [b.op("Mul", [feats, st["valid"]]), b.shape(-1, ROUTE_FRAME_FEATURES)])
+
+
+def lane_prior_nodes(b: Builder, pose: str, motion: str, gain: float) -> str:
+    """``training.route_frame.lane_prior_action`` for pose (S, 1, 3), previous action ``motion`` (S, 3): (S, 3)."""
+    st = route_state_nodes(b, pose, True)
+    col = b.shape(-1, 1)
+    dx = b.op("Slice", [motion, b.const([0], "st", np.int64), b.const([1], "en", np.int64),
+                        b.const([1], "ax", np.int64)])                                      # (S, 1)
+    ds = b.op("Max", [dx, b.const(0.0)])
+    turn = b.op("Sub", [b.op("Reshape", [st["kappa"], col]),
+                        b.op("Add", [b.op("Mul", [b.op("Reshape", [st["offset"], col]), b.const(gain * gain)]),
+                                     b.op("Mul", [b.op("Reshape", [st["sin_err"], col]), b.const(2.0 * gain)])])])
+    dh = b.op("Mul", [ds, b.op("Clip", [turn, b.const(-PRIOR_MAX_CURVATURE), b.const(PRIOR_MAX_CURVATURE)])])
+    prior = b.op("Concat", [dx, b.op("Mul", [b.op("Mul", [ds, dh]), b.const(0.5)]), dh], axis=1)   # (S, 3)
+    valid = st["valid"]                                                                      # (1,)
+    return b.op("Add", [b.op("Mul", [prior, valid]), b.op("Mul", [motion, b.op("Sub", [b.const(1.0), valid])])])
+
+
+def route_state_nodes(b: Builder, pose: str, curvature: bool = True) -> dict[str, str]:
+    """``training.route_frame.route_state`` for pose (S, 1, 3) against the outer-scope model inputs ``route``
+    (P, 4) and ``route_mask`` (P,): offset, sin_err, cos_err (S, 1, 1), kappa (S, 1, 1; with ``curvature``
+    only) and valid (1,)."""
     ax1, ax2 = b.const([1], "ax", np.int64), b.const([2], "ax", np.int64)
     xy = b.op("Slice", ["route", b.const([0], "st", np.int64), b.const([2], "en", np.int64), ax1])   # (P, 2)
     dirs = b.op("Slice", ["route", b.const([2], "st", np.int64), b.const([4], "en", np.int64), ax1])
@@ -275,8 +302,12 @@ def route_frame_nodes(b: Builder, pose: str, curvature: bool = True) -> str:
         one = b.const(1, "one", np.int64)
         last = b.op("Max", [b.op("Sub", [b.op("Cast", [b.op("ReduceSum", [maskf], keepdims=0)], to=TensorProto.INT64),
                                          one]), b.const(0, "zero", np.int64)])
-        a = at(xy, b.op("Max", [b.op("Sub", [k, one]), b.const(0, "zero", np.int64)]))
-        c3 = at(xy, b.op("Min", [b.op("Add", [k, one]), last]))
+        centre = b.op("Where", [b.op("GreaterOrEqual", [last, b.const(2, "two", np.int64)]),
+                                b.op("Max", [b.op("Min", [k, b.op("Sub", [last, one])]), one]), k])
+        p = at(xy, centre)
+        w = b.op("Sub", [pxy, p])
+        a = at(xy, b.op("Max", [b.op("Sub", [centre, one]), b.const(0, "zero", np.int64)]))
+        c3 = at(xy, b.op("Min", [b.op("Add", [centre, one]), last]))
 
         def chord(p0: str, p1: str) -> tuple[str, str]:
             d, r = b.op("Sub", [p1, p0]), b.op("Sub", [pxy, p0])
@@ -304,12 +335,12 @@ def route_frame_nodes(b: Builder, pose: str, curvature: bool = True) -> str:
     ex, ey = xy_of(e)
     heading = b.op("Slice", [pose, b.const([2], "st", np.int64), b.const([3], "en", np.int64), ax2])  # (S, 1, 1)
     c, sn = b.op("Cos", [heading]), b.op("Sin", [heading])
-    sin_err = b.op("Sub", [b.op("Mul", [sn, ex]), b.op("Mul", [c, ey])])
-    cos_err = b.op("Sub", [b.op("Add", [b.op("Mul", [c, ex]), b.op("Mul", [sn, ey])]), b.const(1.0)])
-    feats = b.op("Concat", [b.op("Tanh", [b.op("Mul", [offset, b.const(1.0 / ROUTE_OFFSET_SCALE_M)])]),
-                            sin_err, cos_err], axis=2)                             # (S, 1, 3)
-    valid = b.op("ReduceMax", [maskf, b.const([0], "ax", np.int64)], keepdims=1)   # (1,)
-    return b.op("Reshape", [b.op("Mul", [feats, valid]), b.shape(-1, ROUTE_FRAME_FEATURES)])
+    out = {"offset": offset, "sin_err": b.op("Sub", [b.op("Mul", [sn, ex]), b.op("Mul", [c, ey])]),
+           "cos_err": b.op("Add", [b.op("Mul", [c, ex]), b.op("Mul", [sn, ey])]),
+           "valid": b.op("ReduceMax", [maskf, b.const([0], "ax", np.int64)], keepdims=1)}  # (1,)
+    if curvature:
+        out["kappa"] = kappa
+    return out
 
 
 def ego_bias_nodes(b: Builder, policy: Policy, size: str) -> str:

@@ -73,7 +73,7 @@ from torch import nn
 
 from core.scene import DT_S
 from training.gmm import ACTION_DIM, GaussianMixture, squash_log_scales
-from training.route_frame import ROUTE_FRAME_FEATURES, route_frame_features
+from training.route_frame import ROUTE_FRAME_FEATURES, lane_prior_action, route_frame_features, route_state
 
 GROUPS = ("roadgraph", "route", "lights", "agents")
 STATIC_GROUPS = ("roadgraph", "route")
@@ -595,6 +595,10 @@ class PolicyConfig:
     # means in units of action_scale, where a 1 mm/step bias in dx, integrated over 135 steps, is 2 m/s.
     residual_actions: bool = False
     residual_scale: tuple[float, float, float] = (0.05, 0.02, 0.01)
+    # lane-keeping prior (needs residual actions and route-frame features): the means are offsets from
+    # ``training.route_frame.lane_prior_action`` with this gain (1/m) instead of from the previous action;
+    # 0 = off (the models trained before it)
+    lane_prior_gain: float = 0.0
 
 
 @dataclass
@@ -629,6 +633,8 @@ class Policy(nn.Module):
                                                           else cfg.action_scale))
         self.register_buffer("log_scale_min", torch.tensor(cfg.log_scale_min))
         self.register_buffer("log_scale_max", torch.tensor(cfg.log_scale_max))
+        if cfg.lane_prior_gain and not (cfg.residual_actions and self.encoder.route_frame):
+            raise ValueError("the lane-keeping prior needs residual actions and route-frame features")
 
     def l2_penalty(self, weight: float = 0.01) -> torch.Tensor:
         """L2 regularisation of the group dense layers (paper: weight 0.01), to add to the policy loss."""
@@ -643,12 +649,20 @@ class Policy(nn.Module):
     def initial_state(self, batch: int, samples: int, like: torch.Tensor) -> torch.Tensor:
         return like.new_zeros((batch, samples, self.cfg.gru_hidden))
 
-    def gmm(self, hidden: torch.Tensor, motion: torch.Tensor) -> GaussianMixture:
-        """GMM parameters from GRU outputs (..., hidden) and the previous action (..., 3) (residual actions)."""
+    def base_action(self, cache: StaticCache, pose: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
+        """What the means are offsets from (residual actions), for poses and previous actions (B, S, T, 3):
+        the lane-keeping prior, or the previous action itself."""
+        if not self.cfg.lane_prior_gain:
+            return motion
+        assert cache.route_points is not None
+        return lane_prior_action(motion, route_state(pose, *cache.route_points), self.cfg.lane_prior_gain)
+
+    def gmm(self, hidden: torch.Tensor, base: torch.Tensor) -> GaussianMixture:
+        """GMM parameters from GRU outputs (..., hidden) and ``base_action`` (..., 3) (residual actions)."""
         raw = self.head(hidden).unflatten(-1, (self.cfg.num_components, 1 + 2 * ACTION_DIM))
         means = raw[..., 1:1 + ACTION_DIM] * self.action_scale
         if self.cfg.residual_actions:
-            means = means + motion.unsqueeze(-2)
+            means = means + base.unsqueeze(-2)
         log_scales = squash_log_scales(raw[..., 1 + ACTION_DIM:], self.log_scale_min, self.log_scale_max)
         return GaussianMixture(raw[..., 0], means, log_scales)
 
@@ -664,7 +678,8 @@ class Policy(nn.Module):
         Returns the GMM (B, S, K, ...) and the new GRU state."""
         x = self.encoder(cache, dynamic, pose.unsqueeze(2), motion.unsqueeze(2), size).squeeze(2)
         state = self._gru_step(x, state)
-        return self.gmm(state, motion), state
+        base = self.base_action(cache, pose.unsqueeze(2), motion.unsqueeze(2)).squeeze(2)
+        return self.gmm(state, base), state
 
     def warm_up(self, cache: StaticCache, dynamic: DynamicCache, track: AVTrack) -> torch.Tensor:
         """Teacher-forced GRU state (B, 1, Hd) after the T steps of ``track`` (invalid steps skipped);
@@ -690,7 +705,8 @@ class Policy(nn.Module):
                 state = torch.where(track.valid[:, t, None, None], new, state)
                 outs.append(state[:, 0])
             out = torch.stack(outs, dim=1)
-        return self.gmm(out, track.motion)
+        base = self.base_action(cache, track.pose.unsqueeze(1), track.motion.unsqueeze(1))[:, 0]
+        return self.gmm(out, base)
 
     def rollout(self, cache: StaticCache, dynamic: DynamicCache, history: AVTrack,
                 noise: tuple[torch.Tensor, torch.Tensor], bptt_window: int | None = None, tau: float = 1.0,

@@ -112,6 +112,8 @@ class TrainConfig:
     residual_actions: bool = False       # the policy predicts the change of the action (PolicyConfig)
     route_frame: bool = False            # the AV's offset and heading error against the route join its
     #                                      own features (route variants; EncoderConfig.route_frame)
+    lane_prior: float = 0.0              # the means are offsets from a lane-keeping prior action with this
+    #                                      gain (1/m; PolicyConfig.lane_prior_gain; 0: off)
     compile: bool = False                # torch.compile the rollout step (~1.35x on CPU after ~90 s compiling)
     init_from: str | None = None         # a fresh run starts from this policy: a run dir (best.pt, else
     #                                      checkpoint.pt) or a checkpoint file
@@ -137,6 +139,10 @@ class TrainConfig:
             raise PlannerError("perturb and dart must be in [0, 1]; curriculum_steps, val_closed_loop >= 0")
         if not 0.0 <= self.ema < 1.0:
             raise PlannerError(f"ema must be in [0, 1), got {self.ema}")
+        if self.lane_prior < 0 or (self.lane_prior and not (self.residual_actions and self.route_frame
+                                                             and self.route)):
+            raise PlannerError("lane_prior must be >= 0 and needs residual actions, route-frame features and a "
+                               "route variant")
 
     @property
     def route(self) -> bool:
@@ -345,7 +351,7 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
                    if main_proc else [])
 
     # ---- models and optimizers
-    base = PolicyConfig(residual_actions=cfg.residual_actions)
+    base = PolicyConfig(residual_actions=cfg.residual_actions, lane_prior_gain=cfg.lane_prior)
     base = dataclasses.replace(base, encoder=dataclasses.replace(base.encoder, route_frame=cfg.route_frame))
     policy = Policy(with_route(base, cfg.route))
     disc = Discriminator(with_route(DiscriminatorConfig(), cfg.route)) if cfg.adversarial else None
