@@ -327,6 +327,8 @@ def test_diagnose_reports_every_probe(dataset, tmp_path):
         assert math.isclose(c["any_pct"], cl["failed_by_s"]["collision"]["9"], abs_tol=1e-6)
         assert math.isclose(c["at_fault_pct"] + c["not_at_fault_pct"], c["any_pct"], abs_tol=0.02)
         assert c["not_at_fault_behind_log_pct"] <= c["not_at_fault_pct"]
+        assert c["not_at_fault_slower_than_log_pct"] <= c["not_at_fault_pct"]
+        assert c["at_fault_faster_than_log_pct"] <= c["at_fault_pct"]
     json_path, md_path = diagnose.write(report, tmp_path / "diagnosis_bc", "planner diagnose ...")
     assert "Recovery" in md_path.read_text() and json.loads(json_path.read_text())["n_segments"] == 6
 

@@ -124,11 +124,13 @@ def _rollout_poses(policy, batch: SceneBatch, steps: int, mode: bool, seed: int)
 
 
 LAG_M = 2.0
+GAP_MPS = 2.0
 
 
 def first_collision(checks: SegmentChecks) -> dict[str, Any] | None:
-    """The first collision of a rollout: its step, whether the AV caused it, and the AV's lag behind its
-    logged position along the logged heading then (m; negative: ahead)."""
+    """The first collision of a rollout: its step, whether the AV caused it, the AV's lag behind its
+    logged position along the logged heading then (m; negative: ahead) and how much faster the log drove
+    then (m/s; negative: the AV was faster)."""
     hit = checks.collision_agents[None]                                   # (1, A, T)
     if not hit.any():
         return None
@@ -140,7 +142,11 @@ def first_collision(checks: SegmentChecks) -> dict[str, Any] | None:
     step = int(first[0, agent])
     log = checks.logged_ego_boxes[step]
     lag = float(np.dot(log[:2] - checks.ego_boxes[step, :2], [np.cos(log[4]), np.sin(log[4])]))
-    return {"step": step, "at_fault": bool(fault[0, agent]), "lag_m": lag}
+    logged = checks.logged_ego_boxes[None]
+    log_speed = speeds_from_boxes(logged, np.ones(logged.shape[:2], bool))[0, step]
+    av_speed = speeds_from_boxes(ego, np.ones(ego.shape[:2], bool))[0, step]
+    return {"step": step, "at_fault": bool(fault[0, agent]), "lag_m": lag,
+            "speed_gap_mps": float(log_speed - av_speed)}
 
 
 def _collision_breakdown(found: list[dict[str, Any] | None]) -> dict[str, float]:
@@ -153,7 +159,11 @@ def _collision_breakdown(found: list[dict[str, Any] | None]) -> dict[str, float]
     return {"any_pct": pct(lambda c: True), "at_fault_pct": pct(lambda c: c["at_fault"]),
             "not_at_fault_pct": pct(lambda c: not c["at_fault"]),
             "not_at_fault_behind_log_pct": pct(lambda c: not c["at_fault"] and c["lag_m"] > LAG_M),
-            "at_fault_ahead_of_log_pct": pct(lambda c: c["at_fault"] and c["lag_m"] < -LAG_M)}
+            "at_fault_ahead_of_log_pct": pct(lambda c: c["at_fault"] and c["lag_m"] < -LAG_M),
+            # the speed behind the position error: too slow (did not start or speed up with the log) when
+            # hit, too fast (did not slow down with the log) when it hit something
+            "not_at_fault_slower_than_log_pct": pct(lambda c: not c["at_fault"] and c["speed_gap_mps"] > GAP_MPS),
+            "at_fault_faster_than_log_pct": pct(lambda c: c["at_fault"] and c["speed_gap_mps"] < -GAP_MPS)}
 
 
 def closed_loop_timeline(policy, reader: DatasetReader, cases, examples: list[SceneExample], mode: bool,
@@ -312,8 +322,10 @@ def markdown(report: dict[str, Any], command: str) -> str:
         if c:
             lines += ["", f"Collisions (% of segments, first contact, nuPlan's at-fault rules): any {c['any_pct']}; "
                       f"caused by the AV {c['at_fault_pct']} (of which ahead of its log by > {LAG_M:g} m "
-                      f"{c['at_fault_ahead_of_log_pct']}); not its fault {c['not_at_fault_pct']} (of which behind "
-                      f"its log by > {LAG_M:g} m {c['not_at_fault_behind_log_pct']})."]
+                      f"{c['at_fault_ahead_of_log_pct']}, faster than the log by > {GAP_MPS:g} m/s "
+                      f"{c.get('at_fault_faster_than_log_pct', '-')}); not its fault {c['not_at_fault_pct']} (of which "
+                      f"behind its log by > {LAG_M:g} m {c['not_at_fault_behind_log_pct']}, slower than the log by "
+                      f"> {GAP_MPS:g} m/s {c.get('not_at_fault_slower_than_log_pct', '-')})."]
         lines.append("")
     cov = report["context_coverage"]
     lines += ["## Context that lasts the horizon: logged AV positions with a packed roadgraph point nearby", "",
