@@ -108,8 +108,11 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
     w1 = _np(enc.ego.dense1.weight)
     kin = np.array([1 / (DT_S * cfg.speed_scale_mps), 1 / (DT_S * cfg.speed_scale_mps), 1 / DT_S])
     pre1 = b.gemm(motion, kin[:, None] * w1[:, :3].T, ego_bias, "ego1")
+    # the route state once when the lane prior and the route-frame features share its geometry
+    prior_state = route_state_nodes(b, pose, True) if policy.cfg.lane_prior_gain else None
     if enc.route_frame:                                                          # + the route-frame features
-        rf = route_frame_nodes(b, pose, enc.cfg.route_frame_curvature)
+        shared = prior_state if enc.cfg.route_frame_curvature else None
+        rf = route_frame_nodes(b, pose, enc.cfg.route_frame_curvature, shared)
         pre1 = b.op("Add", [pre1, b.linear(rf, w1[:, 5:5 + ROUTE_FRAME_FEATURES].T, None, "ego_rf")])
     h1 = b.op("Relu", [pre1])
     e = b.layer_norm(b.gemm(h1, _np(enc.ego.dense2.weight).T, _np(enc.ego.dense2.bias), "ego2"), enc.ego.norm,
@@ -212,7 +215,8 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
     logits, means, ls_raw = b.op("Split", [raw, b.const([1, ACTION_DIM, ACTION_DIM], "split", np.int64)], "gmm",
                                  n_out=3, axis=2)
     if policy.cfg.residual_actions:                           # means += previous action or the lane prior
-        base = lane_prior_nodes(b, pose, motion, policy.cfg.lane_prior_gain) if policy.cfg.lane_prior_gain else motion
+        base = (lane_prior_nodes(b, motion, policy.cfg.lane_prior_gain, prior_state) if prior_state is not None
+                else motion)
         means = b.op("Add", [means, b.op("Reshape", [base, b.shape(-1, 1, ACTION_DIM)])])
     lo, hi = _np(policy.log_scale_min), _np(policy.log_scale_max)
     log_scales = b.op("Add", [b.op("Mul", [b.op("Sigmoid", [ls_raw]), b.const(hi - lo)]), b.const(lo)])
@@ -239,18 +243,19 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
             "log_prob": log_prob, "logits": logits, "means": means, "log_scales": log_scales}
 
 
-def route_frame_nodes(b: Builder, pose: str, curvature: bool = True) -> str:
+def route_frame_nodes(b: Builder, pose: str, curvature: bool = True, st: dict[str, str] | None = None) -> str:
     """``training.route_frame.route_frame_features`` for pose (S, 1, 3) against the outer-scope model inputs
-    ``route`` (P, 4) and ``route_mask`` (P,): (S, 3)."""
-    st = route_state_nodes(b, pose, curvature)
+    ``route`` (P, 4) and ``route_mask`` (P,): (S, 3). ``st``: ``route_state_nodes`` of the same geometry, if
+    the caller has them."""
+    st = st or route_state_nodes(b, pose, curvature)
     feats = b.op("Concat", [b.op("Tanh", [b.op("Mul", [st["offset"], b.const(1.0 / ROUTE_OFFSET_SCALE_M)])]),
                             st["sin_err"], b.op("Sub", [st["cos_err"], b.const(1.0)])], axis=2)     # (S, 1, 3)
     return b.op("Reshape", [b.op("Mul", [feats, st["valid"]]), b.shape(-1, ROUTE_FRAME_FEATURES)])
 
 
-def lane_prior_nodes(b: Builder, pose: str, motion: str, gain: float) -> str:
-    """``training.route_frame.lane_prior_action`` for pose (S, 1, 3), previous action ``motion`` (S, 3): (S, 3)."""
-    st = route_state_nodes(b, pose, True)
+def lane_prior_nodes(b: Builder, motion: str, gain: float, st: dict[str, str]) -> str:
+    """``training.route_frame.lane_prior_action`` for the previous action ``motion`` (S, 3) and the route state
+    ``st`` (``route_state_nodes`` with curvature) at the pose: (S, 3)."""
     col = b.shape(-1, 1)
     dx = b.op("Slice", [motion, b.const([0], "st", np.int64), b.const([1], "en", np.int64),
                         b.const([1], "ax", np.int64)])                                      # (S, 1)

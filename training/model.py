@@ -73,7 +73,7 @@ from torch import nn
 
 from core.scene import DT_S
 from training.gmm import ACTION_DIM, GaussianMixture, squash_log_scales
-from training.route_frame import ROUTE_FRAME_FEATURES, lane_prior_action, route_frame_features, route_state
+from training.route_frame import ROUTE_FRAME_FEATURES, RouteState, features_of, lane_prior_action, route_state
 
 GROUPS = ("roadgraph", "route", "lights", "agents")
 STATIC_GROUPS = ("roadgraph", "route")
@@ -550,15 +550,17 @@ class SceneEncoder(nn.Module):
         return torch.cat([kin, size], dim=-1)
 
     def forward(self, cache: StaticCache, dynamic: DynamicCache, pose: torch.Tensor, motion: torch.Tensor,
-                size: torch.Tensor) -> torch.Tensor:
+                size: torch.Tensor, route: RouteState | None = None) -> torch.Tensor:
         """Latents (B, S, T, L*D) for AV poses (B, S, T, 3) (scene frame), motions (B, S, T, 3), size (B, 2).
-        ``dynamic`` has T' = T steps or 1 (broadcast)."""
+        ``dynamic`` has T' = T steps or 1 (broadcast). ``route``: the route state at ``pose`` in this encoder's
+        geometry when the caller has it (the lane prior's), else computed here."""
         cfg = self.cfg
         ego_f = self.ego_features(motion, size)
         if self.route_frame:
             assert cache.route_points is not None
-            ego_f = torch.cat([ego_f, route_frame_features(pose, *cache.route_points,
-                                                           curvature=self.cfg.route_frame_curvature)], dim=-1)
+            if route is None:
+                route = route_state(pose, *cache.route_points, curvature=self.cfg.route_frame_curvature)
+            ego_f = torch.cat([ego_f, features_of(route)], dim=-1)
         ego = self.ego.content(ego_f)
         z = self.latents + self.ego_to_latent(ego).unsqueeze(-2)                   # (B, S, T, L, D)
         scaled = torch.cat([pose[..., :2] / cfg.pos_scale_m, pose[..., 2:]], dim=-1)
@@ -649,16 +651,21 @@ class Policy(nn.Module):
     def initial_state(self, batch: int, samples: int, like: torch.Tensor) -> torch.Tensor:
         return like.new_zeros((batch, samples, self.cfg.gru_hidden))
 
-    def base_action(self, cache: StaticCache, pose: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
-        """What the means are offsets from (residual actions), for poses and previous actions (B, S, T, 3):
-        the lane-keeping prior, or the previous action itself."""
+    def _encode(self, cache: StaticCache, dynamic: DynamicCache, pose: torch.Tensor, motion: torch.Tensor,
+                size: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Latents and what the means are offsets from (``gmm``) for poses and previous actions (B, S, T, 3); the
+        route state is computed once when the prior and the route-frame features share its geometry."""
         if not self.cfg.lane_prior_gain:
-            return motion
+            return self.encoder(cache, dynamic, pose, motion, size), motion
         assert cache.route_points is not None
-        return lane_prior_action(motion, route_state(pose, *cache.route_points), self.cfg.lane_prior_gain)
+        st = route_state(pose, *cache.route_points)
+        shared = st if self.encoder.cfg.route_frame_curvature else None
+        return (self.encoder(cache, dynamic, pose, motion, size, route=shared),
+                lane_prior_action(motion, st, self.cfg.lane_prior_gain))
 
     def gmm(self, hidden: torch.Tensor, base: torch.Tensor) -> GaussianMixture:
-        """GMM parameters from GRU outputs (..., hidden) and ``base_action`` (..., 3) (residual actions)."""
+        """GMM parameters from GRU outputs (..., hidden) and what the means are offsets from (..., 3) with
+        residual actions: the lane-keeping prior, or the previous action itself."""
         raw = self.head(hidden).unflatten(-1, (self.cfg.num_components, 1 + 2 * ACTION_DIM))
         means = raw[..., 1:1 + ACTION_DIM] * self.action_scale
         if self.cfg.residual_actions:
@@ -676,10 +683,9 @@ class Policy(nn.Module):
              size: torch.Tensor, state: torch.Tensor) -> tuple[GaussianMixture, torch.Tensor]:
         """One step for S samples: pose, motion (B, S, 3), state (B, S, Hd), ``dynamic`` one step (T' = 1).
         Returns the GMM (B, S, K, ...) and the new GRU state."""
-        x = self.encoder(cache, dynamic, pose.unsqueeze(2), motion.unsqueeze(2), size).squeeze(2)
-        state = self._gru_step(x, state)
-        base = self.base_action(cache, pose.unsqueeze(2), motion.unsqueeze(2)).squeeze(2)
-        return self.gmm(state, base), state
+        x, base = self._encode(cache, dynamic, pose.unsqueeze(2), motion.unsqueeze(2), size)
+        state = self._gru_step(x.squeeze(2), state)
+        return self.gmm(state, base.squeeze(2)), state
 
     def warm_up(self, cache: StaticCache, dynamic: DynamicCache, track: AVTrack) -> torch.Tensor:
         """Teacher-forced GRU state (B, 1, Hd) after the T steps of ``track`` (invalid steps skipped);
@@ -694,7 +700,8 @@ class Policy(nn.Module):
     def teacher_forced(self, cache: StaticCache, dynamic: DynamicCache, track: AVTrack) -> GaussianMixture:
         """BC: the GMM (B, T, K, ...) at every step of an expert track (B, T, ...), the GRU fed the expert's
         states (open loop). The GMM at step t predicts the action from pose t to pose t+1."""
-        x = self.encoder(cache, dynamic, track.pose.unsqueeze(1), track.motion.unsqueeze(1), track.size)[:, 0]
+        x, base = self._encode(cache, dynamic, track.pose.unsqueeze(1), track.motion.unsqueeze(1), track.size)
+        x, base = x[:, 0], base[:, 0]
         if bool(track.valid.all()):
             out, _ = self.gru(x)
         else:
@@ -705,7 +712,6 @@ class Policy(nn.Module):
                 state = torch.where(track.valid[:, t, None, None], new, state)
                 outs.append(state[:, 0])
             out = torch.stack(outs, dim=1)
-        base = self.base_action(cache, track.pose.unsqueeze(1), track.motion.unsqueeze(1))[:, 0]
         return self.gmm(out, base)
 
     def rollout(self, cache: StaticCache, dynamic: DynamicCache, history: AVTrack,

@@ -84,7 +84,11 @@ def route_frame_features(pose: torch.Tensor, xy: torch.Tensor, dirs: torch.Tenso
 
     Why the features at all: the attention reads a 0.5 m offset as a 2.5 % change of one token's scaled
     position among 500 and learned no response to it (``planner diagnose``: 1e-5 rad/step per 0.5 m)."""
-    st = route_state(pose, xy, dirs, mask, curvature)
+    return features_of(route_state(pose, xy, dirs, mask, curvature))
+
+
+def features_of(st: RouteState) -> torch.Tensor:
+    """``route_frame_features`` from a ``route_state`` the caller already has."""
     feats = torch.stack([torch.tanh(st.offset / ROUTE_OFFSET_SCALE_M), st.sin_err, st.cos_err - 1.0], -1)
     return feats * st.valid[..., None]
 
