@@ -407,10 +407,13 @@ def test_static_files_and_their_404(client):
     assert "/viewer" not in client.get("/openapi.json").json()["paths"]
 
 
-def test_render_plan_cli_on_the_services_answer(tmp_path):
-    if not PLANNED:
-        pytest.skip("needs the answer of test_plan_sends_a_request_and_shows_the_same_candidates_as_the_json")
+def test_render_plan_cli_on_the_services_answer(tmp_path, client):
+    """``planner render-plan`` on the request the page sent and the service's answer (or, run alone, on the
+    example request and its answer from the same service)."""
     both = PLANNED
+    if not both:
+        body = json.loads(EXAMPLE.read_text())
+        both = {"request": body, "answer": client.post("/plan", json=body).json()}
     (tmp_path / "r.json").write_text(json.dumps(both["request"]))
     (tmp_path / "p.json").write_text(json.dumps(both["answer"]))
     out = tmp_path / "plan.png"
