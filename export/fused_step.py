@@ -27,6 +27,17 @@ from onnx import NodeProto, TensorProto, helper, numpy_helper
 
 from core.scene import DT_S
 from training.gmm import ACTION_DIM
+from training.lead import (
+    _FAR,
+    ALIGNED_COS,
+    CORRIDOR_M,
+    GAP_SCALE_M,
+    LEAD_FEATURES,
+    RANGE_M,
+    SPEED_SCALE_MPS,
+    STOP_LINE_CORRIDOR_M,
+)
+from training.lead import INPUT_GAIN as LEAD_INPUT_GAIN
 from training.model import STATIC_GROUPS, Policy, _frame_bases
 from training.route_frame import PRIOR_MAX_CURVATURE, ROUTE_FRAME_FEATURES, ROUTE_OFFSET_SCALE_M
 
@@ -92,10 +103,12 @@ def frame_weight(num_dirs: int = 2) -> np.ndarray:
 
 
 def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, ego_bias: str, gumbel: str,
-               normal: str, caches: dict[int, tuple[str, str]]) -> dict[str, str]:
+               normal: str, caches: dict[int, tuple[str, str]], context: tuple[str, str, str] | None = None
+               ) -> dict[str, str]:
     """Emit one step. pose (S, 1, 3), motion (S, 3); state (S, Hd); ego_bias (1, hidden) from ``ego_bias_nodes``;
     gumbel (S, K, 1); normal (S, 1, 3); caches[block] = (keys^T (H, c, 1 + n) with key columns [W_k h, bias,
-    psi], values (H, 1 + n, dh + P + 1)), both from ``cache_nodes``. Returns names of new_pose, action
+    psi], values (H, 1 + n, dh + P + 1)), both from ``cache_nodes``; context: this step's agents, their mask and
+    red lights (``lead_nodes``; lead-feature policies only). Returns names of new_pose, action
     (S, 1, 3), new_motion (S, 3), new_state (S, Hd), log_prob (S, 1), logits (S, K, 1), means, log_scales
     (S, K, 3)."""
     enc, cfg = policy.encoder, policy.encoder.cfg
@@ -108,12 +121,18 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
     w1 = _np(enc.ego.dense1.weight)
     kin = np.array([1 / (DT_S * cfg.speed_scale_mps), 1 / (DT_S * cfg.speed_scale_mps), 1 / DT_S])
     pre1 = b.gemm(motion, kin[:, None] * w1[:, :3].T, ego_bias, "ego1")
-    # the route state once when the lane prior and the route-frame features share its geometry
-    prior_state = route_state_nodes(b, pose, True) if policy.cfg.lane_prior_gain else None
+    # the route state (curvature geometry) once for the lane prior, the route-frame and the lead features
+    needs_state = policy.cfg.lane_prior_gain or enc.lead or (enc.route_frame and enc.cfg.route_frame_curvature)
+    route_st = route_state_nodes(b, pose, True) if needs_state else None
     if enc.route_frame:                                                          # + the route-frame features
-        shared = prior_state if enc.cfg.route_frame_curvature else None
+        shared = route_st if enc.cfg.route_frame_curvature else None
         rf = route_frame_nodes(b, pose, enc.cfg.route_frame_curvature, shared)
         pre1 = b.op("Add", [pre1, b.linear(rf, w1[:, 5:5 + ROUTE_FRAME_FEATURES].T, None, "ego_rf")])
+    if enc.lead:                                                                 # + the lead features
+        assert route_st is not None and context is not None
+        lead = lead_nodes(b, route_st, motion, context)
+        c0 = 5 + ROUTE_FRAME_FEATURES
+        pre1 = b.op("Add", [pre1, b.linear(lead, LEAD_INPUT_GAIN * w1[:, c0:c0 + LEAD_FEATURES].T, None, "ego_lead")])
     h1 = b.op("Relu", [pre1])
     e = b.layer_norm(b.gemm(h1, _np(enc.ego.dense2.weight).T, _np(enc.ego.dense2.bias), "ego2"), enc.ego.norm,
                      "ego_ln")
@@ -215,8 +234,8 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
     logits, means, ls_raw = b.op("Split", [raw, b.const([1, ACTION_DIM, ACTION_DIM], "split", np.int64)], "gmm",
                                  n_out=3, axis=2)
     if policy.cfg.residual_actions:                           # means += previous action or the lane prior
-        base = (lane_prior_nodes(b, motion, policy.cfg.lane_prior_gain, prior_state) if prior_state is not None
-                else motion)
+        base = (lane_prior_nodes(b, motion, policy.cfg.lane_prior_gain, route_st)
+                if policy.cfg.lane_prior_gain and route_st is not None else motion)
         means = b.op("Add", [means, b.op("Reshape", [base, b.shape(-1, 1, ACTION_DIM)])])
     lo, hi = _np(policy.log_scale_min), _np(policy.log_scale_max)
     log_scales = b.op("Add", [b.op("Mul", [b.op("Sigmoid", [ls_raw]), b.const(hi - lo)]), b.const(lo)])
@@ -269,10 +288,11 @@ def lane_prior_nodes(b: Builder, motion: str, gain: float, st: dict[str, str]) -
     return b.op("Add", [b.op("Mul", [prior, valid]), b.op("Mul", [motion, b.op("Sub", [b.const(1.0), valid])])])
 
 
-def route_state_nodes(b: Builder, pose: str, curvature: bool = True) -> dict[str, str]:
+def route_state_nodes(b: Builder, pose: str, curvature: bool = True, cos_sin: bool = False) -> dict[str, str]:
     """``training.route_frame.route_state`` for pose (S, 1, 3) against the outer-scope model inputs ``route``
-    (P, 4) and ``route_mask`` (P,): offset, sin_err, cos_err (S, 1, 1), kappa (S, 1, 1; with ``curvature``
-    only) and valid (1,)."""
+    (P, 4) and ``route_mask`` (P,): offset, sin_err, cos_err (S, 1, 1), kappa and along (S, 1, 1; with
+    ``curvature`` only) and valid (1,). ``cos_sin``: pose is (S, 1, 4) [x, y, cos h, sin h] (agents, stop
+    lines: ONNX has no atan2)."""
     ax1, ax2 = b.const([1], "ax", np.int64), b.const([2], "ax", np.int64)
     xy = b.op("Slice", ["route", b.const([0], "st", np.int64), b.const([2], "en", np.int64), ax1])   # (P, 2)
     dirs = b.op("Slice", ["route", b.const([2], "st", np.int64), b.const([4], "en", np.int64), ax1])
@@ -329,6 +349,8 @@ def route_state_nodes(b: Builder, pose: str, curvature: bool = True) -> dict[str
         span = norm(chord_ac)
         e = b.op("Where", [b.op("Greater", [span, b.const(1e-3)]),
                            b.op("Div", [chord_ac, b.op("Max", [span, b.const(1e-3)])]), e])
+        index = b.op("Reshape", [b.op("Cast", [centre], to=TensorProto.FLOAT), b.shape(-1, 1, 1)])
+        along = b.op("Add", [b.op("Mul", [b.op("Mul", [index, span]), b.const(0.5)]), dot(e, w)])
         ab, bc = b.op("Sub", [p, a]), b.op("Sub", [c3, p])
         kappa = b.op("Div", [b.op("Mul", [b.const(2.0), cross(ab, bc)]),
                              b.op("Max", [b.op("Mul", [b.op("Mul", [norm(ab), norm(bc)]), span]), b.const(1e-6)])])
@@ -338,14 +360,86 @@ def route_state_nodes(b: Builder, pose: str, curvature: bool = True) -> dict[str
         e = b.op("Concat", [b.op("Sub", [b.op("Mul", [ex0, ca]), b.op("Mul", [ey0, sa])]),
                             b.op("Add", [b.op("Mul", [ex0, sa]), b.op("Mul", [ey0, ca])])], axis=2)
     ex, ey = xy_of(e)
-    heading = b.op("Slice", [pose, b.const([2], "st", np.int64), b.const([3], "en", np.int64), ax2])  # (S, 1, 1)
-    c, sn = b.op("Cos", [heading]), b.op("Sin", [heading])
+    if cos_sin:
+        c, sn = (b.op("Slice", [pose, b.const([i], "st", np.int64), b.const([i + 1], "en", np.int64), ax2])
+                 for i in (2, 3))
+    else:
+        heading = b.op("Slice", [pose, b.const([2], "st", np.int64), b.const([3], "en", np.int64), ax2])  # (S,1,1)
+        c, sn = b.op("Cos", [heading]), b.op("Sin", [heading])
     out = {"offset": offset, "sin_err": b.op("Sub", [b.op("Mul", [sn, ex]), b.op("Mul", [c, ey])]),
            "cos_err": b.op("Add", [b.op("Mul", [c, ex]), b.op("Mul", [sn, ey])]),
            "valid": b.op("ReduceMax", [maskf, b.const([0], "ax", np.int64)], keepdims=1)}  # (1,)
     if curvature:
-        out["kappa"] = kappa
+        out["kappa"], out["along"] = kappa, along
     return out
+
+
+def lead_nodes(b: Builder, av: dict[str, str], motion: str, context: tuple[str, str, str]) -> str:
+    """``training.lead.lead_features`` (S, 6) for the AV's route state ``av`` (``route_state_nodes`` with
+    curvature) and previous action ``motion`` (S, 3); context = this step's agents (N, 7), their mask (N,)
+    and red-or-yellow (L,) (bool); the stop lines are the outer-scope input ``lights`` (L, 8) and
+    ``lights_mask``, the AV's size the outer-scope ``size`` (1, 2)."""
+    agents, agents_mask, red = context
+    ax1 = b.const([1], "ax", np.int64)
+
+    def cols(t: str, lo: int, hi: int) -> str:
+        return b.op("Slice", [t, b.const([lo], "st", np.int64), b.const([hi], "en", np.int64), ax1])
+
+    def row(t: str) -> str:                                                    # (M, 1, 1) -> (1, M)
+        return b.op("Reshape", [t, b.shape(1, -1)])
+
+    av_along = b.op("Reshape", [av["along"], b.shape(-1, 1)])                  # (S, 1)
+    av_speed = b.op("Mul", [cols(motion, 0, 1), b.const(1.0 / DT_S)])          # (S, 1)
+    av_len = b.op("Slice", ["size", b.const([0, 0], "st", np.int64), b.const([1, 1], "en", np.int64),
+                            b.const([0, 1], "ax", np.int64)])                  # (1, 1)
+
+    def nearest(cand: str, dist: str) -> tuple[str, str, str]:
+        """min over the candidates (S, M) of dist: (has (S, 1) float, value (S, 1), index (S, 1))."""
+        masked = b.op("Where", [cand, dist, b.const(_FAR)])
+        return (b.op("ReduceMax", [b.op("Cast", [cand], to=TensorProto.FLOAT), ax1], keepdims=1),
+                b.op("ReduceMin", [masked, ax1], keepdims=1), b.op("ArgMin", [masked], axis=1, keepdims=1))
+
+    def gap_feature(has: str, g: str) -> str:
+        scaled = b.op("Tanh", [b.op("Mul", [b.op("Max", [g, b.const(0.0)]), b.const(1.0 / GAP_SCALE_M)])])
+        return b.op("Where", [b.op("Greater", [has, b.const(0.5)]), scaled, b.const(1.0)])
+
+    def aligned_near(st: dict[str, str], corridor: float) -> str:
+        return b.op("And", [b.op("Less", [b.op("Abs", [row(st["offset"])]), b.const(corridor)]),
+                            b.op("And", [b.op("Greater", [row(st["cos_err"]), b.const(ALIGNED_COS)]),
+                                         b.op("Greater", [st["valid"], b.const(0.5)])])])
+
+    def both(*conds: str) -> str:
+        out = conds[0]
+        for c in conds[1:]:
+            out = b.op("And", [out, c])
+        return out
+
+    # the lead: agents as (N, 1, 4) [x, y, cos, sin] on the route
+    ag_pose = b.op("Unsqueeze", [b.op("Concat", [cols(agents, 0, 2), cols(agents, 2, 4)], axis=1), ax1])
+    on = route_state_nodes(b, ag_pose, True, cos_sin=True)
+    ahead = b.op("Sub", [row(on["along"]), av_along])                          # (S, N)
+    half = b.op("Mul", [b.op("Add", [row(cols(agents, 5, 6)), av_len]), b.const(0.5)])
+    gap = b.op("Sub", [ahead, half])
+    cand = both(row(agents_mask), aligned_near(on, CORRIDOR_M), b.op("Greater", [ahead, b.const(0.0)]),
+                b.op("Less", [gap, b.const(RANGE_M)]))
+    has, g, idx = nearest(cand, gap)
+    speeds = b.op("Mul", [row(cols(agents, 4, 5)), row(on["cos_err"])])        # (1, N)
+    shape = b.op("Shape", [gap])
+    lead_v = b.op("GatherElements", [b.op("Expand", [speeds, shape]), idx], axis=1)          # (S, 1)
+    inv = b.const(1.0 / SPEED_SCALE_MPS)
+    feats = [has, gap_feature(has, g), b.op("Mul", [b.op("Mul", [has, lead_v]), inv]),
+             b.op("Mul", [b.op("Mul", [has, b.op("Sub", [lead_v, av_speed])]), inv])]
+
+    # the next red light's stop line on the route
+    l_pose = b.op("Unsqueeze", [b.op("Slice", ["lights", b.const([0], "st", np.int64), b.const([4], "en", np.int64),
+                                               ax1]), ax1])                    # (L, 1, 4)
+    ls = route_state_nodes(b, l_pose, True, cos_sin=True)
+    to_line = b.op("Sub", [row(ls["along"]), av_along])                        # (S, L)
+    stop = both(row(red), row("lights_mask"), aligned_near(ls, STOP_LINE_CORRIDOR_M),
+                b.op("Greater", [to_line, b.const(-1.0)]), b.op("Less", [to_line, b.const(RANGE_M)]))
+    has_red, gl, _ = nearest(stop, to_line)
+    feats += [has_red, gap_feature(has_red, gl)]
+    return b.op("Concat", feats, axis=1)                                       # (S, 6)
 
 
 def ego_bias_nodes(b: Builder, policy: Policy, size: str) -> str:

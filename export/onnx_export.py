@@ -320,7 +320,22 @@ def fused_loop_model(prepare: onnx.ModelProto, policy: Policy, static_names: lis
             step_caches[i] = (body.op("Gather", [keys_t, "iter"], axis=0), body.op("Gather", [values, "iter"], axis=0))
     gumbel = body.op("Gather", [gumbel_t, "iter"], axis=0)
     normal = body.op("Gather", [normal_t, "iter"], axis=0)
-    out = step_nodes(body, policy, "pose_in", "motion_in", "state_in", ego_bias, gumbel, normal, step_caches)
+    context = None
+    if enc.lead:        # rollout step k sees the agents at current + k and light_states[k] (as PrepareGraph)
+        last = outer.const([-1], "i", np.int64)
+        roll_agents = outer.op("Concat", [outer.op("Transpose", [outer.op("Gather", ["agents", last], axis=1)],
+                                                   perm=[1, 0, 2]), "agents_future"], axis=0)       # (T + 1, N, 7)
+        roll_mask = outer.op("Concat", [outer.op("Transpose", [outer.op("Gather", ["agents_mask", last], axis=1)],
+                                                 perm=[1, 0]), "agents_future_mask"], axis=0)      # (T + 1, N)
+        states = outer.op("Concat", ["light_states", outer.op("Gather", ["light_states", last], axis=0)], axis=0)
+        red = outer.op("Greater", [outer.op("ReduceSum", [outer.op("Slice", [states, outer.const([1], "st", np.int64),
+                                                                              outer.const([3], "en", np.int64),
+                                                                              outer.const([2], "ax", np.int64)]),
+                                                          outer.const([2], "ax", np.int64)], keepdims=0),
+                                   outer.const(0.5)])                                                # (T + 1, L)
+        context = tuple(body.op("Gather", [t, "iter"], axis=0) for t in (roll_agents, roll_mask, red))
+    out = step_nodes(body, policy, "pose_in", "motion_in", "state_in", ego_bias, gumbel, normal, step_caches,
+                     context)
     # body outputs name the producing values directly; a value both carried and scanned (the pose) or a body
     # input (cond) needs one Identity
     body.nodes.append(helper.make_node("Identity", ["cond_in"], ["cond_out"]))

@@ -154,3 +154,4 @@ def test_lane_prior_policy_exports_with_parity(curvature):
     _, head, _ = torch_gmm_along(plain, inputs, out["poses"], motions)
     np.testing.assert_allclose(means - head, np.broadcast_to(prior[:, :, None, :], means.shape), atol=1e-5)
     assert math.isfinite(float(np.abs(prior).max())) and np.abs(prior[..., 2]).max() > 0
+

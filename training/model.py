@@ -71,8 +71,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from core.scene import DT_S
+from core.scene import DT_S, LIGHT_RED, LIGHT_YELLOW
 from training.gmm import ACTION_DIM, GaussianMixture, squash_log_scales
+from training.lead import INPUT_GAIN as LEAD_INPUT_GAIN
+from training.lead import LEAD_FEATURES, lead_features
 from training.route_frame import ROUTE_FRAME_FEATURES, RouteState, features_of, lane_prior_action, route_state
 
 GROUPS = ("roadgraph", "route", "lights", "agents")
@@ -245,6 +247,8 @@ class EncoderConfig:
     #                                     the ego group (route variants only)
     route_frame_curvature: bool = True  # measured against the route's local arc, not the vertex tangent
     #                                     (stored configs without the field: False, what they were trained on)
+    lead_features: bool = False         # the gap to the car ahead on the route and to a red light's stop
+    #                                     line join the ego group (``training.lead``; route-frame policies)
     pos_scale_m: float = 20.0
     speed_scale_mps: float = 10.0
     size_scale_m: float = 5.0
@@ -420,6 +424,8 @@ class DynamicCache:
 
     groups: dict[str, GroupCache]
     num_steps: int
+    # lead features: the raw agents (B, 1, T', N, 7), their mask (B, 1, T', N) and red-or-yellow (B, 1, T', L)
+    context: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
 
     def steps(self, start: int, stop: int) -> DynamicCache:
         if not 0 <= start < stop <= self.num_steps:
@@ -432,7 +438,8 @@ class DynamicCache:
                                 kv={i: (cut(k), cut(v)) for i, (k, v) in g.kv.items()},
                                 raw=None if g.raw is None else tuple(cut(r) for r in g.raw))
                for name, g in self.groups.items()}
-        return DynamicCache(out, stop - start)
+        context = None if self.context is None else tuple(cut(t) for t in self.context)
+        return DynamicCache(out, stop - start, context)
 
 
 class SceneEncoder(nn.Module):
@@ -444,7 +451,8 @@ class SceneEncoder(nn.Module):
         self.block_groups = cfg.blocks()
         self.groups = nn.ModuleDict({g: GroupEncoder(*_GROUP_SPEC[g], cfg) for g in GROUPS
                                      if g in self.block_groups})
-        ego_in = (3 if cfg.ego_motion == "full" else 1) + 2 + (ROUTE_FRAME_FEATURES if self.route_frame else 0)
+        ego_in = ((3 if cfg.ego_motion == "full" else 1) + 2 + (ROUTE_FRAME_FEATURES if self.route_frame else 0)
+                  + (LEAD_FEATURES if self.lead else 0))
         self.ego = GroupEncoder(ego_in, None, cfg)
         self.ego_to_latent = nn.Linear(cfg.embed_dim, cfg.latent_dim)
         self.latents = nn.Parameter(torch.randn(cfg.num_latents, cfg.latent_dim) * 0.1)
@@ -457,6 +465,10 @@ class SceneEncoder(nn.Module):
     @property
     def route_frame(self) -> bool:
         return self.cfg.route_frame and self.cfg.use_route
+
+    @property
+    def lead(self) -> bool:
+        return self.cfg.lead_features and self.route_frame
 
     def group(self, name: str) -> GroupEncoder:
         return cast(GroupEncoder, self.groups[name])
@@ -535,7 +547,21 @@ class SceneEncoder(nn.Module):
             else:
                 groups["lights"] = self._factored("lights", self.group("lights").content(f), cache.light_psi,
                                                   cache.lights_mask)
-        return DynamicCache(groups, steps.agents.shape[1])
+        context = None
+        if self.lead:
+            red = (steps.light_states[..., LIGHT_RED] + steps.light_states[..., LIGHT_YELLOW]) > 0.5
+            context = (steps.agents.unsqueeze(1), steps.agents_mask.unsqueeze(1), red.unsqueeze(1))
+        return DynamicCache(groups, steps.agents.shape[1], context)
+
+    def lead_features(self, cache: StaticCache, dynamic: DynamicCache, av: RouteState, motion: torch.Tensor,
+                      size: torch.Tensor) -> torch.Tensor:
+        """``training.lead.lead_features`` for the AV's route state (curvature geometry) and previous actions
+        (B, S, T, 3) at the steps of ``dynamic``."""
+        assert cache.route_points is not None and dynamic.context is not None
+        agents, agents_mask, red = dynamic.context
+        lights = torch.cat([cache.light_xy * self.cfg.pos_scale_m, cache.light_dirs[..., 0, :]], -1)
+        return lead_features(av, motion[..., 0] / DT_S, size[:, 0], cache.route_points, agents, agents_mask,
+                             lights, cache.lights_mask, red)
 
     # -- encoding ------------------------------------------------------------------------------------
     def ego_features(self, motion: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
@@ -552,15 +578,21 @@ class SceneEncoder(nn.Module):
     def forward(self, cache: StaticCache, dynamic: DynamicCache, pose: torch.Tensor, motion: torch.Tensor,
                 size: torch.Tensor, route: RouteState | None = None) -> torch.Tensor:
         """Latents (B, S, T, L*D) for AV poses (B, S, T, 3) (scene frame), motions (B, S, T, 3), size (B, 2).
-        ``dynamic`` has T' = T steps or 1 (broadcast). ``route``: the route state at ``pose`` in this encoder's
+        ``dynamic`` has T' = T steps or 1 (broadcast). ``route``: the route state at ``pose`` in the curvature
         geometry when the caller has it (the lane prior's), else computed here."""
         cfg = self.cfg
         ego_f = self.ego_features(motion, size)
         if self.route_frame:
             assert cache.route_points is not None
-            if route is None:
-                route = route_state(pose, *cache.route_points, curvature=self.cfg.route_frame_curvature)
-            ego_f = torch.cat([ego_f, features_of(route)], dim=-1)
+            if route is None and (self.lead or cfg.route_frame_curvature):
+                route = route_state(pose, *cache.route_points)
+            own = route if cfg.route_frame_curvature else route_state(pose, *cache.route_points, curvature=False)
+            assert own is not None
+            ego_f = torch.cat([ego_f, features_of(own)], dim=-1)
+            if self.lead:
+                assert route is not None
+                lead = self.lead_features(cache, dynamic, route, motion, size)
+                ego_f = torch.cat([ego_f, LEAD_INPUT_GAIN * lead], dim=-1)
         ego = self.ego.content(ego_f)
         z = self.latents + self.ego_to_latent(ego).unsqueeze(-2)                   # (B, S, T, L, D)
         scaled = torch.cat([pose[..., :2] / cfg.pos_scale_m, pose[..., 2:]], dim=-1)
@@ -654,13 +686,12 @@ class Policy(nn.Module):
     def _encode(self, cache: StaticCache, dynamic: DynamicCache, pose: torch.Tensor, motion: torch.Tensor,
                 size: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Latents and what the means are offsets from (``gmm``) for poses and previous actions (B, S, T, 3); the
-        route state is computed once when the prior and the route-frame features share its geometry."""
+        route state (curvature geometry) is computed once for the prior and the encoder's route features."""
         if not self.cfg.lane_prior_gain:
             return self.encoder(cache, dynamic, pose, motion, size), motion
         assert cache.route_points is not None
         st = route_state(pose, *cache.route_points)
-        shared = st if self.encoder.cfg.route_frame_curvature else None
-        return (self.encoder(cache, dynamic, pose, motion, size, route=shared),
+        return (self.encoder(cache, dynamic, pose, motion, size, route=st),
                 lane_prior_action(motion, st, self.cfg.lane_prior_gain))
 
     def gmm(self, hidden: torch.Tensor, base: torch.Tensor) -> GaussianMixture:

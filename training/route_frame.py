@@ -17,13 +17,16 @@ PRIOR_MAX_CURVATURE = 0.25          # 1/m: a 4 m turning radius, tighter than an
 
 class RouteState(NamedTuple):
     """The AV relative to the route, all (B, S, T): signed offset (m, left positive), sin and cos of the
-    heading error (AV heading minus the route's), the route's curvature (1/m, left positive; 0 for the
-    vertex-tangent geometry) and valid (1 where the route has points, else 0)."""
+    heading error (AV heading minus the route's), the route's curvature (1/m, left positive), the arc
+    length along the route from its first point (m; the point spacing taken as half the centre triple's
+    span) and valid (1 where the route has points, else 0). kappa and along: the curvature geometry only
+    (0 for the vertex tangent)."""
 
     offset: torch.Tensor
     sin_err: torch.Tensor
     cos_err: torch.Tensor
     kappa: torch.Tensor
+    along: torch.Tensor
     valid: torch.Tensor
 
 
@@ -53,7 +56,7 @@ def route_state(pose: torch.Tensor, xy: torch.Tensor, dirs: torch.Tensor, mask: 
     p, e = pick(xy, k), pick(dirs, k)
     w = pose[..., :2] - p
     offset = e[..., 0] * w[..., 1] - e[..., 1] * w[..., 0]
-    kappa = torch.zeros_like(offset)
+    kappa = along = torch.zeros_like(offset)
     if curvature:
         last = (mask.sum(-1, keepdim=True) - 1).clamp(min=0).expand_as(k)              # (B, S, T, 1)
         # the triple's centre stays inside the route, so its first and last points have a curvature too
@@ -65,6 +68,7 @@ def route_state(pose: torch.Tensor, xy: torch.Tensor, dirs: torch.Tensor, mask: 
         chord = c3 - a
         span = chord.norm(dim=-1, keepdim=True)
         e = torch.where(span > 1e-3, chord / span.clamp(min=1e-3), e)                  # the circle's tangent
+        along = centre[..., 0].to(pose.dtype) * 0.5 * span[..., 0] + (e * w).sum(-1)
         ab, bc = p - a, c3 - p
         kappa = 2.0 * (ab[..., 0] * bc[..., 1] - ab[..., 1] * bc[..., 0]) / (
             ab.norm(dim=-1) * bc.norm(dim=-1) * span[..., 0]).clamp(min=1e-6)           # Menger curvature
@@ -74,7 +78,7 @@ def route_state(pose: torch.Tensor, xy: torch.Tensor, dirs: torch.Tensor, mask: 
     c, s = torch.cos(pose[..., 2]), torch.sin(pose[..., 2])
     sin_err, cos_err = s * e[..., 0] - c * e[..., 1], c * e[..., 0] + s * e[..., 1]
     valid = mask.any(-1).to(pose.dtype).expand_as(offset)                              # (B, S, T)
-    return RouteState(offset, sin_err, cos_err, kappa, valid)
+    return RouteState(offset, sin_err, cos_err, kappa, along, valid)
 
 
 def route_frame_features(pose: torch.Tensor, xy: torch.Tensor, dirs: torch.Tensor, mask: torch.Tensor,

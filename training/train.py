@@ -114,6 +114,8 @@ class TrainConfig:
     #                                      own features (route variants; EncoderConfig.route_frame)
     lane_prior: float = 0.0              # the means are offsets from a lane-keeping prior action with this
     #                                      gain (1/m; PolicyConfig.lane_prior_gain; 0: off)
+    lead_features: bool = False          # the gaps to the car ahead on the route and to a red light join the
+    #                                      ego group (EncoderConfig.lead_features; route-frame policies)
     compile: bool = False                # torch.compile the rollout step (~1.35x on CPU after ~90 s compiling)
     init_from: str | None = None         # a fresh run starts from this policy: a run dir (best.pt, else
     #                                      checkpoint.pt) or a checkpoint file
@@ -139,6 +141,8 @@ class TrainConfig:
             raise PlannerError("perturb and dart must be in [0, 1]; curriculum_steps, val_closed_loop >= 0")
         if not 0.0 <= self.ema < 1.0:
             raise PlannerError(f"ema must be in [0, 1), got {self.ema}")
+        if self.lead_features and not (self.route_frame and self.route):
+            raise PlannerError("lead_features needs route-frame features and a route variant")
         if self.lane_prior < 0 or (self.lane_prior and not (self.residual_actions and self.route_frame
                                                              and self.route)):
             raise PlannerError("lane_prior must be >= 0 and needs residual actions, route-frame features and a "
@@ -317,6 +321,25 @@ def validation_bc(policy: Policy, batches: list) -> float | None:
     return total / sum(len(b.segment_ids) for b in batches)
 
 
+EGO_INPUT = "encoder.ego.dense1.weight"
+
+
+def load_widened(policy: Policy, state: dict[str, torch.Tensor]) -> None:
+    """Load a policy's weights into ``policy``, which may read more ego features than the source (new
+    trailing input columns of the ego group's first layer, e.g. the lead features): those columns start at
+    zero, so the widened policy computes exactly what the source did until training moves them."""
+    own = policy.state_dict()
+    src = state.get(EGO_INPUT)
+    if src is not None and own[EGO_INPUT].shape != src.shape:
+        if own[EGO_INPUT].shape[0] != src.shape[0] or own[EGO_INPUT].shape[1] < src.shape[1]:
+            raise PlannerError(f"--init-from: the ego layer {tuple(src.shape)} does not fit "
+                               f"{tuple(own[EGO_INPUT].shape)}")
+        wide = torch.zeros_like(own[EGO_INPUT])
+        wide[:, :src.shape[1]] = src
+        state = {**state, EGO_INPUT: wide}
+    policy.load_state_dict(state)
+
+
 def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Run (or resume) one training run; returns the last metrics record."""
     out = Path(cfg.out)
@@ -352,7 +375,8 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
 
     # ---- models and optimizers
     base = PolicyConfig(residual_actions=cfg.residual_actions, lane_prior_gain=cfg.lane_prior)
-    base = dataclasses.replace(base, encoder=dataclasses.replace(base.encoder, route_frame=cfg.route_frame))
+    base = dataclasses.replace(base, encoder=dataclasses.replace(base.encoder, route_frame=cfg.route_frame,
+                                                                 lead_features=cfg.lead_features))
     policy = Policy(with_route(base, cfg.route))
     disc = Discriminator(with_route(DiscriminatorConfig(), cfg.route)) if cfg.adversarial else None
     if cfg.compile:                      # the step is called T times per rollout with the same shapes
@@ -399,7 +423,7 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
         src = Path(cfg.init_from)               # a run directory (its best.pt, else checkpoint.pt) or a .pt file
         src_ckpt = src if src.is_file() else src / BEST_FILE if (src / BEST_FILE).exists() else src / CHECKPOINT_FILE
         init = load_checkpoint(src_ckpt)
-        policy.load_state_dict(init["policy"])
+        load_widened(policy, init["policy"])
         from core.fileio import sha256_file
 
         # enough to rebuild the start: the source run's step (its batches are a function of the step)

@@ -1,0 +1,136 @@
+"""The lead features (``training.lead``): the car ahead on the route and the next red stop line against hand
+geometry, a widened policy that computes what its source did, and the fused ONNX step's mirror."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from core.data.episodes import EpisodeConfig, run_episode
+from core.maps import load_map
+from tests.test_lane_prior import GAIN, circle_route, prior_config, straight_route
+from training.batch import collate, segment_example
+from training.lead import lead_features
+from training.model import Policy
+from training.route_frame import route_state
+
+pytestmark = pytest.mark.usefixtures("torch_single_thread")
+LEN = 4.5
+
+
+def features(route, av_xyh, av_speed, agents, lights=None, red=None):
+    """lead_features for one AV pose (x, y, heading) and agents [(x, y, heading, speed)]; lights [(x, y,
+    heading)] with red flags."""
+    xy, dirs, mask = (t.view(1, 1, 1, *t.shape) for t in route)
+    pose = torch.tensor(av_xyh, dtype=torch.float64).view(1, 1, 1, 3)
+    av = route_state(pose, xy, dirs, mask)
+    a = torch.tensor([[x, y, math.cos(h), math.sin(h), v, LEN, 1.9] for x, y, h, v in agents],
+                     dtype=torch.float64).view(1, 1, 1, -1, 7)
+    lights = lights or [(0.0, -50.0, 0.0)]
+    red = red if red is not None else [False] * len(lights)
+    lt = torch.tensor([[x, y, math.cos(h), math.sin(h)] for x, y, h in lights], dtype=torch.float64)
+    f64 = torch.float64
+    return lead_features(av, torch.tensor([[[av_speed]]], dtype=f64), torch.tensor([LEN], dtype=f64), (xy, dirs, mask),
+                         a, torch.ones(1, 1, 1, len(agents), dtype=torch.bool),
+                         lt.view(1, 1, 1, -1, 4), torch.ones(1, 1, 1, len(lights), dtype=torch.bool),
+                         torch.tensor(red).view(1, 1, 1, -1))[0, 0, 0]
+
+
+def test_the_lead_is_the_nearest_car_ahead_in_the_routes_corridor():
+    """Straight route along x: a car 20 m ahead in the lane (0.5 m off centre) is the lead over a farther one,
+    a car in the next lane (3.5 m), one behind and one facing the other way; gap = centre distance minus
+    half of both lengths. A red stop line 30 m ahead on the route counts, a green one or one off the route
+    does not."""
+    agents = [(40.0, 0.0, 0.0, 8.0), (20.0, 0.5, 0.0, 5.0), (10.0, 3.5, 0.0, 9.0), (-10.0, 0.0, 0.0, 9.0),
+              (15.0, 0.2, math.pi, 9.0)]
+    f = features(straight_route(), (0.0, 0.0, 0.0), 10.0, agents, [(30.0, 0.0, 0.0), (12.0, 3.5, 0.0)],
+                 [True, True])
+    torch.testing.assert_close(f, torch.tensor([1.0, math.tanh((20.0 - LEN) / 20.0), 0.5, -0.5, 1.0,
+                                                math.tanh(30.0 / 20.0)], dtype=torch.float64))
+    none = features(straight_route(), (0.0, 0.0, 0.0), 10.0, agents[2:4], [(30.0, 0.0, 0.0)], [False])
+    torch.testing.assert_close(none, torch.tensor([0.0, 1.0, 0.0, 0.0, 0.0, 1.0], dtype=torch.float64))
+
+
+@pytest.mark.parametrize("turn", [1.0, -1.0])
+def test_on_a_curve_the_gap_is_measured_along_the_route(turn):
+    """Circle of radius 25 m: a car 24 m ahead along the arc is the lead at a gap of 24 m minus the lengths
+    (within 0.2 m: the route's 4 m chords); a car as far straight ahead, off the curving lane, is not."""
+    r, arc = 25.0, 24.0
+    phi = arc / r
+    on_arc = (r * math.sin(phi), turn * (r - r * math.cos(phi)), turn * phi, 6.0)
+    f = features(circle_route(r, turn), (0.0, 0.0, 0.0), 10.0, [on_arc])
+    assert f[0] == 1.0 and abs(20.0 * math.atanh(float(f[1])) - (arc - LEN)) < 0.2
+    assert abs(float(f[2]) - 0.6) < 1e-3
+    off = features(circle_route(r, turn), (0.0, 0.0, 0.0), 10.0, [(arc, 0.0, 0.0, 6.0)])
+    assert off[0] == 0.0
+
+
+def test_a_widened_policy_computes_what_its_source_did():
+    """--init-from a policy without the lead features: the new input columns start at zero, so the rollout
+    equals the source's to rounding; a layer that does not fit is refused."""
+    from core.errors import PlannerError
+    from tests.test_export import TINY_POLICY
+    from training.gmm import draw_noise
+    from training.losses import policy_rollout
+    from training.train import load_widened
+
+    segs = run_episode("synthetic_grid", 3, EpisodeConfig(num_agents=12, num_steps=160, egos_per_window=2))
+    b = collate([segment_example(s, load_map("synthetic_grid"), 20) for s in segs]).to(torch.float64)
+    torch.manual_seed(0)
+    source = Policy(prior_config(TINY_POLICY)).double()
+    cfg = prior_config(TINY_POLICY)
+    wide = Policy(dataclasses.replace(cfg, encoder=dataclasses.replace(cfg.encoder, lead_features=True))).double()
+    load_widened(wide, source.state_dict())
+    noise = draw_noise((2, 2, 20), 8, torch.Generator().manual_seed(1), torch.float64)
+    with torch.no_grad():
+        torch.testing.assert_close(policy_rollout(wide, b, noise).poses, policy_rollout(source, b, noise).poses)
+    with pytest.raises(PlannerError, match="does not fit"):
+        load_widened(source, wide.state_dict())
+
+
+@pytest.mark.parametrize("prior", [True, False])
+def test_lead_feature_policy_exports_with_parity(prior):
+    """The fused ONNX step mirrors the lead features (the car ahead on the route, the next red stop line) on
+    a real synthetic-grid scene where both occur: rollout poses, actions and log-probs equal Policy.rollout's,
+    with and without the lane prior."""
+    from core.features import FeatureConfig
+    from export.onnx_export import PACKED_INPUTS, export_graphs, reference_rollout, runtime_inputs
+    from tests.test_export import TINY_POLICY, run_onnx
+
+    torch.manual_seed(4)
+    cfg = prior_config(TINY_POLICY)
+    cfg = dataclasses.replace(cfg, lane_prior_gain=GAIN if prior else 0.0,
+                              encoder=dataclasses.replace(cfg.encoder, lead_features=True))
+    policy = Policy(cfg).eval()
+    with torch.no_grad():
+        policy.head.weight.mul_(5.0)
+        policy.encoder.ego.dense1.weight[:, -6:].mul_(20.0)        # make the lead columns matter
+    # seed 3: one AV follows a car for the whole segment, both meet red lights
+    segs = run_episode("synthetic_grid", 3, EpisodeConfig(num_agents=12, num_steps=160, egos_per_window=2))
+    horizon, samples = 40, 4
+    examples = [segment_example(s, load_map("synthetic_grid"), horizon) for s in segs]
+    # at the current step (where the rollout starts) one AV has a lead, and red lights occur
+    b = collate(examples)
+    cache = policy.encode_static(b.static)
+    dyn = policy.encode_dynamic(cache, b.steps)
+    pose, motion = b.expert.pose.unsqueeze(1), b.expert.motion.unsqueeze(1)
+    f = policy.encoder.lead_features(cache, dyn, route_state(pose, *cache.route_points), motion, b.expert.size)
+    assert f[:, 0, b.history - 1, 0].any() and f[..., 4].any()
+    model = export_graphs(policy, FeatureConfig(), step="fused").model
+    rng = np.random.default_rng(0)
+    for example in examples:
+        inputs = runtime_inputs(example)
+        noise = (rng.gumbel(size=(samples, horizon, 8)).astype(np.float32),
+                 rng.standard_normal((samples, horizon, 3)).astype(np.float32))
+        x = {k: torch.as_tensor(getattr(inputs["packed"], k)) for k in PACKED_INPUTS}
+        x.update({k: torch.as_tensor(inputs[k]) for k in ("agents_future", "agents_future_mask", "light_states")})
+        x.update(gumbel=torch.as_tensor(noise[0]), normal=torch.as_tensor(noise[1]))
+        out = run_onnx(model, x)
+        ref = reference_rollout(policy, **inputs, noise=noise)
+        np.testing.assert_allclose(out["poses"], ref.poses[0].numpy(), atol=1e-4, rtol=0)
+        np.testing.assert_allclose(out["actions"], ref.actions[0].numpy(), atol=1e-5, rtol=0)
+        np.testing.assert_allclose(out["log_probs"], ref.log_probs[0].numpy(), atol=1e-3, rtol=1e-4)

@@ -1,0 +1,82 @@
+"""What a car-following model reads, as ego features: the gap along the goal route to the nearest car in the
+route's corridor ahead and that car's speed, and the gap to the next red (or yellow) light on the route.
+Joined to the ego group of policies with ``EncoderConfig.lead_features``; mirrored node by node in the fused
+ONNX step (``export.fused_step.lead_nodes``).
+
+Why: with lateral control solved by the lane-keeping prior, the shipped policy's remaining failures are speed
+errors against other cars (``planner diagnose``: 8.2 % of segments it hit something while > 2 m/s faster
+than its log, 5.9 % it was hit from behind while far behind its log). IDM, which the expert runs, brakes on
+exactly these quantities; the attention over 16 agent tokens and 12 light tokens has to find the one car in
+the AV's own lane and measure its gap along a curved route, which it has not learned at our compute (the
+same story as the lateral offset, which it did not learn until it was given as a feature).
+
+Every quantity is measured along the route (``training.route_frame.route_state`` of the AV, the agents and
+the stop lines against the same route points), so the lead in a turn is the car ahead on the route, not the
+nearest car in front of the bumper."""
+
+from __future__ import annotations
+
+import torch
+
+from training.route_frame import RouteState, route_state
+
+LEAD_FEATURES = 6
+CORRIDOR_M = 1.75          # |lateral offset| of a car's centre from the route: the AV's lane (lanes ~3.5 m)
+STOP_LINE_CORRIDOR_M = 1.5
+ALIGNED_COS = 0.7          # a stop line (or a car) within 45 deg of the route's direction is on it
+RANGE_M = 60.0             # beyond this no lead: 4 s at the 50 km/h limit
+GAP_SCALE_M = 20.0
+SPEED_SCALE_MPS = 10.0
+_FAR = 1e4
+# the features enter the ego layer at this gain: Adam moves every weight by about the learning rate per step,
+# so the zero-initialised columns of a policy widened with them (``--init-from``) reach a useful size ten times
+# sooner than at gain 1, while the pretrained columns move as before (measured: at gain 1 and lr 1e-4 their
+# norms were 0.004-0.014 after 100 steps against 1.3 for the route-frame columns)
+INPUT_GAIN = 10.0
+
+
+def _on_route(xy: torch.Tensor, dirs: torch.Tensor, mask: torch.Tensor, pose: torch.Tensor) -> RouteState:
+    """``route_state`` of objects (..., N, 3) against route points (B, 1, 1, P, 2) (curvature geometry)."""
+    return route_state(pose, xy.unsqueeze(-3), dirs.unsqueeze(-3), mask.unsqueeze(-2))
+
+
+def lead_features(av: RouteState, av_speed: torch.Tensor, av_length: torch.Tensor,
+                  route: tuple[torch.Tensor, torch.Tensor, torch.Tensor], agents: torch.Tensor,
+                  agents_mask: torch.Tensor, lights: torch.Tensor, lights_mask: torch.Tensor,
+                  red: torch.Tensor) -> torch.Tensor:
+    """(B, S, T, 6): [has lead, tanh(gap / 20 m), lead speed / 10, (lead speed - AV speed) / 10, has red
+    light, tanh(gap to its stop line / 20 m)]; a missing lead or light reads (0, 1, 0, 0) and (0, 1).
+
+    av: the AV's ``route_state`` (curvature geometry) (B, S, T); av_speed (B, S, T) m/s; av_length (B,);
+    route: the route points (xy, dirs, mask) (B, 1, 1, P, .); agents (B, 1, T, N, 7) [x, y, cos, sin, speed,
+    length, width] and agents_mask (B, 1, T, N) at the same steps; lights (B, 1, 1, L, 4) [x, y, dx, dy] of
+    the stop lines, lights_mask (B, 1, 1, L); red (B, 1, T, L): the light is red or yellow then.
+
+    A lead: a valid agent whose centre is within 1.75 m of the route, heading within 45 deg of it, ahead
+    of the AV along the route (centre to centre), bumper gap below 60 m; the nearest such. A red light: a
+    red or yellow stop line within 1.5 m of the route, facing along it, from 1 m behind the AV's centre to
+    60 m ahead."""
+    xy, dirs, mask = route
+    heading = torch.atan2(agents[..., 3], agents[..., 2])
+    on = _on_route(xy, dirs, mask, torch.cat([agents[..., :2], heading[..., None]], -1))      # (B, 1, T, N)
+    ahead = on.along - av.along[..., None]                                                  # (B, S, T, N)
+    gap = ahead - 0.5 * (agents[..., 5] + av_length.view(-1, 1, 1, 1))
+    cand = (agents_mask & (on.offset.abs() < CORRIDOR_M) & (on.cos_err > ALIGNED_COS) & (on.valid > 0)
+            & (ahead > 0) & (gap < RANGE_M))
+    g, idx = torch.where(cand, gap, torch.full_like(gap, _FAR)).min(-1)                     # (B, S, T)
+    has = cand.any(-1)
+    lead_v = torch.gather((agents[..., 4] * on.cos_err).expand_as(gap), -1, idx[..., None])[..., 0]
+    hf = has.to(gap.dtype)
+    lead = [hf, torch.where(has, torch.tanh(g.clamp(min=0.0) / GAP_SCALE_M), torch.ones_like(g)),
+            hf * lead_v / SPEED_SCALE_MPS, hf * (lead_v - av_speed) / SPEED_SCALE_MPS]
+
+    lh = torch.atan2(lights[..., 3], lights[..., 2])
+    ls = _on_route(xy, dirs, mask, torch.cat([lights[..., :2], lh[..., None]], -1))          # (B, 1, 1, L)
+    to_line = ls.along - av.along[..., None]                                                # (B, S, T, L)
+    stop = (red & lights_mask & (ls.offset.abs() < STOP_LINE_CORRIDOR_M) & (ls.cos_err > ALIGNED_COS)
+            & (ls.valid > 0) & (to_line > -1.0) & (to_line < RANGE_M))
+    gl = torch.where(stop, to_line, torch.full_like(to_line, _FAR)).min(-1).values
+    has_red = stop.any(-1)
+    light = [has_red.to(gl.dtype), torch.where(has_red, torch.tanh(gl.clamp(min=0.0) / GAP_SCALE_M),
+                                               torch.ones_like(gl))]
+    return torch.stack([*lead, *light], -1)
