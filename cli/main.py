@@ -24,8 +24,12 @@ from pathlib import Path
 from typing import Any
 
 from cli import drive_report as _drive_report
+from cli import learning as _learning
 from cli import render_plan as _render_plan
 from cli import serve as cli_serve
+from cli.args import existing_file as _existing_file
+from cli.args import positive_float as _positive_float
+from cli.args import positive_int as _positive_int
 from core.errors import NoRouteError, PlannerError
 
 EXIT_OK = 0
@@ -93,33 +97,6 @@ def _route_spec(text: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
     if not sep:
         raise argparse.ArgumentTypeError(f"expected START:GOAL as x,y,heading:x,y, got {text!r}")
     return _POSE(start), _POINT(goal)
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return v
-
-
-def _existing_file(text: str) -> Path:
-    p = Path(text).expanduser()
-    if not p.is_file():
-        raise argparse.ArgumentTypeError(f"no such file: {text}")
-    return p
 
 
 # Options whose value may start with '-' (a negative coordinate). argparse would take "-88.6,-143,1.57"
@@ -658,150 +635,6 @@ def _run_loadtest(args: argparse.Namespace) -> int:
 # /plan's options.planner (service.api.schemas.PlannerName; kept literal: tests/test_cli.py checks them).
 PLANNER_NAMES = ("learned", "rule", "hybrid")
 
-# Kept literal so `planner --help` needs no torch; tests/test_train.py checks them against training.train.
-TRAIN_VARIANTS = ("bc", "bc_route", "mgail", "mgail_route", "mgail_bc", "mgail_bc_route", "bc_traj_route",
-                  "mgail_bc_traj_route")
-TRAIN_DEFAULTS = {"steps": 1000, "batch_size": 8, "horizon": 30, "seed": 0, "eval_every": 100, "workers": 0,
-                  "lr": 3e-4, "perturb": 0.0, "dart": 0.0, "curriculum_steps": 0, "val_closed_loop": 0,
-                  "lane_prior": 0.0}
-
-
-def _configure_train(p: argparse.ArgumentParser) -> None:
-    d = TRAIN_DEFAULTS
-    p.add_argument("--variant", required=True, choices=TRAIN_VARIANTS,
-                   help="losses: bc (BC only), mgail (adversarial only), mgail_bc (adversarial : BC = 2 : 1); "
-                        "_route: with the route features; _traj: + the closed-loop trajectory term (not in the "
-                        "paper)")
-    p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (planner gen-data)")
-    p.add_argument("--out", required=True, type=Path, metavar="runs/NAME", help="run directory")
-    p.add_argument("--steps", type=_positive_int, default=d["steps"], metavar="N",
-                   help=f"optimizer steps; every variant trains on steps x batch size segments (default {d['steps']})")
-    p.add_argument("--batch-size", type=_positive_int, default=d["batch_size"], metavar="B",
-                   help=f"scenes per step, over all processes (default {d['batch_size']})")
-    p.add_argument("--horizon", type=_positive_int, default=d["horizon"], metavar="T",
-                   help=f"future steps for BC targets and closed-loop rollouts (default {d['horizon']}, 15 Hz)")
-    p.add_argument("--bptt-window", type=_positive_int, metavar="W",
-                   help="truncate backprop through the rollout every W steps (default: the whole horizon)")
-    p.add_argument("--seed", type=int, default=d["seed"], help=f"seed (default {d['seed']})")
-    p.add_argument("--resume", action="store_true",
-                   help="continue from runs/NAME/checkpoint.pt exactly (a fresh start if there is none)")
-    p.add_argument("--eval-every", type=_positive_int, default=d["eval_every"], metavar="K",
-                   help=f"validation, checkpoint and curves every K steps (default {d['eval_every']})")
-    p.add_argument("--workers", type=int, default=d["workers"], metavar="N",
-                   help=f"data-loader worker processes, 0 builds batches inline (default {d['workers']})")
-    p.add_argument("--lr", type=float, default=d["lr"], help=f"Adam learning rate (default {d['lr']})")
-    p.add_argument("--perturb", type=float, default=d["perturb"], metavar="P",
-                   help="share of training examples made recovery demonstrations (training/augment.py; "
-                        f"default {d['perturb']})")
-    p.add_argument("--dart", type=float, default=d["dart"], metavar="P",
-                   help="share of the remaining examples driven with DART noise, labelled with a lane "
-                        f"keeper's clean actions (training/augment.py; default {d['dart']})")
-    p.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
-                   help="keep a Polyak average of the policy's weights (e.g. 0.99); closed-loop validation and "
-                        "best.pt use it (default: off)")
-    p.add_argument("--balance-bc", action="store_true",
-                   help="scale the BC gradient to the closed-loop terms' norm times the weight ratio")
-    p.add_argument("--curriculum-steps", type=int, default=d["curriculum_steps"], metavar="N",
-                   help="rollouts grow from 1 s to --horizon over the first N steps (default: off)")
-    p.add_argument("--val-closed-loop", type=int, default=d["val_closed_loop"], metavar="N",
-                   help="closed-loop validation on N val segments every --eval-every steps; keeps best.pt "
-                        "by success (default: off)")
-    p.add_argument("--residual-actions", action="store_true",
-                   help="the policy's mixture means are the previous action plus a learned change")
-    p.add_argument("--route-frame", action="store_true",
-                   help="route variants: the AV's lateral offset and heading error against the route join its "
-                        "own features")
-    p.add_argument("--lane-prior", type=float, default=d["lane_prior"], metavar="GAIN",
-                   help="the mixture means are offsets from a lane-keeping prior action (gain in 1/m, e.g. 0.1; "
-                        "needs --residual-actions --route-frame; default: off)")
-    p.add_argument("--lead-features", action="store_true",
-                   help="route variants with --route-frame: the gaps along the route to the car ahead and to a red "
-                        "light's stop line join the AV's own features")
-    p.add_argument("--compile", action="store_true",
-                   help="torch.compile the rollout step (faster closed-loop steps after ~1-2 min of compiling)")
-    p.add_argument("--init-from", type=Path, metavar="runs/NAME",
-                   help="start a fresh run from another policy: a run directory (best.pt, else checkpoint.pt) "
-                        "or a .pt file")
-
-
-def _run_train(args: argparse.Namespace) -> int:
-    from training.train import TrainConfig, train
-    if args.workers < 0:
-        raise PlannerError(f"--workers must be >= 0, got {args.workers}")
-    cfg = TrainConfig(variant=args.variant, data=str(args.data), out=str(args.out), steps=args.steps,
-                      batch_size=args.batch_size, horizon=args.horizon, bptt_window=args.bptt_window,
-                      seed=args.seed, eval_every=args.eval_every, workers=args.workers, resume=args.resume,
-                      lr=args.lr, perturb=args.perturb, dart=args.dart, ema=args.ema, balance_bc=args.balance_bc,
-                      curriculum_steps=args.curriculum_steps, val_closed_loop=args.val_closed_loop,
-                      residual_actions=args.residual_actions, route_frame=args.route_frame, compile=args.compile,
-                      lane_prior=args.lane_prior, lead_features=args.lead_features,
-                      init_from=str(args.init_from) if args.init_from else None)
-    last = train(cfg, ["planner", *sys.argv[1:]])
-    if os.environ.get("RANK", "0") != "0":                          # under torchrun, rank 0 speaks
-        return EXIT_OK
-    if "loss" not in last:
-        print(f"{args.out}: nothing to do, the run is at step {last['step']} of {args.steps}")
-    else:
-        print(f"{args.out}: step {last['step']}, loss {last['loss']:.4g}"
-              + (f", val BC NLL {last['val_bc']:.4g}" if "val_bc" in last else ""))
-    return EXIT_OK
-
-
-# ---------------------------------------------------------------------------------------------- export
-def _configure_export(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", required=True, type=Path, metavar="runs/NAME",
-                   help="trained run directory (config.json + checkpoint.pt of planner train)")
-    p.add_argument("--out", required=True, type=Path, metavar="models/NAME",
-                   help="model directory to write (model.onnx + manifest.json)")
-    p.add_argument("--name", help="model name (default: the run directory's name)")
-    p.add_argument("--version", help="model version (default: <run>-step<N>-<sha256 prefix>)")
-    p.add_argument("--eval-report", type=_existing_file, metavar="PATH",
-                   help="planner eval report (.json) to ship as the evaluation summary "
-                        "(default: reports/<run name>_unbiased.json if present)")
-
-
-def _run_export(args: argparse.Namespace) -> int:
-    import shlex
-
-    from export.onnx_export import export_run  # torch: imported only here
-
-    manifest = export_run(args.checkpoint, args.out, name=args.name, version=args.version,
-                          eval_report=args.eval_report, command=shlex.join(["planner", *sys.argv[1:]]))
-    size = manifest["files"]["model"]["bytes"]
-    print(f"{args.out}: {manifest['name']} {manifest['version']}, model.onnx {size / 1e6:.2f} MB, "
-          f"sha256 {manifest['sha256'][:12]}, evaluation {'included' if manifest['evaluation'] else 'none'}")
-    return EXIT_OK
-
-
-# ---------------------------------------------------------------------------------------------- diagnose
-def _configure_diagnose(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--policy", required=True, type=Path, metavar="runs/NAME", help="trained run directory")
-    p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (planner gen-data)")
-    p.add_argument("--test-set", default="validation",
-                   choices=("validation", "unbiased", "route_generalization", "interactive", "unseen_town"),
-                   help="segments to diagnose on (default validation: the val split)")
-    p.add_argument("--limit", type=_positive_int, default=256, metavar="N", help="segments (default 256)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the draw and the noise (default 0)")
-    p.add_argument("--checkpoint-file", choices=("best", "last"), default="best",
-                   help="best.pt (closed-loop validation; default) or checkpoint.pt")
-    p.add_argument("--out", type=Path, metavar="reports/NAME",
-                   help="write NAME.json and NAME.md (default reports/diagnosis_<run name>)")
-
-
-def _run_diagnose(args: argparse.Namespace) -> int:
-    import shlex
-
-    from training import diagnose as dg  # torch: imported only here
-
-    if not args.policy.is_dir():
-        raise PlannerError(f"--policy {args.policy}: not a trained run directory")
-    report = dg.diagnose(args.policy, args.data, args.test_set, args.limit, args.seed, args.checkpoint_file)
-    out = args.out or Path("reports") / f"diagnosis_{args.policy.name}"
-    for path in dg.write(report, out, shlex.join(["planner", *sys.argv[1:]])):
-        print(path)
-    return EXIT_OK
-
-
 # ---------------------------------------------------------------------------------------------- wiring
 COMMANDS: tuple[Command, ...] = (
     Command(("maps", "fetch"), "fetch the CARLA town maps into the cache (idempotent)",
@@ -825,13 +658,13 @@ COMMANDS: tuple[Command, ...] = (
     Command(("table",), "put evaluation reports of the same segments side by side (e.g. the paper's Table 1)",
             _configure_table, _run_table),
     Command(("train",), "train a policy variant (BC / MGAIL / MGAIL + BC, with or without route)",
-            _configure_train, _run_train),
+            _learning.configure_train, _learning.run_train),
     Command(("diagnose",), "measure why a trained policy fails in closed loop (copycat, steering, recovery)",
-            _configure_diagnose, _run_diagnose),
+            _learning.configure_diagnose, _learning.run_diagnose),
     Command(("loadtest",), "replay test-set snapshots against POST /plan: latency, errors, plan quality",
             _configure_loadtest, _run_loadtest),
     Command(("export",), "export a trained run to ONNX (model.onnx + manifest.json) for the service",
-            _configure_export, _run_export),
+            _learning.configure_export, _learning.run_export),
     Command(("serve",), "serve the planning API (uvicorn service.main:app; options override PLANNER_* variables)",
             cli_serve.configure_serve, cli_serve.run_serve),
     Command(("api-key",), "make an API key and its hashed PLANNER_API_KEYS entry",

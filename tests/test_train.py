@@ -50,7 +50,7 @@ def cli_train(variant: str, data: Path, out: Path, *extra: str) -> list[str]:
 
 
 def test_cli_literals_match_train_config():
-    from cli.main import TRAIN_DEFAULTS, TRAIN_VARIANTS
+    from cli.learning import TRAIN_DEFAULTS, TRAIN_VARIANTS
 
     assert TRAIN_VARIANTS == VARIANTS
     defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
