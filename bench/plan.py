@@ -180,7 +180,7 @@ def torch_rollout(policy, packed, fut, mask, lights, noise, naive: bool) -> np.n
     """``Policy.rollout`` (torch eager, per-step Python loop) on the service's inputs: poses (S, T + 1, 3)."""
     import torch
 
-    from training.model import StaticInputs, StepInputs, av_track_from_packed
+    from training.inputs import StaticInputs, StepInputs, av_track_from_packed
 
     t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))  # noqa: E731
     b = lambda a: torch.as_tensor(np.asarray(a, dtype=bool))  # noqa: E731

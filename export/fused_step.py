@@ -12,7 +12,7 @@ What is folded (all exact up to float rounding):
 * attention output: diag(I, M^T) gives [out, phi_mean] and W_o [I; W_v G] (``geometry_kv`` values) maps it
   to the residual in one matmul;
 * M itself: bilinear in r = [1, cos h, sin h] and q = [1, x, y], so M = ((r x q) x (r x q)) @ W with one
-  constant W (81, 90) built from ``training.model._frame_bases``;
+  constant W (81, 90) built from ``training.encoder._frame_bases``;
 * GMM head: action_scale into the mean columns (residual actions: + the previous action); sampling takes
   the hard Gumbel-max choice (the forward value of torch's straight-through estimator).
 """
@@ -26,6 +26,7 @@ import torch
 from onnx import NodeProto, TensorProto, helper, numpy_helper
 
 from core.scene import DT_S
+from training.encoder import STATIC_GROUPS, _frame_bases
 from training.gmm import ACTION_DIM
 from training.lead import (
     _FAR,
@@ -38,7 +39,7 @@ from training.lead import (
     STOP_LINE_CORRIDOR_M,
 )
 from training.lead import INPUT_GAIN as LEAD_INPUT_GAIN
-from training.model import STATIC_GROUPS, Policy, _frame_bases
+from training.model import Policy
 from training.route_frame import PRIOR_MAX_CURVATURE, ROUTE_FRAME_FEATURES, ROUTE_OFFSET_SCALE_M
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)

@@ -37,17 +37,9 @@ from torch import nn
 
 from core.features import FeatureConfig
 from core.scene import CURRENT_STEP, SEGMENT_STEPS
-from training.model import (
-    STATIC_GROUPS,
-    DynamicCache,
-    GroupCache,
-    Policy,
-    StaticCache,
-    StaticInputs,
-    StepInputs,
-    av_track_from_packed,
-    delta_step,
-)
+from training.encoder import STATIC_GROUPS, DynamicCache, GroupCache, StaticCache
+from training.inputs import StaticInputs, StepInputs, av_track_from_packed, delta_step
+from training.model import Policy
 
 OPSET = 18
 MAX_SAMPLES = 128

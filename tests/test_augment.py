@@ -134,7 +134,7 @@ def test_dart_batch_trains_toward_the_labels():
 
     from training.augment import Dart, dart_example
     from training.batch import SceneExample, collate
-    from training.model import delta_actions
+    from training.inputs import delta_actions
 
     pose = straight_track(40)
     ex = SceneExample("s", None, pose, np.full(40, 10.0), np.zeros((40, 1, 7)), np.zeros((40, 1), bool),

@@ -27,15 +27,9 @@ from export.onnx_export import (
 )
 from export.runtime import ModelError, PolicyRuntime
 from training.batch import segment_example
-from training.model import (
-    DynamicCache,
-    EncoderConfig,
-    Policy,
-    PolicyConfig,
-    StaticInputs,
-    StepInputs,
-    av_track_from_packed,
-)
+from training.encoder import DynamicCache, EncoderConfig
+from training.inputs import StaticInputs, StepInputs, av_track_from_packed
+from training.model import Policy, PolicyConfig
 
 REPO = Path(__file__).resolve().parents[1]
 HORIZON = 20

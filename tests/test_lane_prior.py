@@ -13,7 +13,8 @@ import torch
 from core.data.episodes import EpisodeConfig, run_episode
 from core.maps import load_map
 from training.batch import collate, segment_example
-from training.model import Policy, PolicyConfig, delta_step
+from training.inputs import delta_step
+from training.model import Policy, PolicyConfig
 from training.route_frame import lane_prior_action, route_state
 
 GAIN = 0.1

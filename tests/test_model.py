@@ -15,7 +15,9 @@ from core.features import FeatureConfig, pack_segment
 from core.maps import load_map
 from core.scene import CURRENT_STEP
 from training.batch import SceneBatch, collate, segment_example
+from training.encoder import EncoderConfig, frame_matrix, phi_features, psi_features
 from training.gmm import GaussianMixture, draw_noise
+from training.inputs import AVTrack, StaticInputs, StepInputs, av_track_from_packed, delta_actions, delta_step
 from training.losses import (
     LossWeights,
     bc_loss,
@@ -25,23 +27,7 @@ from training.losses import (
     mgail_policy_loss,
     policy_rollout,
 )
-from training.model import (
-    AVTrack,
-    Discriminator,
-    DiscriminatorConfig,
-    EncoderConfig,
-    Policy,
-    PolicyConfig,
-    StaticInputs,
-    StepInputs,
-    av_track_from_packed,
-    delta_actions,
-    delta_step,
-    frame_matrix,
-    phi_features,
-    psi_features,
-    with_route,
-)
+from training.model import Discriminator, DiscriminatorConfig, Policy, PolicyConfig, with_route
 
 HORIZON = 12
 TINY_ENCODER = EncoderConfig(embed_dim=16, group_hidden=16, latent_dim=24, num_latents=2, heads=2, head_dim=6)

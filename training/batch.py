@@ -10,7 +10,7 @@ T = the training horizon), all in the scene frame of ``core.features.pack_segmen
   is matched by position to the map's traffic-light stop lines);
 * expert: the AV's logged poses (x, y, heading), the delta action leading into each pose (the first one
   [speed * dt, 0, 0]), its size; expert_actions (S - 1, 3): a_t = pose_{t+1} - pose_t with (dx, dy)
-  rotated into the AV's frame at t and dheading wrapped, exactly ``training.model.delta_actions`` (the
+  rotated into the AV's frame at t and dheading wrapped, exactly ``training.inputs.delta_actions`` (the
   inverse of the rollout's ``delta_step``).
 """
 
@@ -24,7 +24,7 @@ import torch
 from core.features import FeatureConfig, PackedFeatures, pack_segment, to_frame
 from core.maps.types import RoadMap
 from core.scene import CURRENT_STEP, DT_S, LIGHT_UNKNOWN, SEGMENT_STEPS, Segment
-from training.model import AVTrack, StaticInputs, StepInputs, delta_actions
+from training.inputs import AVTrack, StaticInputs, StepInputs, delta_actions
 
 LIGHT_STATES = 4
 

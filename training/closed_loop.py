@@ -26,9 +26,11 @@ from core.maps import load_map
 from core.scene import CURRENT_STEP, DT_S, SEGMENT_STEPS, RouteRef, Segment
 from core.sim.reactive import ReactiveAgents
 from training.batch import collate, segment_example
+from training.encoder import EncoderConfig
 from training.gmm import draw_noise
+from training.inputs import StepInputs, delta_step
 from training.losses import policy_rollout
-from training.model import EncoderConfig, Policy, PolicyConfig, StepInputs, delta_step
+from training.model import Policy, PolicyConfig
 
 HORIZON = SEGMENT_STEPS - CURRENT_STEP - 1          # the whole 9 s future
 

@@ -45,8 +45,8 @@ from training.batch import SceneBatch, SceneExample, collate
 from training.closed_loop import HORIZON, LearnedPolicy, _with_av_future
 from training.data import SegmentExamples
 from training.gmm import draw_noise
+from training.inputs import AVTrack
 from training.losses import policy_rollout
-from training.model import AVTrack
 
 TIMES_S = (1, 2, 3, 4, 6, 9)
 JUNK_DHEADING_RAD = 0.01
