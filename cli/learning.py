@@ -70,6 +70,9 @@ def configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lead-features", action="store_true",
                    help="route variants with --route-frame: the gaps along the route to the car ahead and to a red "
                         "light's stop line join the AV's own features")
+    p.add_argument("--idm-prior", action="store_true",
+                   help="with --lane-prior and --lead-features: the prior's speed follows IDM on the car ahead and "
+                        "the red light instead of keeping the previous speed")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the rollout step (faster closed-loop steps after ~1-2 min of compiling)")
     p.add_argument("--init-from", type=Path, metavar="runs/NAME",
@@ -87,7 +90,7 @@ def run_train(args: argparse.Namespace) -> int:
                       lr=args.lr, perturb=args.perturb, dart=args.dart, ema=args.ema, balance_bc=args.balance_bc,
                       curriculum_steps=args.curriculum_steps, val_closed_loop=args.val_closed_loop,
                       residual_actions=args.residual_actions, route_frame=args.route_frame, compile=args.compile,
-                      lane_prior=args.lane_prior, lead_features=args.lead_features,
+                      lane_prior=args.lane_prior, lead_features=args.lead_features, idm_prior=args.idm_prior,
                       init_from=str(args.init_from) if args.init_from else None)
     last = train(cfg, ["planner", *sys.argv[1:]])
     if os.environ.get("RANK", "0") != "0":                          # under torchrun, rank 0 speaks

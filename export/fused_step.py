@@ -26,6 +26,7 @@ import torch
 from onnx import NodeProto, TensorProto, helper, numpy_helper
 
 from core.scene import DT_S
+from core.sim.driver import MAX_BRAKE_MPS2
 from training.encoder import STATIC_GROUPS, _frame_bases
 from training.gmm import ACTION_DIM
 from training.lead import (
@@ -33,6 +34,11 @@ from training.lead import (
     ALIGNED_COS,
     CORRIDOR_M,
     GAP_SCALE_M,
+    IDM_ACCEL_MPS2,
+    IDM_DECEL_MPS2,
+    IDM_DESIRED_SPEED_MPS,
+    IDM_HEADWAY_S,
+    IDM_MIN_GAP_M,
     LEAD_FEATURES,
     RANGE_M,
     SPEED_SCALE_MPS,
@@ -129,9 +135,10 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
         shared = route_st if enc.cfg.route_frame_curvature else None
         rf = route_frame_nodes(b, pose, enc.cfg.route_frame_curvature, shared)
         pre1 = b.op("Add", [pre1, b.linear(rf, w1[:, 5:5 + ROUTE_FRAME_FEATURES].T, None, "ego_rf")])
+    lead_raw: dict[str, str] = {}
     if enc.lead:                                                                 # + the lead features
         assert route_st is not None and context is not None
-        lead = lead_nodes(b, route_st, motion, context)
+        lead, lead_raw = lead_nodes(b, route_st, motion, context)
         c0 = 5 + ROUTE_FRAME_FEATURES
         pre1 = b.op("Add", [pre1, b.linear(lead, LEAD_INPUT_GAIN * w1[:, c0:c0 + LEAD_FEATURES].T, None, "ego_lead")])
     h1 = b.op("Relu", [pre1])
@@ -237,6 +244,9 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
     if policy.cfg.residual_actions:                           # means += previous action or the lane prior
         base = (lane_prior_nodes(b, motion, policy.cfg.lane_prior_gain, route_st)
                 if policy.cfg.lane_prior_gain and route_st is not None else motion)
+        if policy.cfg.idm_prior:
+            assert route_st is not None and enc.lead
+            base = idm_prior_nodes(b, motion, base, lead_raw, route_st)
         means = b.op("Add", [means, b.op("Reshape", [base, b.shape(-1, 1, ACTION_DIM)])])
     lo, hi = _np(policy.log_scale_min), _np(policy.log_scale_max)
     log_scales = b.op("Add", [b.op("Mul", [b.op("Sigmoid", [ls_raw]), b.const(hi - lo)]), b.const(lo)])
@@ -375,11 +385,14 @@ def route_state_nodes(b: Builder, pose: str, curvature: bool = True, cos_sin: bo
     return out
 
 
-def lead_nodes(b: Builder, av: dict[str, str], motion: str, context: tuple[str, str, str]) -> str:
+def lead_nodes(b: Builder, av: dict[str, str], motion: str, context: tuple[str, str, str]
+               ) -> tuple[str, dict[str, str]]:
     """``training.lead.lead_features`` (S, 6) for the AV's route state ``av`` (``route_state_nodes`` with
     curvature) and previous action ``motion`` (S, 3); context = this step's agents (N, 7), their mask (N,)
     and red-or-yellow (L,) (bool); the stop lines are the outer-scope input ``lights`` (L, 8) and
-    ``lights_mask``, the AV's size the outer-scope ``size`` (1, 2)."""
+    ``lights_mask``, the AV's size the outer-scope ``size`` (1, 2). Also returns ``training.lead.lead_state``
+    and the AV's speed and length as (S, 1) / (1, 1) names (has, gap, speed, has_red, line, av_speed,
+    av_len) for ``idm_prior_nodes``."""
     agents, agents_mask, red = context
     ax1 = b.const([1], "ax", np.int64)
 
@@ -440,7 +453,40 @@ def lead_nodes(b: Builder, av: dict[str, str], motion: str, context: tuple[str, 
                 b.op("Greater", [to_line, b.const(-1.0)]), b.op("Less", [to_line, b.const(RANGE_M)]))
     has_red, gl, _ = nearest(stop, to_line)
     feats += [has_red, gap_feature(has_red, gl)]
-    return b.op("Concat", feats, axis=1)                                       # (S, 6)
+    raw = {"has": has, "gap": g, "speed": b.op("Mul", [has, lead_v]), "has_red": has_red, "line": gl,
+           "av_speed": av_speed, "av_len": av_len}
+    return b.op("Concat", feats, axis=1), raw                                  # (S, 6)
+
+
+def idm_prior_nodes(b: Builder, motion: str, prior: str, lead: dict[str, str], st: dict[str, str]) -> str:
+    """``PolicyConfig.idm_prior``: the lane prior ``prior`` (S, 3) with its dx from
+    ``training.lead.idm_prior_accel`` on the raw lead state of ``lead_nodes`` (where the route is valid)."""
+    v = lead["av_speed"]
+
+    def idm(gap: str, dv: str) -> str:
+        s_star = b.op("Add", [b.const(IDM_MIN_GAP_M), b.op("Max", [b.op("Add", [
+            b.op("Mul", [v, b.const(IDM_HEADWAY_S)]),
+            b.op("Mul", [b.op("Mul", [v, dv]), b.const(1.0 / (2.0 * math.sqrt(IDM_ACCEL_MPS2 * IDM_DECEL_MPS2)))])]),
+            b.const(0.0)])])
+        ratio = b.op("Div", [s_star, b.op("Max", [gap, b.const(0.1)])])
+        vr = b.op("Mul", [v, b.const(1.0 / IDM_DESIRED_SPEED_MPS)])
+        vr2 = b.op("Mul", [vr, vr])
+        free = b.op("Sub", [b.const(1.0), b.op("Mul", [vr2, vr2])])
+        return b.op("Mul", [b.op("Sub", [free, b.op("Mul", [ratio, ratio])]), b.const(IDM_ACCEL_MPS2)])
+
+    line_gap = b.op("Where", [b.op("Greater", [lead["has_red"], b.const(0.5)]),
+                              b.op("Add", [b.op("Sub", [lead["line"], b.op("Mul", [lead["av_len"], b.const(0.5)])]),
+                                           b.const(IDM_MIN_GAP_M - 0.5)]), b.const(_FAR)])
+    a = b.op("Min", [idm(lead["gap"], b.op("Sub", [v, lead["speed"]])), idm(line_gap, v)])
+    a = b.op("Clip", [a, b.const(-MAX_BRAKE_MPS2), b.const(IDM_ACCEL_MPS2)])
+    dx = b.op("Slice", [motion, b.const([0], "st", np.int64), b.const([1], "en", np.int64),
+                        b.const([1], "ax", np.int64)])                                      # (S, 1)
+    new_dx = b.op("Max", [b.op("Add", [dx, b.op("Mul", [a, b.const(DT_S * DT_S)])]), b.const(0.0)])
+    valid = st["valid"]
+    new_dx = b.op("Add", [b.op("Mul", [new_dx, valid]), b.op("Mul", [dx, b.op("Sub", [b.const(1.0), valid])])])
+    rest = b.op("Slice", [prior, b.const([1], "st", np.int64), b.const([3], "en", np.int64),
+                          b.const([1], "ax", np.int64)])
+    return b.op("Concat", [new_dx, rest], axis=1)
 
 
 def ego_bias_nodes(b: Builder, policy: Policy, size: str) -> str:

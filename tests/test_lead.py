@@ -12,9 +12,10 @@ import torch
 
 from core.data.episodes import EpisodeConfig, run_episode
 from core.maps import load_map
+from core.scene import DT_S
 from tests.test_lane_prior import GAIN, circle_route, prior_config, straight_route
 from training.batch import collate, segment_example
-from training.lead import lead_features
+from training.lead import lead_features, lead_state
 from training.model import Policy
 from training.route_frame import route_state
 
@@ -34,10 +35,10 @@ def features(route, av_xyh, av_speed, agents, lights=None, red=None):
     red = red if red is not None else [False] * len(lights)
     lt = torch.tensor([[x, y, math.cos(h), math.sin(h)] for x, y, h in lights], dtype=torch.float64)
     f64 = torch.float64
-    return lead_features(av, torch.tensor([[[av_speed]]], dtype=f64), torch.tensor([LEN], dtype=f64), (xy, dirs, mask),
-                         a, torch.ones(1, 1, 1, len(agents), dtype=torch.bool),
-                         lt.view(1, 1, 1, -1, 4), torch.ones(1, 1, 1, len(lights), dtype=torch.bool),
-                         torch.tensor(red).view(1, 1, 1, -1))[0, 0, 0]
+    st = lead_state(av, torch.tensor([LEN], dtype=f64), (xy, dirs, mask), a,
+                    torch.ones(1, 1, 1, len(agents), dtype=torch.bool), lt.view(1, 1, 1, -1, 4),
+                    torch.ones(1, 1, 1, len(lights), dtype=torch.bool), torch.tensor(red).view(1, 1, 1, -1))
+    return lead_features(st, torch.tensor([[[av_speed]]], dtype=f64))[0, 0, 0]
 
 
 def test_the_lead_is_the_nearest_car_ahead_in_the_routes_corridor():
@@ -92,18 +93,18 @@ def test_a_widened_policy_computes_what_its_source_did():
         load_widened(source, wide.state_dict())
 
 
-@pytest.mark.parametrize("prior", [True, False])
+@pytest.mark.parametrize("prior", ["lane", "none", "lane+idm"])
 def test_lead_feature_policy_exports_with_parity(prior):
     """The fused ONNX step mirrors the lead features (the car ahead on the route, the next red stop line) on
     a real synthetic-grid scene where both occur: rollout poses, actions and log-probs equal Policy.rollout's,
-    with and without the lane prior."""
+    with and without the lane prior, and with the longitudinal (IDM) prior on top of it."""
     from core.features import FeatureConfig
     from export.onnx_export import PACKED_INPUTS, export_graphs, reference_rollout, runtime_inputs
     from tests.test_export import TINY_POLICY, run_onnx
 
     torch.manual_seed(4)
     cfg = prior_config(TINY_POLICY)
-    cfg = dataclasses.replace(cfg, lane_prior_gain=GAIN if prior else 0.0,
+    cfg = dataclasses.replace(cfg, lane_prior_gain=GAIN if prior != "none" else 0.0, idm_prior="idm" in prior,
                               encoder=dataclasses.replace(cfg.encoder, lead_features=True))
     policy = Policy(cfg).eval()
     with torch.no_grad():
@@ -118,7 +119,8 @@ def test_lead_feature_policy_exports_with_parity(prior):
     cache = policy.encode_static(b.static)
     dyn = policy.encode_dynamic(cache, b.steps)
     pose, motion = b.expert.pose.unsqueeze(1), b.expert.motion.unsqueeze(1)
-    f = policy.encoder.lead_features(cache, dyn, route_state(pose, *cache.route_points), motion, b.expert.size)
+    f = lead_features(policy.encoder.lead_state(cache, dyn, route_state(pose, *cache.route_points), b.expert.size),
+                      motion[..., 0] / DT_S)
     assert f[:, 0, b.history - 1, 0].any() and f[..., 4].any()
     model = export_graphs(policy, FeatureConfig(), step="fused").model
     rng = np.random.default_rng(0)
@@ -134,3 +136,98 @@ def test_lead_feature_policy_exports_with_parity(prior):
         np.testing.assert_allclose(out["poses"], ref.poses[0].numpy(), atol=1e-4, rtol=0)
         np.testing.assert_allclose(out["actions"], ref.actions[0].numpy(), atol=1e-5, rtol=0)
         np.testing.assert_allclose(out["log_probs"], ref.log_probs[0].numpy(), atol=1e-3, rtol=1e-4)
+
+
+def test_idm_prior_is_the_experts_idm_at_the_middle_parameters():
+    """``training.lead.idm_accel`` against the scripted expert's numpy IDM (``core.sim.driver.idm_accel``)
+    with every parameter at the prior's value, over speeds, gaps (free road included) and approach rates."""
+    from core.sim.driver import DriverParams
+    from core.sim.driver import idm_accel as expert_idm
+    from training.lead import (
+        IDM_ACCEL_MPS2,
+        IDM_DECEL_MPS2,
+        IDM_DESIRED_SPEED_MPS,
+        IDM_HEADWAY_S,
+        IDM_MIN_GAP_M,
+        idm_accel,
+    )
+    v, gap, dv = np.meshgrid(np.linspace(0, 16, 9), [0.5, 3.0, 10.0, 40.0, np.inf], np.linspace(-5, 8, 6))
+    one = np.ones(v.size)
+    p = DriverParams(speed_factor=one, headway_s=IDM_HEADWAY_S * one, min_gap_m=IDM_MIN_GAP_M * one,
+                     accel_mps2=IDM_ACCEL_MPS2 * one, decel_mps2=IDM_DECEL_MPS2 * one, lat_accel_mps2=one,
+                     yellow_decel_mps2=one)
+    want = expert_idm(v.ravel(), IDM_DESIRED_SPEED_MPS, gap.ravel(), dv.ravel(), p)
+    got = idm_accel(*(torch.as_tensor(np.where(np.isinf(a), 1e4, a).ravel()) for a in (v, gap, dv)))
+    finite = np.isfinite(gap.ravel())
+    np.testing.assert_allclose(got.numpy()[finite], want[finite], rtol=1e-9, atol=1e-9)
+    # the prior's free road is the lead state's "none" gap of 1e4 m: an interaction term below 1e-4 m/s^2
+    np.testing.assert_allclose(got.numpy()[~finite], want[~finite], rtol=0, atol=1e-4)
+
+
+def _idm_drive(route, agents, lights, red, v0: float, steps: int = 300):
+    """The longitudinal prior alone in closed loop along a straight route (x axis) from x = 0 at v0 m/s:
+    (x of the AV centre per step, speed per step). agents: static [(x, y, heading, speed)]."""
+    from training.lead import idm_prior_accel
+    xy, dirs, mask = (t.view(1, 1, 1, *t.shape) for t in route)
+    f64 = torch.float64
+    a = torch.tensor([[x, y, math.cos(h), math.sin(h), v, LEN, 1.9] for x, y, h, v in agents],
+                     dtype=f64).view(1, 1, 1, -1, 7)
+    lt = torch.tensor([[x, y, math.cos(h), math.sin(h)] for x, y, h in lights], dtype=f64).view(1, 1, 1, -1, 4)
+    x, v, xs, vs = 0.0, v0, [], []
+    for _ in range(steps):
+        pose = torch.tensor([x, 0.0, 0.0], dtype=f64).view(1, 1, 1, 3)
+        st = lead_state(route_state(pose, xy, dirs, mask), torch.tensor([LEN], dtype=f64), (xy, dirs, mask), a,
+                        torch.ones(1, 1, 1, a.shape[3], dtype=torch.bool), lt,
+                        torch.ones(1, 1, 1, lt.shape[3], dtype=torch.bool), torch.tensor(red).view(1, 1, 1, -1))
+        acc = float(idm_prior_accel(st, torch.tensor([[[v]]], dtype=f64), torch.tensor([LEN], dtype=f64)))
+        dx = max(v * DT_S + DT_S * DT_S * acc, 0.0)          # the policy's delta dynamics along x
+        x, v = x + dx, dx / DT_S
+        xs.append(x)
+        vs.append(v)
+    return np.array(xs), np.array(vs)
+
+
+def test_idm_prior_stops_behind_a_stopped_car_and_at_a_red_stop_line():
+    """Closed loop from 10 m/s: behind a car standing 45 m ahead the AV stops at about IDM's minimum gap
+    (bumper to bumper) without touching it; at a red stop line 45 m ahead its front bumper stops at most
+    0.5 m short of the line (the expert's IDM target), never past it; on a free road it speeds up to the
+    desired speed."""
+    from training.lead import IDM_DESIRED_SPEED_MPS, IDM_MIN_GAP_M
+    far_light = [(0.0, -50.0, 0.0)]
+    xs, vs = _idm_drive(straight_route(), [(45.0, 0.0, 0.0, 0.0)], far_light, [False], 10.0)
+    gaps = 45.0 - xs - LEN
+    assert gaps.min() > IDM_MIN_GAP_M - 0.3 and gaps[-1] < IDM_MIN_GAP_M + 0.3 and vs[-1] < 0.05
+    xs, vs = _idm_drive(straight_route(), [(-30.0, 0.0, 0.0, 0.0)], [(45.0, 0.0, 0.0)], [True], 10.0)
+    front = xs + LEN / 2
+    assert front.max() <= 45.0 and front[-1] > 44.0 and vs[-1] < 0.05
+    _, vs = _idm_drive(straight_route(), [(-30.0, 0.0, 0.0, 0.0)], far_light, [False], 5.0)
+    assert abs(vs[-1] - IDM_DESIRED_SPEED_MPS) < 0.6 and np.all(np.diff(vs) > -1e-9)
+
+
+def test_reset_dx_residual_makes_every_components_dx_the_longitudinal_prior():
+    """``--init-from`` a policy without the longitudinal prior into one with it zeroes the head's dx outputs
+    (``training.train.reset_dx_residual``): every component's mean dx is then the prior's dx, IDM on the
+    scene, while the lateral means keep what the source learned."""
+    from tests.test_export import TINY_POLICY
+    from training.lead import idm_prior_accel
+    from training.train import reset_dx_residual
+    torch.manual_seed(0)
+    cfg = prior_config(TINY_POLICY)
+    cfg = dataclasses.replace(cfg, idm_prior=True, encoder=dataclasses.replace(cfg.encoder, lead_features=True))
+    policy = Policy(cfg).eval()
+    segs = run_episode("synthetic_grid", 3, EpisodeConfig(num_agents=12, num_steps=160, egos_per_window=2))
+    b = collate([segment_example(s, load_map("synthetic_grid"), 20) for s in segs])
+    with torch.no_grad():
+        cache = policy.encode_static(b.static)
+        dyn = policy.encode_dynamic(cache, b.steps)
+        before = policy.teacher_forced(cache, dyn, b.expert).means
+        reset_dx_residual(policy)
+        after = policy.teacher_forced(cache, dyn, b.expert).means
+        pose, motion = b.expert.pose.unsqueeze(1), b.expert.motion.unsqueeze(1)
+        st = route_state(pose, *cache.route_points)
+        lead = policy.encoder.lead_state(cache, dyn, st, b.expert.size)
+        dx = (motion[..., 0] + DT_S ** 2 * idm_prior_accel(lead, motion[..., 0] / DT_S, b.expert.size[:, 0]))
+        want = (st.valid * dx.clamp(min=0.0) + (1 - st.valid) * motion[..., 0])[:, 0]
+    torch.testing.assert_close(after[..., 0], want[..., None].expand_as(after[..., 0]))
+    assert (before[..., 0] - after[..., 0]).abs().max() > 1e-4          # the source's head did move dx
+    torch.testing.assert_close(after[..., 1:], before[..., 1:])

@@ -374,3 +374,15 @@ def test_ema_policy_is_the_polyak_average_and_is_what_validation_keeps(dataset, 
     a, b = load_checkpoint(whole / "checkpoint.pt")["ema_policy"], load_checkpoint(half / "checkpoint.pt")["ema_policy"]
     for k, v in a.items():
         torch.testing.assert_close(b[k], v, rtol=1e-4, atol=1e-5, msg=k)
+
+
+def test_best_checkpoint_rule_breaks_success_ties_by_the_progress_ratio():
+    """best.pt: a higher validation success wins; at equal success the progress ratio nearer 100 % wins
+    (a strong prior leaves success flat at step 0 while training corrects its speed)."""
+    from training.train import better
+    best = {"success": 95.7, "metrics": {"val_success": 95.7, "val_progress_ratio": 152.0}}
+    assert better({"val_success": 95.8, "val_progress_ratio": 160.0}, best)
+    assert better({"val_success": 95.7, "val_progress_ratio": 96.0}, best)
+    assert not better({"val_success": 95.7, "val_progress_ratio": 155.0}, best)
+    assert not better({"val_success": 95.5, "val_progress_ratio": 100.0}, best)
+    assert not better({"val_success": 95.7, "val_progress_ratio": None}, best)

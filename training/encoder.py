@@ -53,7 +53,7 @@ from torch import nn
 from core.scene import DT_S, LIGHT_RED, LIGHT_YELLOW
 from training.inputs import StaticInputs, StepInputs
 from training.lead import INPUT_GAIN as LEAD_INPUT_GAIN
-from training.lead import LEAD_FEATURES, lead_features
+from training.lead import LEAD_FEATURES, LeadState, lead_features, lead_state
 from training.route_frame import ROUTE_FRAME_FEATURES, RouteState, features_of, route_state
 
 GROUPS = ("roadgraph", "route", "lights", "agents")
@@ -453,15 +453,14 @@ class SceneEncoder(nn.Module):
             context = (steps.agents.unsqueeze(1), steps.agents_mask.unsqueeze(1), red.unsqueeze(1))
         return DynamicCache(groups, steps.agents.shape[1], context)
 
-    def lead_features(self, cache: StaticCache, dynamic: DynamicCache, av: RouteState, motion: torch.Tensor,
-                      size: torch.Tensor) -> torch.Tensor:
-        """``training.lead.lead_features`` for the AV's route state (curvature geometry) and previous actions
-        (B, S, T, 3) at the steps of ``dynamic``."""
+    def lead_state(self, cache: StaticCache, dynamic: DynamicCache, av: RouteState, size: torch.Tensor
+                   ) -> LeadState:
+        """``training.lead.lead_state`` for the AV's route state (curvature geometry) at the steps of
+        ``dynamic``; size (B, 2)."""
         assert cache.route_points is not None and dynamic.context is not None
         agents, agents_mask, red = dynamic.context
         lights = torch.cat([cache.light_xy * self.cfg.pos_scale_m, cache.light_dirs[..., 0, :]], -1)
-        return lead_features(av, motion[..., 0] / DT_S, size[:, 0], cache.route_points, agents, agents_mask,
-                             lights, cache.lights_mask, red)
+        return lead_state(av, size[:, 0], cache.route_points, agents, agents_mask, lights, cache.lights_mask, red)
 
     # -- encoding ------------------------------------------------------------------------------------
     def ego_features(self, motion: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
@@ -476,10 +475,11 @@ class SceneEncoder(nn.Module):
         return torch.cat([kin, size], dim=-1)
 
     def forward(self, cache: StaticCache, dynamic: DynamicCache, pose: torch.Tensor, motion: torch.Tensor,
-                size: torch.Tensor, route: RouteState | None = None) -> torch.Tensor:
+                size: torch.Tensor, route: RouteState | None = None, lead: LeadState | None = None) -> torch.Tensor:
         """Latents (B, S, T, L*D) for AV poses (B, S, T, 3) (scene frame), motions (B, S, T, 3), size (B, 2).
         ``dynamic`` has T' = T steps or 1 (broadcast). ``route``: the route state at ``pose`` in the curvature
-        geometry when the caller has it (the lane prior's), else computed here."""
+        geometry when the caller has it (the lane prior's), else computed here; ``lead`` likewise (the
+        longitudinal prior's)."""
         cfg = self.cfg
         ego_f = self.ego_features(motion, size)
         if self.route_frame:
@@ -491,8 +491,8 @@ class SceneEncoder(nn.Module):
             ego_f = torch.cat([ego_f, features_of(own)], dim=-1)
             if self.lead:
                 assert route is not None
-                lead = self.lead_features(cache, dynamic, route, motion, size)
-                ego_f = torch.cat([ego_f, LEAD_INPUT_GAIN * lead], dim=-1)
+                lead = lead if lead is not None else self.lead_state(cache, dynamic, route, size)
+                ego_f = torch.cat([ego_f, LEAD_INPUT_GAIN * lead_features(lead, motion[..., 0] / DT_S)], dim=-1)
         ego = self.ego.content(ego_f)
         z = self.latents + self.ego_to_latent(ego).unsqueeze(-2)                   # (B, S, T, L, D)
         scaled = torch.cat([pose[..., :2] / cfg.pos_scale_m, pose[..., 2:]], dim=-1)

@@ -16,8 +16,12 @@ nearest car in front of the bumper."""
 
 from __future__ import annotations
 
+import math
+from typing import NamedTuple
+
 import torch
 
+from core.sim.driver import MAX_BRAKE_MPS2
 from training.route_frame import RouteState, route_state
 
 LEAD_FEATURES = 6
@@ -33,6 +37,11 @@ _FAR = 1e4
 # sooner than at gain 1, while the pretrained columns move as before (measured: at gain 1 and lr 1e-4 their
 # norms were 0.004-0.014 after 100 steps against 1.3 for the route-frame columns)
 INPUT_GAIN = 10.0
+# the longitudinal prior (``PolicyConfig.idm_prior``): IDM at the middle of the expert's parameter ranges
+# (``core.sim.driver.DriverParams.sample``); its desired speed is the mean speed factor times the towns'
+# 50 km/h limit (the CARLA files carry no other)
+IDM_ACCEL_MPS2, IDM_DECEL_MPS2, IDM_HEADWAY_S, IDM_MIN_GAP_M = 1.6, 2.0, 1.5, 2.75
+IDM_DESIRED_SPEED_MPS = 0.925 * 50 / 3.6
 
 
 def _on_route(xy: torch.Tensor, dirs: torch.Tensor, mask: torch.Tensor, pose: torch.Tensor) -> RouteState:
@@ -40,14 +49,25 @@ def _on_route(xy: torch.Tensor, dirs: torch.Tensor, mask: torch.Tensor, pose: to
     return route_state(pose, xy.unsqueeze(-3), dirs.unsqueeze(-3), mask.unsqueeze(-2))
 
 
-def lead_features(av: RouteState, av_speed: torch.Tensor, av_length: torch.Tensor,
-                  route: tuple[torch.Tensor, torch.Tensor, torch.Tensor], agents: torch.Tensor,
-                  agents_mask: torch.Tensor, lights: torch.Tensor, lights_mask: torch.Tensor,
-                  red: torch.Tensor) -> torch.Tensor:
-    """(B, S, T, 6): [has lead, tanh(gap / 20 m), lead speed / 10, (lead speed - AV speed) / 10, has red
-    light, tanh(gap to its stop line / 20 m)]; a missing lead or light reads (0, 1, 0, 0) and (0, 1).
+class LeadState(NamedTuple):
+    """What a car-following model reads, all (B, S, T): has a lead (bool), its bumper gap along the route (m;
+    ``_FAR`` without one), its speed along the route (m/s; 0 without), has a red or yellow stop line ahead
+    (bool) and the AV centre's distance to it along the route (m; ``_FAR`` without)."""
 
-    av: the AV's ``route_state`` (curvature geometry) (B, S, T); av_speed (B, S, T) m/s; av_length (B,);
+    has: torch.Tensor
+    gap: torch.Tensor
+    speed: torch.Tensor
+    has_red: torch.Tensor
+    line: torch.Tensor
+
+
+def lead_state(av: RouteState, av_length: torch.Tensor,
+               route: tuple[torch.Tensor, torch.Tensor, torch.Tensor], agents: torch.Tensor,
+               agents_mask: torch.Tensor, lights: torch.Tensor, lights_mask: torch.Tensor,
+               red: torch.Tensor) -> LeadState:
+    """The lead and the red light of the AV (B, S, T).
+
+    av: the AV's ``route_state`` (curvature geometry) (B, S, T); av_length (B,);
     route: the route points (xy, dirs, mask) (B, 1, 1, P, .); agents (B, 1, T, N, 7) [x, y, cos, sin, speed,
     length, width] and agents_mask (B, 1, T, N) at the same steps; lights (B, 1, 1, L, 4) [x, y, dx, dy] of
     the stop lines, lights_mask (B, 1, 1, L); red (B, 1, T, L): the light is red or yellow then.
@@ -66,9 +86,6 @@ def lead_features(av: RouteState, av_speed: torch.Tensor, av_length: torch.Tenso
     g, idx = torch.where(cand, gap, torch.full_like(gap, _FAR)).min(-1)                     # (B, S, T)
     has = cand.any(-1)
     lead_v = torch.gather((agents[..., 4] * on.cos_err).expand_as(gap), -1, idx[..., None])[..., 0]
-    hf = has.to(gap.dtype)
-    lead = [hf, torch.where(has, torch.tanh(g.clamp(min=0.0) / GAP_SCALE_M), torch.ones_like(g)),
-            hf * lead_v / SPEED_SCALE_MPS, hf * (lead_v - av_speed) / SPEED_SCALE_MPS]
 
     lh = torch.atan2(lights[..., 3], lights[..., 2])
     ls = _on_route(xy, dirs, mask, torch.cat([lights[..., :2], lh[..., None]], -1))          # (B, 1, 1, L)
@@ -76,7 +93,42 @@ def lead_features(av: RouteState, av_speed: torch.Tensor, av_length: torch.Tenso
     stop = (red & lights_mask & (ls.offset.abs() < STOP_LINE_CORRIDOR_M) & (ls.cos_err > ALIGNED_COS)
             & (ls.valid > 0) & (to_line > -1.0) & (to_line < RANGE_M))
     gl = torch.where(stop, to_line, torch.full_like(to_line, _FAR)).min(-1).values
-    has_red = stop.any(-1)
-    light = [has_red.to(gl.dtype), torch.where(has_red, torch.tanh(gl.clamp(min=0.0) / GAP_SCALE_M),
-                                               torch.ones_like(gl))]
-    return torch.stack([*lead, *light], -1)
+    return LeadState(has, g, lead_v * has.to(g.dtype), stop.any(-1), gl)
+
+
+def lead_features(lead: LeadState, av_speed: torch.Tensor) -> torch.Tensor:
+    """(B, S, T, 6): [has lead, tanh(gap / 20 m), lead speed / 10, (lead speed - AV speed) / 10, has red
+    light, tanh(gap to its stop line / 20 m)]; a missing lead or light reads (0, 1, 0, 0) and (0, 1).
+    av_speed (B, S, T) m/s."""
+    hf = lead.has.to(lead.gap.dtype)
+    return torch.stack([
+        hf, torch.where(lead.has, torch.tanh(lead.gap.clamp(min=0.0) / GAP_SCALE_M), torch.ones_like(lead.gap)),
+        lead.speed / SPEED_SCALE_MPS, hf * (lead.speed - av_speed) / SPEED_SCALE_MPS,
+        lead.has_red.to(lead.line.dtype),
+        torch.where(lead.has_red, torch.tanh(lead.line.clamp(min=0.0) / GAP_SCALE_M), torch.ones_like(lead.line))],
+        -1)
+
+
+def idm_accel(v: torch.Tensor, gap: torch.Tensor, dv: torch.Tensor) -> torch.Tensor:
+    """IDM (``core.sim.driver.idm_accel``) with the prior's parameters: speed v, bumper gap, approach rate dv."""
+    s_star = IDM_MIN_GAP_M + (v * IDM_HEADWAY_S + v * dv / (2.0 * math.sqrt(IDM_ACCEL_MPS2 * IDM_DECEL_MPS2))
+                              ).clamp(min=0.0)
+    free = 1.0 - (v / IDM_DESIRED_SPEED_MPS) ** 4
+    return IDM_ACCEL_MPS2 * (free - (s_star / gap.clamp(min=0.1)) ** 2)
+
+
+def idm_prior_accel(lead: LeadState, av_speed: torch.Tensor, av_length: torch.Tensor) -> torch.Tensor:
+    """The longitudinal prior's acceleration (B, S, T) m/s^2: IDM on the lead and on a red light's stop line
+    (a standing obstacle ``IDM_MIN_GAP_M`` past the line, as the expert places it), the more cautious of the
+    two, within [-MAX_BRAKE_MPS2, IDM_ACCEL_MPS2]. av_length (B,).
+
+    Why: the policy's own speed changes are half the expert's (teacher-forced slope of the predicted on the
+    expert's acceleration 0.56, R^2 0.50), so it brakes late for stopped cars (14 of its 32 collisions in
+    256 validation segments) and starts late from a stop (13 rear-ended); this prior, with the policy's
+    lateral actions and no learned speed change at all, took the same segments from 87.9 to 93.4 % success
+    and 31 to 17 collisions (README, "Longitudinal prior")."""
+    half = 0.5 * av_length.view(-1, *([1] * (av_speed.dim() - 1)))
+    line_gap = torch.where(lead.has_red, lead.line - half - 0.5 + IDM_MIN_GAP_M, torch.full_like(lead.line, _FAR))
+    a = torch.minimum(idm_accel(av_speed, lead.gap, av_speed - lead.speed),
+                      idm_accel(av_speed, line_gap, av_speed))
+    return a.clamp(-MAX_BRAKE_MPS2, IDM_ACCEL_MPS2)

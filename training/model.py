@@ -27,9 +27,11 @@ from dataclasses import dataclass, replace
 import torch
 from torch import nn
 
+from core.scene import DT_S
 from training.encoder import DynamicCache, EncoderConfig, SceneEncoder, StaticCache
 from training.gmm import ACTION_DIM, GaussianMixture, squash_log_scales
 from training.inputs import AVTrack, StaticInputs, StepInputs, delta_step
+from training.lead import idm_prior_accel
 from training.route_frame import lane_prior_action, route_state
 
 
@@ -51,6 +53,9 @@ class PolicyConfig:
     # ``training.route_frame.lane_prior_action`` with this gain (1/m) instead of from the previous action;
     # 0 = off (the models trained before it)
     lane_prior_gain: float = 0.0
+    # longitudinal prior (needs the lane prior and the lead features): the prior's dx follows IDM on the lead
+    # and the red light (``training.lead.idm_prior_accel``) instead of keeping the previous speed
+    idm_prior: bool = False
 
 
 @dataclass
@@ -87,6 +92,8 @@ class Policy(nn.Module):
         self.register_buffer("log_scale_max", torch.tensor(cfg.log_scale_max))
         if cfg.lane_prior_gain and not (cfg.residual_actions and self.encoder.route_frame):
             raise ValueError("the lane-keeping prior needs residual actions and route-frame features")
+        if cfg.idm_prior and not (cfg.lane_prior_gain and self.encoder.lead):
+            raise ValueError("the longitudinal prior needs the lane-keeping prior and the lead features")
 
     def l2_penalty(self, weight: float = 0.01) -> torch.Tensor:
         """L2 regularisation of the group dense layers (paper: weight 0.01), to add to the policy loss."""
@@ -109,8 +116,15 @@ class Policy(nn.Module):
             return self.encoder(cache, dynamic, pose, motion, size), motion
         assert cache.route_points is not None
         st = route_state(pose, *cache.route_points)
-        return (self.encoder(cache, dynamic, pose, motion, size, route=st),
-                lane_prior_action(motion, st, self.cfg.lane_prior_gain))
+        lead = self.encoder.lead_state(cache, dynamic, st, size) if self.encoder.lead else None
+        prior = lane_prior_action(motion, st, self.cfg.lane_prior_gain)
+        if self.cfg.idm_prior:
+            assert lead is not None
+            accel = idm_prior_accel(lead, motion[..., 0] / DT_S, size[:, 0])
+            dx = (motion[..., 0] + DT_S * DT_S * accel).clamp(min=0.0)
+            dx = st.valid * dx + (1.0 - st.valid) * motion[..., 0]
+            prior = torch.cat([dx[..., None], prior[..., 1:]], -1)
+        return self.encoder(cache, dynamic, pose, motion, size, route=st, lead=lead), prior
 
     def gmm(self, hidden: torch.Tensor, base: torch.Tensor) -> GaussianMixture:
         """GMM parameters from GRU outputs (..., hidden) and what the means are offsets from (..., 3) with

@@ -64,7 +64,7 @@ from core.scene import CURRENT_STEP, SEGMENT_STEPS
 from training.augment import Dart, Perturbation
 from training.closed_loop import LearnedPolicy
 from training.data import SegmentExamples, StepBatches, step_loader
-from training.gmm import draw_noise
+from training.gmm import ACTION_DIM, draw_noise
 from training.losses import LossWeights, bc_loss, mgail_bc_losses
 from training.model import Discriminator, DiscriminatorConfig, Policy, PolicyConfig, with_route
 
@@ -116,6 +116,8 @@ class TrainConfig:
     #                                      gain (1/m; PolicyConfig.lane_prior_gain; 0: off)
     lead_features: bool = False          # the gaps to the car ahead on the route and to a red light join the
     #                                      ego group (EncoderConfig.lead_features; route-frame policies)
+    idm_prior: bool = False              # the lane prior's dx follows IDM on the lead and the red light
+    #                                      (PolicyConfig.idm_prior; needs lane_prior and lead_features)
     compile: bool = False                # torch.compile the rollout step (~1.35x on CPU after ~90 s compiling)
     init_from: str | None = None         # a fresh run starts from this policy: a run dir (best.pt, else
     #                                      checkpoint.pt) or a checkpoint file
@@ -147,6 +149,8 @@ class TrainConfig:
                                                              and self.route)):
             raise PlannerError("lane_prior must be >= 0 and needs residual actions, route-frame features and a "
                                "route variant")
+        if self.idm_prior and not (self.lane_prior and self.lead_features):
+            raise PlannerError("idm_prior needs lane_prior and lead_features")
 
     @property
     def route(self) -> bool:
@@ -340,6 +344,29 @@ def load_widened(policy: Policy, state: dict[str, torch.Tensor]) -> None:
     policy.load_state_dict(state)
 
 
+def _progress_error(metrics: dict[str, Any]) -> float:
+    ratio = metrics.get("val_progress_ratio")
+    return abs(ratio - 100.0) if ratio is not None else math.inf
+
+
+def better(val: dict[str, Any], best: dict[str, Any]) -> bool:
+    """Closed-loop validation ``val`` beats the ``best`` record: higher success, or the same success with
+    a route progress ratio nearer 100 %."""
+    success = val["val_success"] or 0.0
+    return success > best["success"] or (success == best["success"]
+                                          and _progress_error(val) < _progress_error(best.get("metrics", {})))
+
+
+def reset_dx_residual(policy: Policy) -> None:
+    """Zero the head's dx mean outputs: a source trained against the speed-keeping base learned its speed
+    changes relative to it, which the longitudinal prior now makes; the widened start drives the prior's dx."""
+    k, width = policy.cfg.num_components, 1 + 2 * ACTION_DIM
+    rows = torch.arange(k) * width + 1                       # [logit, dx, dy, dheading, 3 log-scales] per component
+    with torch.no_grad():
+        policy.head.weight[rows] = 0.0
+        policy.head.bias[rows] = 0.0
+
+
 def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Run (or resume) one training run; returns the last metrics record."""
     out = Path(cfg.out)
@@ -374,7 +401,8 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
                    if main_proc else [])
 
     # ---- models and optimizers
-    base = PolicyConfig(residual_actions=cfg.residual_actions, lane_prior_gain=cfg.lane_prior)
+    base = PolicyConfig(residual_actions=cfg.residual_actions, lane_prior_gain=cfg.lane_prior,
+                        idm_prior=cfg.idm_prior)
     base = dataclasses.replace(base, encoder=dataclasses.replace(base.encoder, route_frame=cfg.route_frame,
                                                                  lead_features=cfg.lead_features))
     policy = Policy(with_route(base, cfg.route))
@@ -424,6 +452,8 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
         src_ckpt = src if src.is_file() else src / BEST_FILE if (src / BEST_FILE).exists() else src / CHECKPOINT_FILE
         init = load_checkpoint(src_ckpt)
         load_widened(policy, init["policy"])
+        if cfg.idm_prior and not (init.get("config") or {}).get("idm_prior"):
+            reset_dx_residual(policy)
         from core.fileio import sha256_file
 
         # enough to rebuild the start: the source run's step (its batches are a function of the step)
@@ -467,7 +497,9 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
                     f"{cfg.variant}: {Path(cfg.out).name} (batch {cfg.batch_size}, horizon {cfg.horizon})")
 
     def closed_loop_validation(step: int) -> dict[str, float]:
-        """Sampled closed-loop rollouts on the first val segments; writes best.pt when success improves."""
+        """Sampled closed-loop rollouts on the first val segments; writes best.pt when success improves (or
+        equals the best with a progress ratio nearer 100 %: a prior that already drives well leaves the
+        success flat while training corrects its speed, and step 0 must not win that tie)."""
         nonlocal best
         judged = ema_policy if ema_policy is not None else policy
         with torch.no_grad():
@@ -477,7 +509,7 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
         m = report["metrics"]
         val = {f"val_{k}": m[k]["mean"] for k in ("success", "offroad", "collision", "route_failure",
                                                    "progress_ratio")}
-        if best is None or (val["val_success"] or 0.0) > best["success"]:
+        if best is None or better(val, best):
             best = {"step": step, "success": val["val_success"] or 0.0, "metrics": val}
             save_checkpoint(out / BEST_FILE, {"step": step, "config": cfg.to_json(), "dataset_id": reader.dataset_id,
                                               "policy": judged.state_dict(), "validation": report,
