@@ -173,7 +173,7 @@ class _TimedRoutes:
 def timed_episode(map_id: str, seed: int, cfg, shards_dir: Path, unit_id: str) -> tuple[dict, list]:
     """``run_episode`` + ``write_shard``, step by step (same calls, same order), with a timer around each."""
     from core.data.episodes import _segment, router_for_map
-    from core.data.storage import shard_name_for_unit, write_shard
+    from core.data.store import shard_name_for_unit, write_shard
     from core.scene import SEGMENT_STEPS
     from core.sim.scenario import ScenarioConfig, spawn_scenario
 

@@ -62,7 +62,7 @@ def percentiles(x) -> dict:
 
 def snapshots(data: str, count: int, samples: int, horizon_s: float) -> list[dict]:
     from core.data import test_sets
-    from core.data.storage import DatasetReader
+    from core.data.reader import DatasetReader
     from service.snapshot import plan_request_from_segment
 
     reader = DatasetReader(data)

@@ -37,7 +37,7 @@ def main() -> int:
     args = p.parse_args()
 
     from core.data.episodes import episode_scenario
-    from core.data.storage import DatasetReader
+    from core.data.reader import DatasetReader
     from core.data.test_sets import select
     from core.evaluation import _map_context
     from core.metrics import evaluate_segment

@@ -23,7 +23,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from core.data.storage import DatasetReader  # noqa: E402
+from core.data.reader import DatasetReader  # noqa: E402
 from core.features import FeatureConfig  # noqa: E402
 from training.batch import collate  # noqa: E402
 from training.data import SegmentExamples  # noqa: E402

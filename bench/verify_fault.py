@@ -31,7 +31,7 @@ def main() -> int:
     args = p.parse_args()
 
     from core.data import test_sets
-    from core.data.storage import DatasetReader
+    from core.data.reader import DatasetReader
     from core.errors import PlannerError
     from core.maps import load_map
     from export.runtime import PolicyRuntime

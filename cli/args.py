@@ -32,3 +32,9 @@ def existing_file(text: str) -> Path:
     if not p.is_file():
         raise argparse.ArgumentTypeError(f"no such file: {text}")
     return p
+
+
+def dataset_root(text: str) -> Path | str:
+    """A dataset root: a local path, or an fsspec URL (``s3://bucket/ds``, ``memory://ds``) kept as text
+    (``Path`` would fold its ``//``)."""
+    return text if "://" in text else Path(text).expanduser()

@@ -24,6 +24,7 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 
+from cli.args import dataset_root
 from core.errors import PlannerError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,7 +32,8 @@ PLANNERS = ("learned", "rule", "hybrid")
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (planner gen-data)")
+    p.add_argument("--data", required=True, type=dataset_root, metavar="DIR",
+                   help="dataset root (planner gen-data): a path or an fsspec URL")
     p.add_argument("--test-set", default="unbiased", choices=("unbiased", "route_generalization", "interactive",
                                                              "unseen_town"), help="default unbiased")
     p.add_argument("--limit", type=int, default=500, metavar="N", help="segments (seeded draw; default 500)")
@@ -97,7 +99,7 @@ def _write(data: bytes, f) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from core.data.storage import DatasetReader
+    from core.data.reader import DatasetReader
     from core.data.test_sets import goal_route, select
     from core.evaluation import playback, report_from_rows, rule, score_segment
 

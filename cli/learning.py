@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from cli.args import existing_file, positive_int
+from cli.args import dataset_root, existing_file, positive_int
 from core.errors import PlannerError
 
 # Kept literal so `planner --help` needs no torch; tests/test_train.py checks them against training.train.
@@ -25,7 +25,8 @@ def configure_train(p: argparse.ArgumentParser) -> None:
                    help="losses: bc (BC only), mgail (adversarial only), mgail_bc (adversarial : BC = 2 : 1); "
                         "_route: with the route features; _traj: + the closed-loop trajectory term (not in the "
                         "paper)")
-    p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (planner gen-data)")
+    p.add_argument("--data", required=True, type=dataset_root, metavar="DIR",
+                   help="dataset root (planner gen-data): a path or an fsspec URL")
     p.add_argument("--out", required=True, type=Path, metavar="runs/NAME", help="run directory")
     p.add_argument("--steps", type=positive_int, default=d["steps"], metavar="N",
                    help=f"optimizer steps; every variant trains on steps x batch size segments (default {d['steps']})")
@@ -129,7 +130,8 @@ def run_export(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------------------------- diagnose
 def configure_diagnose(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", required=True, type=Path, metavar="runs/NAME", help="trained run directory")
-    p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (planner gen-data)")
+    p.add_argument("--data", required=True, type=dataset_root, metavar="DIR",
+                   help="dataset root (planner gen-data): a path or an fsspec URL")
     p.add_argument("--test-set", default="validation",
                    choices=("validation", "unbiased", "route_generalization", "interactive", "unseen_town"),
                    help="segments to diagnose on (default validation: the val split)")

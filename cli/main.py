@@ -23,10 +23,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cli import data as _data
 from cli import drive_report as _drive_report
 from cli import learning as _learning
 from cli import render_plan as _render_plan
 from cli import serve as cli_serve
+from cli.args import dataset_root as _dataset_root
 from cli.args import existing_file as _existing_file
 from cli.args import positive_float as _positive_float
 from cli.args import positive_int as _positive_int
@@ -313,7 +315,8 @@ def _run_render_map(args: argparse.Namespace) -> int:
 
 
 def _configure_render(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (planner gen-data)")
+    p.add_argument("--data", required=True, type=_dataset_root, metavar="DIR",
+                   help="dataset root (planner gen-data): a path or an fsspec URL")
     p.add_argument("--segment", required=True, metavar="ID",
                    help="segment id (e.g. carla_Town03-s1757385381-t0000-a02) or global index 0..N-1")
     p.add_argument("--out", required=True, type=Path, metavar="FILE.png", help="PNG file to write")
@@ -334,20 +337,20 @@ def _find_segment(reader, key: str) -> int:
     import numpy as np
 
     n = len(reader)
-    ids = (np.concatenate([np.asarray(reader.shard_arrays(k)["segment_id"]) for k in range(len(reader.shards))])
-           if n else np.zeros(0, "<U1"))
-    hits = np.flatnonzero(ids == key)
-    if len(hits):
-        return int(hits[0])
+    try:
+        return int(reader.index_of(key))
+    except KeyError:
+        pass
     if key.isdigit() and int(key) < n:
         return int(key)
+    ids = reader.segment_ids()
     examples = ", ".join(str(ids[i]) for i in np.unique(np.linspace(0, n - 1, min(n, 3)).astype(int))) if n else ""
     raise PlannerError(f"unknown segment {key!r} in {reader.root}: the dataset has {n} segments"
                        + (f" (ids such as {examples}; or a global index 0..{n - 1})" if n else ""))
 
 
 def _run_render(args: argparse.Namespace) -> int:
-    from core.data.storage import DatasetReader
+    from core.data.reader import DatasetReader
     from core.maps import load_map
     from core.render import render_segment, render_segment_gif
     from core.scene import CURRENT_STEP
@@ -374,7 +377,8 @@ def _run_render(args: argparse.Namespace) -> int:
 def _configure_gen_data(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, choices=("small", "full"),
                    help="small: a few episodes (tests, < 1 min); full: >= 30,000 training segments")
-    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="dataset root (resumes if present)")
+    p.add_argument("--out", required=True, type=_dataset_root, metavar="DIR",
+                   help="dataset root, a path or an fsspec URL such as s3://bucket/ds (resumes if present)")
     p.add_argument("--workers", type=_positive_int, default=os.cpu_count() or 1, metavar="N",
                    help="parallel episode workers (Ray; 1 runs inline)")
     p.add_argument("--ray-address", metavar="ADDR", help="an existing Ray cluster (default: start a local one)")
@@ -412,7 +416,8 @@ def _configure_eval(p: argparse.ArgumentParser) -> None:
                    help="'playback' (the logged expert), 'constant_velocity' (a sanity baseline), 'rule' (the "
                         "PDM-Closed-style rule planner, core.planning.rule), 'service' (the AV driven by POST "
                         "/plan of the service at --url) or a trained run directory (planner train --out)")
-    p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (planner gen-data)")
+    p.add_argument("--data", required=True, type=_dataset_root, metavar="DIR",
+                   help="dataset root (planner gen-data): a path or an fsspec URL")
     p.add_argument("--test-set", required=True,
                    choices=("unbiased", "route_generalization", "interactive", "unseen_town", "validation"),
                    help="the paper's test sets, unseen_town, or validation (val split: model selection only)")
@@ -473,7 +478,7 @@ def _served_policy(args: argparse.Namespace):
 def _run_eval(args: argparse.Namespace) -> int:
     import shlex
 
-    from core.data.storage import DatasetReader
+    from core.data.reader import DatasetReader
     from core.evaluation import TABLE_HEADER, evaluate, table_row, write_report
 
     batch_policy = None
@@ -573,7 +578,8 @@ def _configure_loadtest(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compare-model", metavar="NAME",
                    help="the second target's model by name: on --compare, or without it on the same service as "
                         "--url (two models of one service side by side)")
-    p.add_argument("--data", required=True, type=Path, metavar="DIR", help="dataset root (planner gen-data)")
+    p.add_argument("--data", required=True, type=_dataset_root, metavar="DIR",
+                   help="dataset root (planner gen-data): a path or an fsspec URL")
     p.add_argument("--test-set", default="unbiased",
                    choices=("unbiased", "route_generalization", "interactive", "unseen_town"),
                    help="where the snapshots come from (default unbiased)")
@@ -595,7 +601,7 @@ def _configure_loadtest(p: argparse.ArgumentParser) -> None:
 def _run_loadtest(args: argparse.Namespace) -> int:
     import shlex
 
-    from core.data.storage import DatasetReader
+    from core.data.reader import DatasetReader
     from service import loadtest as lt
 
     targets = [(args.url, args.model)]
@@ -651,6 +657,10 @@ COMMANDS: tuple[Command, ...] = (
             _render_plan.configure, _render_plan.run),
     Command(("gen-data",), "generate expert demonstration segments (resumable, parallel)",
             _configure_gen_data, _run_gen_data),
+    Command(("data", "convert"), "convert a format-1 dataset (.npy shards) to the Parquet store (resumable)",
+            _data.configure_convert, _data.run_convert),
+    Command(("data", "info"), "a dataset's id, counts per split and town, size; verifies every shard's checksums",
+            _data.configure_info, _data.run_info),
     Command(("eval",), "score a policy in closed loop on a test set with the paper's metrics",
             _configure_eval, _run_eval),
     Command(("drive-report",), "drive the AV on the same segments by log, raw policy, rule planner and served /plan "
@@ -670,7 +680,7 @@ COMMANDS: tuple[Command, ...] = (
     Command(("api-key",), "make an API key and its hashed PLANNER_API_KEYS entry",
             cli_serve.configure_api_key, cli_serve.run_api_key),
 )
-GROUP_HELP = {"maps": "fetch and inspect the HD maps"}
+GROUP_HELP = {"maps": "fetch and inspect the HD maps", "data": "inspect and migrate demonstration datasets"}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.data.storage import DatasetReader
+from core.data.reader import DatasetReader
 from core.data.test_sets import TestCase, goal_route, select
 from core.errors import PlannerError
 from core.maps import load_map

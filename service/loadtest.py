@@ -98,7 +98,7 @@ def load_snapshots(data: str | Path, test_set: str = "unbiased", limit: int = 50
     """Up to ``limit`` cases of ``test_set`` (seeded draw, ``core.data.test_sets.select``) on ``maps`` (all maps
     when None), as /plan bodies with per-snapshot seeds (the case's dataset index), so a rerun sends the same
     requests; ``planner`` sets ``options.planner`` (None: the service's default)."""
-    from core.data.storage import DatasetReader
+    from core.data.reader import DatasetReader
     from core.data.test_sets import select
     from service.snapshot import plan_request_from_segment
 

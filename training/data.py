@@ -11,13 +11,14 @@ train pool every epoch (every segment once per epoch, no replacement within one)
 
 from __future__ import annotations
 
+import os
 from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from core.data.storage import DatasetReader
+from core.data.reader import DatasetReader
 from core.features import FeatureConfig
 from core.maps import load_map
 from core.maps.types import RoadMap
@@ -44,13 +45,13 @@ def epoch_indices(seed: int, step: int, batch_size: int, pool: np.ndarray) -> np
 class SegmentExamples:
     """Global segment index -> ``SceneExample`` for one dataset, horizon and feature packing.
 
-    The reader opens lazily, so a DataLoader worker forked before first use maps the shards itself; maps
+    The reader opens lazily (and reopens its files after a fork), so DataLoader workers read their own files; maps
     are loaded once per process and id; up to ``cache_size`` examples stay in memory (LRU; one example of
     the default packing is ~60 kB, so 2048 cost ~120 MB per process)."""
 
     def __init__(self, root: str | Path, horizon: int, features: FeatureConfig | None = None,
                  cache_size: int = 2048, reader: DatasetReader | None = None):
-        self.root, self.horizon = Path(root), horizon
+        self.root, self.horizon = os.fspath(root), horizon
         self.features = features or FeatureConfig()
         self.cache_size = cache_size
         self._reader: DatasetReader | None = reader      # an open reader to share (opening maps every shard)

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from core.data.storage import DatasetReader
+from core.data.reader import DatasetReader
 from core.data.test_sets import select
 from core.evaluation import _map_context
 from core.metrics import evaluate_checks

@@ -55,7 +55,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from core.data.storage import DatasetReader, code_version
+from core.data.reader import DatasetReader
+from core.data.store import code_version
 from core.errors import PlannerError
 from core.evaluation import evaluate
 from core.features import FeatureConfig
@@ -392,7 +393,7 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
     resumed_ema: dict[str, torch.Tensor] | None = None
     grad_ema: dict[str, float] = {}             # EMA gradient norms of the BC and closed-loop terms
     run_info: dict[str, Any] = {
-        "config": cfg.to_json(), "dataset_id": reader.dataset_id, "dataset_root": str(Path(cfg.data).resolve()),
+        "config": cfg.to_json(), "dataset_id": reader.dataset_id, "dataset_root": cfg.data if "://" in cfg.data else str(Path(cfg.data).resolve()),
         "git_commit": git_commit(), "code_version": code_version(), "command": command, "world_size": world,
         "torch": torch.__version__, "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "features": dataclasses.asdict(features),

@@ -1,13 +1,14 @@
-"""The on-disk segment dataset: sharded, memory-mapped storage (``storage``) and its generator (``generate``)."""
+"""The segment dataset: Parquet shards + a manifest (``store``, ``builder``, ``reader``, the row ``schema``), the
+generator (``generate``) and the migration from the format-1 .npy store (``convert``, ``legacy``)."""
 
-from core.data.storage import (
+from core.data.builder import ManifestBuilder, completed_units, scan_shards
+from core.data.reader import DatasetReader, ray_dataset, segments_from_rows
+from core.data.store import (
     SPLITS,
     DatasetError,
-    DatasetReader,
-    ManifestBuilder,
     ShardInfo,
     VerifyReport,
-    completed_units,
+    code_version,
     load_manifest,
     shard_name_for_unit,
     verify,
@@ -21,8 +22,12 @@ __all__ = [
     "ManifestBuilder",
     "ShardInfo",
     "VerifyReport",
+    "code_version",
     "completed_units",
     "load_manifest",
+    "ray_dataset",
+    "scan_shards",
+    "segments_from_rows",
     "shard_name_for_unit",
     "verify",
     "write_shard",

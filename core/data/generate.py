@@ -4,7 +4,8 @@ A work unit is one episode (map, seed); its segments go to one shard named after
 interrupted run resumes by skipping units whose shard is complete (checksums verified). Splits are by run:
 80/10/10 train/val/test, stratified per town (``GenConfig.units``), and every Town10HD run goes to
 ``unseen_town`` (held out of train and val entirely). Units run in Ray workers (local by default, a cluster with
-``ray_address``: then the output dir must be on a filesystem all nodes share); with one worker they run
+``ray_address``: then the output must be where every node can write, an fsspec URL such as ``s3://bucket/ds``
+or a shared filesystem); each task writes its own shard, the driver only the manifest. With one worker they run
 inline.
 """
 
@@ -12,13 +13,14 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from core.data.episodes import EpisodeConfig, run_episode
-from core.data.storage import ManifestBuilder, shard_name_for_unit, write_shard
+from core.data.builder import ManifestBuilder
+from core.data.store import SHARDS_DIR, shard_name_for_unit, write_shard
 
 UNSEEN_TOWN = "carla_Town10HD"
 TRAIN_TOWNS = ("carla_Town01", "carla_Town02", "carla_Town03", "carla_Town04", "carla_Town06", "carla_Town07")
@@ -79,14 +81,15 @@ def generate_unit(out_dir: str, unit_id: str, map_id: str, seed: int, split: str
     num_agents = int(np.random.default_rng(seed).integers(density[0], density[1] + 1))
     cfg = EpisodeConfig(**{**episode, "num_agents": num_agents})
     segments = run_episode(map_id, seed, cfg)
-    info = write_shard(Path(out_dir) / "shards", segments, shard_name_for_unit(unit_id), split, unit_id=unit_id)
+    info = write_shard(f"{out_dir.rstrip('/')}/{SHARDS_DIR}", segments, shard_name_for_unit(unit_id), split,
+                       unit_id=unit_id)
     return {"unit": unit_id, "segments": len(segments), "split": split, "seconds": time.perf_counter() - t0,
             "shard": info.name}
 
 
-def generate(config: GenConfig, out: Path, workers: int = 2, ray_address: str | None = None,
+def generate(config: GenConfig, out: str | os.PathLike, workers: int = 2, ray_address: str | None = None,
              progress: Callable[[int, int, int], None] | None = None) -> dict:
-    """Generate (or resume) the dataset at ``out``; returns the manifest."""
+    """Generate (or resume) the dataset at ``out`` (a local path or an fsspec URL); returns the manifest."""
     units = config.units()
     with ManifestBuilder(out, config.to_dict(), config.seed) as builder:
         todo = [u for u in units if not builder.is_complete(u[0])]

@@ -15,7 +15,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from core.data.schema import from_table
+from core.data.schema import DECODE_COLUMNS, Block, from_table
 from core.data.store import (
     SPLITS,
     DatasetError,
@@ -54,7 +54,7 @@ class DatasetReader:
     def _reset(self) -> None:
         self._pid = os.getpid()
         self._files: OrderedDict[int, pq.ParquetFile] = OrderedDict()
-        self._groups: OrderedDict[tuple[int, int], pa.Table] = OrderedDict()
+        self._groups: OrderedDict[tuple[int, int], Block] = OrderedDict()
         self._group_starts: dict[int, np.ndarray] = {}
 
     def __getstate__(self) -> dict[str, Any]:
@@ -109,26 +109,26 @@ class DatasetReader:
             self._group_starts.pop(old, None)
         return pf
 
-    def _group(self, k: int, g: int) -> pa.Table:
+    def _group(self, k: int, g: int) -> Block:
         key = (k, g)
         if key in self._groups:
             self._groups.move_to_end(key)
             return self._groups[key]
         info = self.shards[k]
         try:
-            table = self._file(k).read_row_group(g)
+            block = Block(self._file(k).read_row_group(g, columns=DECODE_COLUMNS, use_threads=False))  # threads: slower
         except (OSError, pa.ArrowException) as e:
             raise DatasetError(f"cannot read row group {g}: {e}", shard=info.name, file=info.file) from e
-        self._groups[key] = table
+        self._groups[key] = block
         while len(self._groups) > MAX_ROW_GROUPS:
             self._groups.popitem(last=False)
-        return table
+        return block
 
     def shard_table(self, k: int, columns: Sequence[str] | None = None) -> pa.Table:
         """Shard ``k`` as one Arrow table (``columns``: a subset), for vectorised readers."""
         info = self.shards[k]
         try:
-            return self._file(k).read(columns=list(columns) if columns is not None else None)
+            return self._file(k).read(columns=list(columns) if columns is not None else None, use_threads=False)
         except (OSError, pa.ArrowException) as e:
             raise DatasetError(f"cannot read: {e}", shard=info.name, file=info.file) from e
 
@@ -139,11 +139,11 @@ class DatasetReader:
         self._file(k)
         starts = self._group_starts[k]
         g = int(np.searchsorted(starts, j, side="right")) - 1
-        return from_table(self._group(k, g).slice(j - int(starts[g]), 1))[0]
+        return self._group(k, g).segment(j - int(starts[g]))
 
     def shard_segments(self, k: int) -> list[Segment]:
         """Every segment of shard ``k``, in order (one read, one decode)."""
-        return from_table(self.shard_table(k))
+        return from_table(self.shard_table(k, DECODE_COLUMNS))
 
     def __iter__(self) -> Iterator[Segment]:
         for k in range(len(self.shards)):

@@ -37,7 +37,6 @@ read the columns as they are (see the README's *Dataset* section).
 
 from __future__ import annotations
 
-import copy
 import json
 from collections.abc import Sequence
 
@@ -67,7 +66,8 @@ SCHEMA = pa.schema([
     ("route_polylines", pa.list_(pa.list_(pa.list_(pa.float32(), 2)))),
     ("meta", pa.string()),
 ])
-FLOAT_COLUMNS = (*STATE_FIELDS, "route_polylines")   # byte-stream-split encoding: floats compress ~2x better
+# what ``Block`` decodes (the counts and the split are for readers outside; a Segment does not carry them)
+DECODE_COLUMNS = tuple(f.name for f in SCHEMA if f.name not in ("split", "num_agents", "num_lights", "num_routes"))
 
 
 def _offsets(lengths: Sequence[int]) -> np.ndarray:
@@ -145,40 +145,49 @@ class _Column:
         return np.array(out.reshape(-1, self.width) if self.width > 1 else out)
 
 
-def from_table(table: pa.Table) -> list[Segment]:
-    """Rows of a ``SCHEMA`` table (any subset of rows, in order) -> ``Segment`` objects."""
-    n = table.num_rows
-    if n == 0:
-        return []
-    col = {name: _Column(table.column(name), np.float32, T) for name in STATE_FIELDS}
-    valid = _Column(table.column("valid"), np.bool_, T)
-    light_states = _Column(table.column("light_states"), np.int8, T)
-    flat = {name: _Column(table.column(name), dt) for name, dt in
-            (("agent_ids", np.int64), ("agent_type", np.int8), ("fully_observed", np.bool_), ("light_ids", np.int64))}
-    lanes = _Column(table.column("route_lane_ids"), np.int64, depth=2)
-    polys = _Column(table.column("route_polylines"), np.float32, 2, depth=2)
-    scalars = {name: table.column(name).to_pylist() for name in
-               ("segment_id", "map_id", "run_id", "seed", "start_step", "ego_index", "meta")}
-    out = []
-    for i in range(n):
+class Block:
+    """A table of the format's rows decoded once into flat numpy columns; ``segment(i)`` is then only slicing
+    (a reader caches blocks per row group, so the neighbours of a segment just read cost microseconds)."""
+
+    def __init__(self, table: pa.Table):
+        self.num_rows = table.num_rows
+        self._states = {name: _Column(table.column(name), np.float32, T) for name in STATE_FIELDS}
+        self._valid = _Column(table.column("valid"), np.bool_, T)
+        self._light_states = _Column(table.column("light_states"), np.int8, T)
+        self._flat = {name: _Column(table.column(name), dt) for name, dt in
+                      (("agent_ids", np.int64), ("agent_type", np.int8), ("fully_observed", np.bool_),
+                       ("light_ids", np.int64))}
+        self._lanes = _Column(table.column("route_lane_ids"), np.int64, depth=2)
+        self._polys = _Column(table.column("route_polylines"), np.float32, 2, depth=2)
+        self._scalars = {name: table.column(name).to_pylist() for name in
+                         ("segment_id", "map_id", "run_id", "seed", "start_step", "ego_index", "meta")}
+
+    def segment(self, i: int) -> Segment:
+        lanes, polys, sc = self._lanes, self._polys, self._scalars
+        assert lanes.inner_offsets is not None and polys.inner_offsets is not None
         routes = []
         for r in range(int(lanes.offsets[i]), int(lanes.offsets[i + 1])):
-            assert lanes.inner_offsets is not None and polys.inner_offsets is not None
             lk0, lk1 = lanes.inner_offsets[r], lanes.inner_offsets[r + 1]
             p0, p1 = polys.inner_offsets[r], polys.inner_offsets[r + 1]
             routes.append(RouteRef(lane_ids=np.array(lanes.values[lk0:lk1]),
                                    polyline=np.array(polys.values[2 * p0:2 * p1].reshape(-1, 2))))
-        agents = AgentTrajectories(**{name: c.rows(i) for name, c in col.items()}, valid=valid.rows(i))
-        out.append(Segment(
-            segment_id=scalars["segment_id"][i], map_id=scalars["map_id"][i], run_id=scalars["run_id"][i],
-            seed=int(scalars["seed"][i]), start_step=int(scalars["start_step"][i]), agents=agents,
-            agent_ids=flat["agent_ids"].rows(i), agent_type=flat["agent_type"].rows(i),
-            fully_observed=flat["fully_observed"].rows(i), ego_index=int(scalars["ego_index"][i]),
-            light_ids=flat["light_ids"].rows(i), light_states=light_states.rows(i).reshape(-1, T),
-            logged_route=routes[0], alternative_routes=tuple(routes[1:]),
-            meta=copy.deepcopy(json.loads(scalars["meta"][i])),
-        ))
-    return out
+        agents = AgentTrajectories(**{name: c.rows(i) for name, c in self._states.items()}, valid=self._valid.rows(i))
+        return Segment(
+            segment_id=sc["segment_id"][i], map_id=sc["map_id"][i], run_id=sc["run_id"][i], seed=int(sc["seed"][i]),
+            start_step=int(sc["start_step"][i]), agents=agents, agent_ids=self._flat["agent_ids"].rows(i),
+            agent_type=self._flat["agent_type"].rows(i), fully_observed=self._flat["fully_observed"].rows(i),
+            ego_index=int(sc["ego_index"][i]), light_ids=self._flat["light_ids"].rows(i),
+            light_states=self._light_states.rows(i).reshape(-1, T), logged_route=routes[0],
+            alternative_routes=tuple(routes[1:]), meta=json.loads(sc["meta"][i]),
+        )
+
+
+def from_table(table: pa.Table) -> list[Segment]:
+    """Rows of a ``SCHEMA`` table (any subset of rows, in order) -> ``Segment`` objects."""
+    if table.num_rows == 0:
+        return []
+    block = Block(table)
+    return [block.segment(i) for i in range(table.num_rows)]
 
 
 def check_table(table: pa.Table) -> str | None:

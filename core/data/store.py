@@ -49,8 +49,8 @@ log = logging.getLogger(__name__)
 FORMAT_NAME = "mgail-segments"
 FORMAT_VERSION = 2                     # 1: memory-mapped .npy shards (read only by core.data.legacy, for convert)
 SPLITS = ("train", "val", "test", "unseen_town")
-ROW_GROUP_SEGMENTS = 8                 # random access reads (decompresses) one row group: ~0.3 MB
-ZSTD_LEVEL = 6                         # bench/dataset.py: level 6 vs 3 is ~5 % smaller at the same read speed
+ROW_GROUP_SEGMENTS = 8                 # random access decodes one row group; bench/dataset.py --variants
+ZSTD_LEVEL = 3                         # zstd's default; levels 1-9 are within 5 % in size (bench/dataset.py)
 FOOTER_KEY = b"mgail.shard"
 
 MANIFEST_FILE = "manifest.json"
@@ -349,7 +349,7 @@ def open_parquet(fs: fsspec.AbstractFileSystem, path: str, *, shard: str) -> pq.
     """A Parquet file with page-checksum verification on; a local file is memory-mapped."""
     try:
         source = pa.memory_map(path) if is_local(fs) else fs.open(path, "rb")
-        return pq.ParquetFile(source, page_checksum_verification=True)
+        return pq.ParquetFile(source, page_checksum_verification=True, pre_buffer=not is_local(fs))
     except FileNotFoundError:
         raise DatasetError("file is missing", shard=shard, file=f"{SHARDS_DIR}/{shard}{SHARD_SUFFIX}") from None
     except (OSError, pa.ArrowException) as e:

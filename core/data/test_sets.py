@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.data.storage import DatasetReader
+from core.data.reader import DatasetReader
 from core.errors import PlannerError
 from core.scene import RouteRef, Segment
 

@@ -1,0 +1,256 @@
+"""Benchmark the dataset store: the format-1 .npy store (before issue 15) vs the Parquet store, same segments.
+
+    nice -n 10 python bench/dataset.py --source /work/main/data/full --shards 12 --out bench/results/dataset.json
+
+The source is a format-1 root (finalized or still being generated: only complete shard directories are read);
+``--shards`` of them, evenly spread over the sorted shard names (so over the towns), are the corpus. The old
+store is today's ``core/data/storage.py`` at ``--old-rev`` (git show; it is deleted from the tree), loaded as a
+module, so both stores run in this one process on the same segments in memory:
+
+* bytes per 10k segments: each store's bytes on disk for the corpus, scaled;
+* write segments/s: ``write_shard`` of every corpus shard into a fresh temporary root (+ finalize), wall time;
+* training read segments/s: the batches ``planner train`` builds (``training.data.SegmentExamples.batch`` over
+  ``epoch_indices`` of the train pool: read, feature packing, collate; caches off), and the raw reads alone;
+* random access by segment id: ``reader[index_of[id]]`` for ``--random`` ids drawn uniformly, p50 / p90 ms.
+Both roots are read right after writing (page cache warm for both). ``--variants`` also writes the Parquet store
+with other zstd levels / row-group sizes (size and random-access p50 only).
+Writes the JSON to ``--out`` and the markdown next to it; prints the markdown. Ratios are new / old.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import types
+from pathlib import Path
+
+import _machine  # bench/_machine.py
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+OLD_REV = "da45839"          # the last commit with core/data/storage.py (format 1)
+
+
+def old_storage(rev: str) -> types.ModuleType:
+    src = subprocess.run(["git", "show", f"{rev}:core/data/storage.py"], cwd=REPO, capture_output=True, text=True,
+                         check=True).stdout
+    mod = types.ModuleType("old_storage")
+    mod.__file__ = str(REPO / "core" / "data" / "storage.py")     # its code_version() looks for the checkout
+    sys.modules["old_storage"] = mod
+    exec(compile(src, f"{rev}:core/data/storage.py", "exec"), mod.__dict__)
+    return mod
+
+
+def corpus(source: Path, shards: int) -> list[tuple[str, str | None, list, list[str]]]:
+    """(shard name, unit id, segments, splits) of ``shards`` complete format-1 shards of ``source``."""
+    from core.data.legacy import LegacyDataset, LegacyShard
+
+    names = sorted(p.name for p in (source / "shards").iterdir() if (p / "shard.json").is_file())
+    picks = [names[int(i)] for i in np.unique(np.linspace(0, len(names) - 1, min(shards, len(names))).astype(int))]
+    reader = LegacyDataset.__new__(LegacyDataset)                  # no manifest while a generator still runs
+    reader.root = source
+    out = []
+    for name in picks:
+        rec = json.loads((source / "shards" / name / "shard.json").read_text())
+        reader.shards = [LegacyShard(name, rec["unit_id"], rec["num_segments"], rec["files"])]
+        segments, splits = reader.shard_segments(0, check_sha256=True)
+        out.append((name, rec["unit_id"], segments, splits))
+    return out
+
+
+def write_old(storage, root: Path, shards) -> float:
+    t0 = time.perf_counter()
+    with storage.ManifestBuilder(root, {"bench": "dataset"}, 0, "bench") as b:
+        for name, unit, segs, splits in shards:
+            storage.write_shard(b.shards_dir, segs, name, splits, unit_id=unit)
+        b.finalize()
+    return time.perf_counter() - t0
+
+
+def write_new(root: Path, shards) -> float:
+    from core.data.builder import ManifestBuilder
+
+    t0 = time.perf_counter()
+    with ManifestBuilder(root, {"bench": "dataset"}, 0, "bench") as b:
+        for name, unit, segs, splits in shards:
+            b.add_shard(unit, segs, splits, name=name)
+        b.finalize()
+    return time.perf_counter() - t0
+
+
+def random_access_ms(readers: dict, ids: list[str]) -> dict:
+    """``reader[index of id]`` for every id, the stores alternating read by read (same load on both)."""
+    index = {name: {str(sid): i for i, sid in enumerate(_all_ids(r))} for name, r in readers.items()}
+    times: dict[str, list[float]] = {name: [] for name in readers}
+    for sid in ids:
+        for name, reader in readers.items():
+            t0 = time.perf_counter()
+            seg = reader[index[name][sid]]
+            times[name].append(time.perf_counter() - t0)
+            assert seg.segment_id == sid
+    out = {}
+    for name, t in times.items():
+        ms = 1e3 * np.array(t)
+        out[name] = {"n": len(ids), "p50_ms": float(np.median(ms)), "p90_ms": float(np.percentile(ms, 90)),
+                     "mean_ms": float(ms.mean())}
+    return out
+
+
+def _all_ids(reader) -> list:
+    if hasattr(reader, "segment_ids"):
+        return list(reader.segment_ids())
+    return [s for k in range(len(reader.shards)) for s in np.asarray(reader.shard_arrays(k)["segment_id"])]
+
+
+def training_reads(readers: dict, batches: int, batch_size: int, horizon: int) -> dict:
+    """The batches ``planner train`` builds, batch by batch alternating between the stores (same indices for
+    both: the format-1 and Parquet roots hold the same shards in the same order); wall and process CPU time."""
+    from core.maps import load_map
+    from training.data import SegmentExamples, epoch_indices
+
+    first = next(iter(readers.values()))
+    pool = first.split_indices("train")
+    if len(pool) == 0:
+        pool = np.arange(len(first))
+    examples = {name: SegmentExamples("unused", horizon, cache_size=0, reader=r) for name, r in readers.items()}
+    first_of_town: dict[str, int] = {}
+    for i in pool:
+        first_of_town.setdefault(str(first[int(i)].map_id), int(i))
+    for town in sorted(first_of_town):                                 # maps and their indexes built untimed
+        load_map(town)
+    for ex in examples.values():
+        ex.batch(np.array(sorted(first_of_town.values())))
+    clocks = {name: {"batch_wall": 0.0, "batch_cpu": 0.0, "raw_wall": 0.0, "raw_cpu": 0.0} for name in readers}
+    for step in range(batches):
+        idx = epoch_indices(1, step, batch_size, pool)
+        for name, ex in examples.items():
+            w, c = time.perf_counter(), time.process_time()
+            ex.batch(idx)
+            clocks[name]["batch_wall"] += time.perf_counter() - w
+            clocks[name]["batch_cpu"] += time.process_time() - c
+        idx = epoch_indices(2, step, batch_size, pool)
+        for name, reader in readers.items():
+            w, c = time.perf_counter(), time.process_time()
+            for i in idx:
+                reader[int(i)]
+            clocks[name]["raw_wall"] += time.perf_counter() - w
+            clocks[name]["raw_cpu"] += time.process_time() - c
+    n = batches * batch_size
+    return {name: {"segments": n, **{f"{k.replace('_wall', '').replace('_cpu', '')}_segments_per_"
+                                     f"{'cpu_s' if k.endswith('cpu') else 's'}": n / v for k, v in c.items()}}
+            for name, c in clocks.items()}
+
+
+def variants(shards, ids: list[str]) -> list[dict]:
+    import core.data.store as store
+    from core.data.reader import DatasetReader
+
+    rows = []
+    saved = (store.ZSTD_LEVEL, store.ROW_GROUP_SEGMENTS)
+    try:
+        for level, group in ((1, 8), (3, 8), (6, 8), (9, 8), (6, 1), (6, 2), (6, 4), (6, 16), (6, 32)):
+            store.ZSTD_LEVEL, store.ROW_GROUP_SEGMENTS = level, group
+            with tempfile.TemporaryDirectory(dir=REPO / "data") as tmp:
+                seconds = write_new(Path(tmp) / "v", shards)
+                reader = DatasetReader(Path(tmp) / "v")
+                rows.append({"zstd_level": level, "row_group_segments": group,
+                             "bytes": int(reader.manifest["bytes_on_disk"]), "write_s": seconds,
+                             "random_access": random_access_ms({"v": reader}, ids)["v"]})
+    finally:
+        store.ZSTD_LEVEL, store.ROW_GROUP_SEGMENTS = saved
+    return rows
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--source", type=Path, required=True, help="a format-1 dataset root")
+    p.add_argument("--shards", type=int, default=12)
+    p.add_argument("--old-rev", default=OLD_REV)
+    p.add_argument("--random", type=int, default=300, help="random-access reads per store")
+    p.add_argument("--batches", type=int, default=6)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--horizon", type=int, default=30)
+    p.add_argument("--variants", action="store_true")
+    p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "dataset.json")
+    args = p.parse_args()
+
+    from core.data.reader import DatasetReader
+
+    storage = old_storage(args.old_rev)
+    shards = corpus(args.source, args.shards)
+    n = sum(len(s[2]) for s in shards)
+    rng = np.random.default_rng(0)
+    all_ids = [seg.segment_id for s in shards for seg in s[2]]
+    ids = [all_ids[i] for i in rng.integers(0, n, size=args.random)]
+    (REPO / "data").mkdir(exist_ok=True)
+    result: dict = {"command": "python bench/" + " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+                    "machine": _machine.machine_info("pyarrow", "fsspec", "torch"), "old_rev": args.old_rev,
+                    "corpus": {"source": str(args.source), "shards": [s[0] for s in shards], "segments": n,
+                               "mean_agents": float(np.mean([seg.agents.num_agents for s in shards for seg in s[2]]))}}
+    with tempfile.TemporaryDirectory(dir=REPO / "data") as tmp:
+        roots = {"old": Path(tmp) / "old", "new": Path(tmp) / "new"}
+        write_s = {"old": write_old(storage, roots["old"], shards), "new": write_new(roots["new"], shards)}
+        readers = {"old": storage.DatasetReader(roots["old"]), "new": DatasetReader(roots["new"])}
+        for i in rng.integers(0, n, size=20):                       # same segments from both
+            a, b = readers["old"][int(i)], readers["new"][int(i)]
+            assert a.segment_id == b.segment_id and np.array_equal(a.agents.x, b.agents.x, equal_nan=True)
+        access = random_access_ms(readers, ids)
+        training = training_reads(readers, args.batches, args.batch_size, args.horizon)
+        for name, reader in readers.items():
+            size = int(reader.manifest["bytes_on_disk"])
+            result[name] = {"bytes": size, "bytes_per_10k_segments": size * 1e4 / n,
+                            "write_segments_per_s": n / write_s[name], "write_s": write_s[name],
+                            "random_access": access[name], "training": training[name]}
+        shutil.rmtree(roots["old"])
+    o, w = result["old"], result["new"]
+    result["ratios_new_over_old"] = {
+        "bytes": w["bytes"] / o["bytes"], "write_segments_per_s": w["write_segments_per_s"] / o["write_segments_per_s"],
+        **{f"training_{k}": w["training"][k] / o["training"][k] for k in o["training"] if k != "segments"},
+        "random_access_p50": w["random_access"]["p50_ms"] / o["random_access"]["p50_ms"],
+    }
+    if args.variants:
+        result["variants"] = variants(shards, ids[:100])
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    md = markdown(result)
+    args.out.with_suffix(".md").write_text(md)
+    print(md)
+
+
+def markdown(r: dict) -> str:
+    o, w, q = r["old"], r["new"], r["ratios_new_over_old"]
+    lines = [f"# Dataset store: format 1 (.npy, {r['old_rev']}) vs Parquet", "", f"`{r['command']}`", "",
+             f"Corpus: {r['corpus']['segments']} segments ({len(r['corpus']['shards'])} shards of "
+             f"{r['corpus']['source']}, {r['corpus']['mean_agents']:.1f} agents on average); machine load at start "
+             f"{r['machine']['loadavg_at_start']}.", "",
+             "| | old (.npy) | new (Parquet) | new / old |", "|---|---|---|---|",
+             f"| bytes per 10k segments | {o['bytes_per_10k_segments'] / 1e9:.3f} GB | "
+             f"{w['bytes_per_10k_segments'] / 1e9:.3f} GB | {q['bytes']:.3f} |",
+             f"| write segments/s | {o['write_segments_per_s']:.0f} | {w['write_segments_per_s']:.0f} | "
+             f"{q['write_segments_per_s']:.2f} |",
+             *(f"| {label} | {o['training'][k]:.1f} | {w['training'][k]:.1f} | {q['training_' + k]:.2f} |"
+               for k, label in (("batch_segments_per_s", "training batches, segments/s (read + pack + collate)"),
+                                ("batch_segments_per_cpu_s", "training batches, segments per CPU s"),
+                                ("raw_segments_per_s", "raw random reads, segments/s"),
+                                ("raw_segments_per_cpu_s", "raw random reads, segments per CPU s"))),
+             f"| random access by id, p50 ms (p90) | {o['random_access']['p50_ms']:.2f} "
+             f"({o['random_access']['p90_ms']:.2f}) | {w['random_access']['p50_ms']:.2f} "
+             f"({w['random_access']['p90_ms']:.2f}) | {q['random_access_p50']:.2f} |"]
+    if "variants" in r:
+        lines += ["", "Parquet variants (same corpus):", "", "| zstd level | segments per row group | bytes / old | "
+                  "write s | random access p50 ms |", "|---|---|---|---|---|"]
+        lines += [f"| {v['zstd_level']} | {v['row_group_segments']} | {v['bytes'] / o['bytes']:.3f} | "
+                  f"{v['write_s']:.2f} | {v['random_access']['p50_ms']:.2f} |" for v in r["variants"]]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main()
