@@ -56,12 +56,14 @@ def test_interrupted_generation_resumes_without_duplicates(tmp_path):
 def test_corrupt_shard_is_detected_and_named(tmp_path):
     generate(TINY, tmp_path, workers=1)
     shard = sorted((tmp_path / "shards").iterdir())[1]
-    target = shard / "agent_state.npy"
-    raw = bytearray(target.read_bytes())
-    raw[-5] ^= 0xFF
-    target.write_bytes(bytes(raw))
-    with pytest.raises(DatasetError, match=shard.name):
+    raw = bytearray(shard.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    shard.write_bytes(bytes(raw))
+    with pytest.raises(DatasetError, match=shard.stem):
         verify(tmp_path, deep=True)
+    assert generate(TINY, tmp_path, workers=1)["num_segments"] > 0      # a rerun moves it aside and redoes it
+    assert len(list((tmp_path / "corrupt").iterdir())) == 1
+    verify(tmp_path, deep=True)
 
 
 def test_test_sets_follow_their_definitions(tmp_path):
@@ -119,13 +121,42 @@ def test_eval_in_parallel_pools_the_same_numbers(tmp_path):
     assert one["metrics"] == two["metrics"] and one["n_segments"] == two["n_segments"] > 0
 
 
-def test_reader_keeps_only_a_few_shards_mapped(tmp_path, monkeypatch):
-    import core.data.storage as storage
+def test_reader_keeps_only_a_few_shards_open(tmp_path, monkeypatch):
+    import core.data.reader as reader_module
 
-    monkeypatch.setattr(storage, "MAX_OPEN_SHARDS", 2)
+    monkeypatch.setattr(reader_module, "MAX_OPEN_SHARDS", 2)
     generate(TINY, tmp_path, workers=1)
     reader = DatasetReader(tmp_path)
-    assert len(reader.shards) == 4 and len(reader._open) <= 2
+    assert len(reader.shards) == 4 and len(reader._files) == 0
     ids = [reader[i].segment_id for i in range(len(reader))]          # touches every shard
-    assert len(set(ids)) == len(reader) and len(reader._open) <= 2
+    assert len(set(ids)) == len(reader) and len(reader._files) <= 2
     assert len(reader.splits()) == len(reader)
+
+
+def test_generate_train_and_eval_on_a_memory_filesystem(tmp_path):
+    """An fsspec ``memory://`` root end to end: generate, resume, verify, the training batches, an evaluation."""
+    import fsspec
+    import torch
+
+    from core.evaluation import evaluate
+    from training.data import SegmentExamples, StepBatches
+
+    fs = fsspec.filesystem("memory")
+    if fs.exists("/datagen"):
+        fs.rm("/datagen", recursive=True)
+    cfg = dataclasses.replace(TINY, runs_per_town={"synthetic_grid": 10})
+    manifest = generate(cfg, "memory://datagen/ds", workers=1)
+    local = generate(cfg, tmp_path / "local", workers=1)
+    assert manifest["dataset_id"] == local["dataset_id"] and manifest["shards"] == local["shards"]  # same bytes
+    assert generate(cfg, "memory://datagen/ds", workers=1)["shards"] == manifest["shards"]          # resumed
+    verify("memory://datagen/ds", deep=True)
+    reader = DatasetReader("memory://datagen/ds")
+    pool = reader.split_indices("train")
+    batch = StepBatches(SegmentExamples("memory://datagen/ds", horizon=10), pool, 4, seed=0, steps=2)[1]
+    want = StepBatches(SegmentExamples(tmp_path / "local", horizon=10), pool, 4, seed=0, steps=2)[1]
+    assert batch.segment_ids == want.segment_ids and torch.equal(batch.expert.pose, want.expert.pose)
+    assert torch.equal(batch.expert_actions, want.expert_actions)
+    report = evaluate(reader, "playback", "unbiased", workers=1)
+    assert report["n_segments"] == len(reader.split_indices("test")) > 0
+    assert report["dataset"] == {"root": "memory://datagen/ds", "dataset_id": manifest["dataset_id"]}
+    fs.rm("/datagen", recursive=True)

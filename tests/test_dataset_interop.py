@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from core.data.builder import ManifestBuilder
-from core.data.reader import DatasetReader, ray_dataset, segments_from_rows
+from core.data.reader import ray_dataset, segments_from_rows
 from core.scene import Segment
 
-from .test_storage_pq import assert_same_segment, make_segment
+from .test_storage import assert_same_segment, make_segment
 
 # Reads a dataset root with json + pyarrow + pandas + numpy only, and prints a digest of every segment's arrays.
 OUTSIDE = textwrap.dedent("""

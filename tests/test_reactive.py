@@ -7,7 +7,7 @@ import pytest
 
 from core.data.episodes import episode_scenario
 from core.data.generate import generate
-from core.data.storage import DatasetReader
+from core.data.reader import DatasetReader
 from core.data.test_sets import interactive_agents
 from core.errors import PlannerError
 from core.evaluation import evaluate

@@ -153,7 +153,7 @@ def test_unknown_planner_is_a_422_naming_the_choices(client, body):
 
 # ---------------------------------------------------------------------------------------------- served drive
 def test_http_drive_equals_the_in_process_pipeline(server, dataset):
-    from core.data.storage import DatasetReader
+    from core.data.reader import DatasetReader
     from core.data.test_sets import goal_route, select
     from core.maps import load_map
     from export.runtime import PolicyRuntime

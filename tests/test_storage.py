@@ -1,4 +1,4 @@
-"""The segment dataset on disk: exact round trips, memory maps, corruption detection, resume, split counts."""
+"""The Parquet segment store: exact round trips, corruption named, resume, split counts, fsspec, outside readers."""
 
 from __future__ import annotations
 
@@ -8,15 +8,15 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
-from core.data import storage
-from core.data.storage import (
+from core.data import store
+from core.data.builder import ManifestBuilder, completed_units
+from core.data.reader import DatasetReader
+from core.data.store import (
     SPLITS,
     DatasetError,
-    DatasetReader,
-    ManifestBuilder,
-    completed_units,
     load_manifest,
     manifest_checksum,
     shard_name_for_unit,
@@ -149,6 +149,11 @@ def all_segments(units: dict[str, list[Segment]]) -> dict[str, Segment]:
 # ---------------------------------------------------------------------------------------------------- round trip
 
 
+
+def shard_file(root: Path, unit: str) -> Path:
+    return root / "shards" / f"{shard_name_for_unit(unit)}.parquet"
+
+
 def test_round_trip_is_exact(dataset, corpus):
     units, _ = corpus
     want = all_segments(units)
@@ -161,61 +166,64 @@ def test_round_trip_is_exact(dataset, corpus):
         assert_same_segment(seg, want[seg.segment_id])
         seg.validate()
     assert sorted(got_ids) == sorted(want)
+    assert [s.segment_id for s in reader] == got_ids                     # whole-shard reads, same order
     assert reader[-1].segment_id == got_ids[-1]
+    assert reader.index_of(got_ids[5]) == 5 and list(reader.segment_ids()) == got_ids
     with pytest.raises(IndexError):
         reader[len(reader)]
     # varied shapes really were exercised
-    lens = {len(s.alternative_routes) for s in want.values()}
-    assert lens == {0, 1, 2, 3}
+    assert {len(s.alternative_routes) for s in want.values()} == {0, 1, 2, 3}
     assert {len(s.light_ids) for s in want.values()} >= {0, 9}
 
 
-def test_reader_maps_instead_of_loading(dataset):
+def test_a_segment_owns_its_arrays(dataset):
     reader = DatasetReader(dataset)
-    for k in range(len(reader.shards)):
-        arrays = reader.shard_arrays(k)
-        assert set(arrays) == set(storage.ARRAY_FILES)
-        for name, arr in arrays.items():
-            assert isinstance(arr, np.memmap), name
-            assert not arr.flags.writeable, name
     seg = reader[0]
-    assert not isinstance(seg.agents.x, np.memmap)          # a segment owns its arrays: writing them is harmless
-    stored = reader.shard_arrays(0)["agent_state"][0, 0, 0, 0].tobytes()
-    seg.agents.x[0, 0] = 123.0
-    assert reader.shard_arrays(0)["agent_state"][0, 0, 0, 0].tobytes() == stored
+    stored = seg.agents.x[0, 0].tobytes()
+    seg.agents.x[0, 0] = 123.0                                            # writing it is harmless
+    seg.light_states[...] = 0
     assert reader[0].agents.x[0, 0].tobytes() == stored
 
 
-def test_agents_padded_with_invalid_rows(dataset):
-    reader = DatasetReader(dataset)
-    for k, info in enumerate(reader.shards):
-        z = reader.shard_arrays(k)
-        for j, a in enumerate(np.asarray(z["num_agents"])):
-            assert not z["agent_valid"][j, a:].any()
-            assert z["agent_state"].shape[2] == info.max_agents
+def test_rows_are_not_padded(dataset, corpus):
+    """Each per-agent column holds exactly the segment's agents (pyarrow directly, not this package's decoder)."""
+    want = all_segments(corpus[0])
+    for path in sorted((dataset / "shards").glob("*.parquet")):
+        table = pq.read_table(path)
+        for row in range(table.num_rows):
+            seg = want[table["segment_id"][row].as_py()]
+            a = seg.agents.num_agents
+            assert table["num_agents"][row].as_py() == a == len(table["x"][row])
+            assert len(table["light_states"][row]) == len(seg.light_ids)
+            assert len(table["route_polylines"][row]) == 1 + len(seg.alternative_routes)
 
 
 def test_write_refuses_what_it_cannot_store_exactly(tmp_path):
     rng = np.random.default_rng(1)
     seg = make_segment(rng, "s")
+    shards = tmp_path / "shards"
     for meta in ({"t": (1, 2)}, {"v": np.float32(1.5)}, {1: "int key"}, {"x": float("nan")}):
         with pytest.raises(DatasetError, match="meta"):
-            write_shard(tmp_path, [dataclasses.replace(seg, meta=meta)], "bad", "train")
+            write_shard(shards, [dataclasses.replace(seg, meta=meta)], "bad", "train")
     with pytest.raises(DatasetError, match="unknown split"):
-        write_shard(tmp_path, [seg], "bad", "training")
+        write_shard(shards, [seg], "bad", "training")
     with pytest.raises(DatasetError, match="duplicate segment id"):
-        write_shard(tmp_path, [seg, seg], "bad", "train")
+        write_shard(shards, [seg, seg], "bad", "train")
     with pytest.raises(DatasetError, match="invalid"):
         bad_valid = seg.agents.valid.copy()
         bad_valid[seg.ego_index, 3] = False
-        write_shard(tmp_path, [dataclasses.replace(seg, agents=dataclasses.replace(seg.agents, valid=bad_valid))],
+        write_shard(shards, [dataclasses.replace(seg, agents=dataclasses.replace(seg.agents, valid=bad_valid))],
                     "bad", "train")
+    with pytest.raises(DatasetError, match="float32"):
+        write_shard(shards, [dataclasses.replace(seg, agents=dataclasses.replace(
+            seg.agents, x=seg.agents.x.astype(np.float64)))], "bad", "train")
     with pytest.raises(DatasetError, match="bad shard name"):
-        write_shard(tmp_path, [seg], "x.tmp", "train")
+        write_shard(shards, [seg], "x/y", "train")
     assert not any(tmp_path.iterdir())                    # nothing written by a refused call
-    write_shard(tmp_path, [seg], "good", "train")
+    write_shard(shards, [seg], "good", "train")
     with pytest.raises(DatasetError, match="exists already"):
-        write_shard(tmp_path, [seg], "good", "train")
+        write_shard(shards, [seg], "good", "train")
+    assert [p.name for p in shards.iterdir()] == ["good.parquet"] and not any((tmp_path / "_tmp").iterdir())
 
 
 # ---------------------------------------------------------------------------------------------------- manifest
@@ -237,26 +245,26 @@ def test_manifest_counts_and_splits(dataset, corpus):
     assert m["counts"]["split"] == want_split == {"train": 8, "val": 4, "test": 2, "unseen_town": 2}
     assert m["counts"]["map"] == want_map
     assert m["counts"]["split_map"] == want_split_map
-    assert m["num_segments"] == 16
+    assert m["num_segments"] == 16 and m["format_version"] == store.FORMAT_VERSION
     assert m["generator_config"] == CONFIG and m["seed"] == 7 and m["code_version"] == VERSION
-    assert m["dataset_id"] == storage.dataset_id_for(CONFIG, 7, VERSION)
-    assert m["dataset_id"] != storage.dataset_id_for({**CONFIG, "runs_per_map": 4}, 7, VERSION)
-    assert m["dataset_id"] != storage.dataset_id_for(CONFIG, 8, VERSION)
-    assert m["bytes_on_disk"] == sum(f.stat().st_size for f in (dataset / "shards").rglob("*") if f.is_file())
+    assert m["dataset_id"] == store.dataset_id_for(CONFIG, 7, VERSION)
+    assert m["dataset_id"] != store.dataset_id_for({**CONFIG, "runs_per_map": 4}, 7, VERSION)
+    assert m["dataset_id"] != store.dataset_id_for(CONFIG, 8, VERSION)
+    assert m["bytes_on_disk"] == sum(f.stat().st_size for f in (dataset / "shards").iterdir())
     by_unit = {s.unit_id: s for s in shards}
     assert by_unit["Town03/run002"].split == "mixed" and by_unit["Town01/run000"].split == "train"
     assert by_unit["Town03/run004"].num_segments == 0 and by_unit["Town03/run004"].split == "empty"
     for entry in m["shards"]:
-        assert set(entry["files"]) == set(storage.SHARD_FILES)
-        assert entry["bytes"] == sum(f["bytes"] for f in entry["files"].values())
+        path = dataset / entry["file"]
+        assert entry["bytes"] == path.stat().st_size
+        assert entry["num_row_groups"] == pq.ParquetFile(path).metadata.num_row_groups
 
     reader = DatasetReader(dataset)
     for split in SPLITS:
         ids = [s.segment_id for s in reader.iter_split(split)]
-        assert len(ids) == want_split[split]
         want_ids = [seg.segment_id for unit, segs in units.items() for i, seg in enumerate(segs)
                     if (splits[unit] if isinstance(splits[unit], str) else splits[unit][i]) == split]
-        assert sorted(ids) == sorted(want_ids)
+        assert sorted(ids) == sorted(want_ids) and len(ids) == want_split[split]
     with pytest.raises(DatasetError):
         reader.split_indices("training")
 
@@ -272,62 +280,56 @@ def test_no_manifest_means_not_a_dataset(tmp_path, corpus):
 # ---------------------------------------------------------------------------------------------------- corruption
 
 
-def shard_dir_of(root: Path, unit: str) -> Path:
-    return root / "shards" / shard_name_for_unit(unit)
-
-
-def test_flipped_byte_caught_by_deep_verify(dataset):
-    name = shard_name_for_unit("Town01/run000")
-    path = dataset / "shards" / name / "agent_state.npy"
-    assert verify(dataset).num_segments == 16
+def flip(path: Path, at: int, mask: int = 0x01) -> None:
     data = bytearray(path.read_bytes())
-    data[len(data) // 2] ^= 0x01
+    data[at] ^= mask
     path.write_bytes(bytes(data))
-    DatasetReader(dataset)                                   # shallow checks cannot see it
-    verify(dataset, deep=False)
+
+
+def test_flipped_byte_in_a_page_is_named_by_reader_and_verify(dataset):
+    name = shard_name_for_unit("Town01/run000")
+    path = shard_file(dataset, "Town01/run000")
+    assert verify(dataset).num_segments == 16
+    md = pq.ParquetFile(path).metadata
+    column = md.row_group(0).column(10)                      # x (store.SCHEMA order)
+    flip(path, column.data_page_offset + column.total_compressed_size // 2)    # inside the x values' page
+    verify(dataset, deep=False)                              # sizes and footers cannot see it
     with pytest.raises(DatasetError) as e:
         verify(dataset, deep=True)
     assert isinstance(e.value, PlannerError)
-    assert e.value.shard == name and e.value.file == "agent_state.npy"
-    assert name in str(e.value) and "agent_state.npy" in str(e.value) and "sha256" in str(e.value)
+    assert e.value.shard == name and e.value.file == f"shards/{name}.parquet"
+    assert name in str(e.value) and "sha256" in str(e.value)
+    reader = DatasetReader(dataset)                          # opens (sizes match) ...
+    with pytest.raises(DatasetError) as e:                   # ... but the page CRC refuses the read
+        reader[0]
+    assert e.value.shard == name and "row group 0" in str(e.value)
 
 
-@pytest.mark.parametrize("victim", ["meta.json", "shard.json", "points.npy", "segment_id.npy"])
-def test_flipped_byte_in_any_file(dataset, victim):
-    path = shard_dir_of(dataset, "Town03/run002") / victim
-    data = bytearray(path.read_bytes())
-    data[-2] ^= 0x20
-    path.write_bytes(bytes(data))
+@pytest.mark.parametrize("where", ["footer", "magic", "middle"])
+def test_flipped_byte_anywhere_is_named(dataset, where):
+    path = shard_file(dataset, "Town03/run002")
+    size = path.stat().st_size
+    flip(path, {"footer": size - 40, "magic": size - 2, "middle": size // 2}[where], 0x20)
     with pytest.raises(DatasetError) as e:
         verify(dataset)
-    assert (e.value.shard, e.value.file) == (shard_name_for_unit("Town03/run002"), victim)
+    name = shard_name_for_unit("Town03/run002")
+    assert (e.value.shard, e.value.file) == (name, f"shards/{name}.parquet")
 
 
-def test_missing_file(dataset):
+def test_missing_and_truncated_files(dataset):
     name = shard_name_for_unit("Town01/run001")
-    (dataset / "shards" / name / "light_states.npy").unlink()
+    shard_file(dataset, "Town01/run001").unlink()
     for check in (DatasetReader, verify):
         with pytest.raises(DatasetError, match="missing") as e:
             check(dataset)
-        assert (e.value.shard, e.value.file) == (name, "light_states.npy")
-
-
-def test_missing_shard_dir(dataset):
-    shutil.rmtree(shard_dir_of(dataset, "edge"))
-    with pytest.raises(DatasetError, match="missing") as e:
-        verify(dataset)
-    assert e.value.shard == shard_name_for_unit("edge")
-
-
-def test_truncated_file(dataset):
-    name = shard_name_for_unit("edge")
-    path = dataset / "shards" / name / "agent_valid.npy"
-    data = path.read_bytes()
-    path.write_bytes(data[: len(data) - 100])
+        assert (e.value.shard, e.value.file) == (name, f"shards/{name}.parquet")
+    edge = shard_file(dataset, "edge")
+    edge.write_bytes(edge.read_bytes()[:-100])
+    shutil.copy(edge, shard_file(dataset, "Town01/run001"))   # put a file back, of the wrong size
     for check in (DatasetReader, lambda r: verify(r, deep=False), verify):
         with pytest.raises(DatasetError, match="truncated") as e:
             check(dataset)
-        assert (e.value.shard, e.value.file) == (name, "agent_valid.npy")
+        assert e.value.shard in (name, shard_name_for_unit("edge"))
 
 
 def test_manifest_edited_by_hand_is_refused(dataset):
@@ -341,18 +343,18 @@ def test_manifest_edited_by_hand_is_refused(dataset):
         assert e.value.file == "manifest.json"
 
 
-def test_manifest_file_checksum_mismatch(dataset):
+def test_manifest_sha256_mismatch_names_the_shard(dataset):
     # A manifest whose own checksum is consistent but whose record of a file is not: the file is named.
     path = dataset / "manifest.json"
     m = json.loads(path.read_text())
     entry = m["shards"][0]
-    entry["files"]["lane_ids.npy"]["sha256"] = "0" * 64
+    entry["sha256"] = "0" * 64
     m["checksum"] = manifest_checksum(m)
     path.write_text(json.dumps(m))
     DatasetReader(dataset)
     with pytest.raises(DatasetError, match="sha256 mismatch") as e:
         verify(dataset)
-    assert (e.value.shard, e.value.file) == (entry["name"], "lane_ids.npy")
+    assert (e.value.shard, e.value.file) == (entry["name"], entry["file"])
 
 
 @pytest.mark.parametrize("damage", ["not json", "[]", "drop_key", "bad_shard", "wrong_counts", "format"])
@@ -367,49 +369,54 @@ def test_malformed_manifest(dataset, damage):
         if damage == "drop_key":
             del m["shards"]
         elif damage == "bad_shard":
-            del m["shards"][1]["num_points"]
+            del m["shards"][1]["sha256"]
         elif damage == "wrong_counts":
             m["num_segments"] += 1
         elif damage == "format":
-            m["format_version"] = 99
+            m["format_version"] = 1
         m["checksum"] = manifest_checksum(m)
         text = json.dumps(m)
     path.write_text(text)
     with pytest.raises(DatasetError) as e:
         verify(dataset)
     assert e.value.file == "manifest.json"
+    if damage == "format":
+        assert "planner data convert" in str(e.value)
 
 
-def test_shape_lie_in_shard_record(dataset):
-    path = dataset / "manifest.json"
-    m = json.loads(path.read_text())
-    m["shards"][0]["max_agents"] += 1
+def test_a_foreign_parquet_file_is_refused(dataset):
+    import pyarrow as pa
+
+    path = shard_file(dataset, "edge")
+    size = path.stat().st_size
+    pq.write_table(pa.table({"segment_id": ["x"]}), path)
+    m = json.loads((dataset / "manifest.json").read_text())
+    for entry in m["shards"]:
+        if entry["unit_id"] == "edge":
+            entry["bytes"] = path.stat().st_size
     m["checksum"] = manifest_checksum(m)
-    path.write_text(json.dumps(m))
-    with pytest.raises(DatasetError, match="shape") as e:
-        DatasetReader(dataset)
-    assert e.value.shard == m["shards"][0]["name"]
+    (dataset / "manifest.json").write_text(json.dumps(m))
+    assert path.stat().st_size != size
+    with pytest.raises(DatasetError, match="footer has no shard record"):
+        verify(dataset, deep=False)
 
 
 # ---------------------------------------------------------------------------------------------------- resume
 
 
-def simulate_kill(root: Path, corpus, done: list[str], in_flight: str, half_renamed: str) -> None:
-    """A generator that finished ``done``, was killed while writing ``in_flight`` (a .tmp with some files), and
-    an old non-atomic copy left ``half_renamed`` as a final-named dir without its shard.json."""
+def simulate_kill(root: Path, corpus, done: list[str], in_flight: str, half_copied: str) -> None:
+    """A generator that finished ``done``, was killed while writing ``in_flight`` (half a file in ``_tmp/``), and
+    a non-atomic copy left ``half_copied`` under its final name, truncated."""
     units, splits = corpus
     b = ManifestBuilder(root, CONFIG, seed=7, code_version_str=VERSION)
     for unit in done:
         b.add_shard(unit, units[unit], splits[unit])
-    write_shard(root / "scratch", units[in_flight], "x", splits[in_flight])
-    tmp = root / "shards" / (shard_name_for_unit(in_flight) + ".tmp")
-    tmp.mkdir()
-    for f in ("agent_state.npy", "agent_valid.npy"):
-        shutil.copy(root / "scratch" / "x" / f, tmp / f)
-    (tmp / "num_agents.npy").write_bytes(b"\x93NUMPY half")
-    write_shard(root / "scratch", units[half_renamed], "y", splits[half_renamed])
-    shutil.copytree(root / "scratch" / "y", shard_dir_of(root, half_renamed))
-    (shard_dir_of(root, half_renamed) / "shard.json").unlink()
+    write_shard(root / "scratch" / "shards", units[in_flight], "x", splits[in_flight])
+    whole = (root / "scratch" / "shards" / "x.parquet").read_bytes()
+    (root / "_tmp" / f"{shard_name_for_unit(in_flight)}.parquet.4242").write_bytes(whole[: len(whole) // 2])
+    write_shard(root / "scratch" / "shards", units[half_copied], "y", splits[half_copied])
+    whole = (root / "scratch" / "shards" / "y.parquet").read_bytes()
+    shard_file(root, half_copied).write_bytes(whole[: len(whole) - 300])
     shutil.rmtree(root / "scratch")
     b.close()                                       # the kernel drops a killed process's flock the same way
 
@@ -420,12 +427,12 @@ def test_resume_skips_complete_units_and_cleans_up(tmp_path, corpus):
 
     root = tmp_path / "ds"
     done = ["Town01/run000", "Town03/run002", "Town03/run004"]
-    simulate_kill(root, corpus, done, in_flight="Town01/run001", half_renamed="edge")
+    simulate_kill(root, corpus, done, in_flight="Town01/run001", half_copied="edge")
     assert completed_units(root, clean=False) == set(done)
-    assert (root / "shards" / (shard_name_for_unit("Town01/run001") + ".tmp")).exists()
+    assert any((root / "_tmp").iterdir())
     assert completed_units(root) == set(done)
-    assert not list((root / "shards").glob("*.tmp"))
-    assert not shard_dir_of(root, "edge").exists()
+    assert not any((root / "_tmp").iterdir())
+    assert not shard_file(root, "edge").exists()
     assert len(list((root / "corrupt").iterdir())) == 1
 
     written = []
@@ -442,7 +449,7 @@ def test_resume_skips_complete_units_and_cleans_up(tmp_path, corpus):
     assert sorted(written) == sorted(set(units) - set(done))
     assert m["counts"] == reference["counts"] and m["num_segments"] == reference["num_segments"]
     assert m["dataset_id"] == reference["dataset_id"]
-    # deterministic shards: the resumed dataset is byte-for-byte the uninterrupted one
+    # deterministic shards: the resumed dataset is byte-for-byte the uninterrupted one (sha256 in the records)
     assert m["shards"] == reference["shards"]
     reader = DatasetReader(root)
     ids = [reader[i].segment_id for i in range(len(reader))]
@@ -456,11 +463,11 @@ def test_resume_skips_complete_units_and_cleans_up(tmp_path, corpus):
 
 def test_resume_moves_corrupt_shard_aside_and_redoes_it(dataset, corpus):
     units, splits = corpus
-    victim = shard_dir_of(dataset, "Town01/run001") / "agent_ids.npy"
-    data = bytearray(victim.read_bytes())
-    data[-1] ^= 0xFF
-    victim.write_bytes(bytes(data))
-    assert "Town01/run001" not in completed_units(dataset, clean=False)
+    path = shard_file(dataset, "Town01/run001")
+    md = pq.ParquetFile(path).metadata
+    column = md.row_group(0).column(12)
+    flip(path, column.data_page_offset + column.total_compressed_size // 2, 0xFF)
+    assert "Town01/run001" not in completed_units(dataset, clean=False)    # the page CRC (deep resume check)
     m = build(dataset, units, splits)
     assert m["num_segments"] == 16
     verify(dataset)
@@ -497,21 +504,25 @@ def test_finalize_refuses_duplicates_and_gaps(tmp_path, corpus):
     assert not (tmp_path / "manifest.json").exists()
 
 
-# ---------------------------------------------------------------------------------------------------- size
+# ---------------------------------------------------------------------------------------------------- fsspec
 
 
-def test_typical_size_matches_docstring(tmp_path):
-    rng = np.random.default_rng(2)
+def test_memory_filesystem_end_to_end(corpus):
+    import fsspec
 
-    def typical(n: int, first: int) -> list[Segment]:
-        return [make_segment(rng, f"Town03-r0001-{first + i:06d}", run_id="Town03-r0001", num_agents=24,
-                             num_lights=16, num_alternatives=2, route_points=300, route_lanes=20,
-                             meta={"scenario": "urban", "difficulty": 0.25})
-                for i in range(n)]
-
-    small = write_shard(tmp_path, typical(10, 0), "small", "train")
-    large = write_shard(tmp_path, typical(30, 10), "large", "train")
-    per_segment = (large.bytes - small.bytes) / 20          # marginal: fixed headers cancel
-    per_10k = per_segment * 10_000
-    assert per_10k == pytest.approx(storage.TYPICAL_BYTES_PER_10K, rel=0.005)
-    assert f"{per_10k / 1e9:.3f} GB per 10k segments" in storage.__doc__
+    units, splits = corpus
+    root = "memory://test-storage/ds"
+    fs = fsspec.filesystem("memory")
+    if fs.exists("/test-storage"):
+        fs.rm("/test-storage", recursive=True)
+    m = build(root, units, splits)                                       # written through fsspec only
+    assert fs.exists("/test-storage/ds/manifest.json") and not fs.ls("/test-storage/ds/_tmp")
+    assert verify(root).num_segments == m["num_segments"] == 16
+    reader = DatasetReader(root)
+    want = all_segments(units)
+    for i in range(len(reader)):
+        assert_same_segment(reader[i], want[reader[i].segment_id])
+    assert build(root, units, splits)["shards"] == m["shards"]           # resume over fsspec: nothing rewritten
+    table = pq.read_table(fs.open(f"/test-storage/ds/{m['shards'][0]['file']}", "rb"))
+    assert table.num_rows == m["shards"][0]["num_segments"]
+    fs.rm("/test-storage", recursive=True)

@@ -393,7 +393,8 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
     resumed_ema: dict[str, torch.Tensor] | None = None
     grad_ema: dict[str, float] = {}             # EMA gradient norms of the BC and closed-loop terms
     run_info: dict[str, Any] = {
-        "config": cfg.to_json(), "dataset_id": reader.dataset_id, "dataset_root": cfg.data if "://" in cfg.data else str(Path(cfg.data).resolve()),
+        "config": cfg.to_json(), "dataset_id": reader.dataset_id,
+        "dataset_root": cfg.data if "://" in cfg.data else str(Path(cfg.data).resolve()),
         "git_commit": git_commit(), "code_version": code_version(), "command": command, "world_size": world,
         "torch": torch.__version__, "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "features": dataclasses.asdict(features),

@@ -45,7 +45,7 @@ def info(root: str | os.PathLike, *, deep: bool = True) -> dict[str, Any]:
     t0 = time.perf_counter()
     report = verify(root, deep=deep)
     manifest, shards = load_manifest(root)
-    fs, path = filesystem(root)
+    fs, _ = filesystem(root)
     n = int(manifest["num_segments"])
     return {
         "root": os.fspath(root), "protocol": fs.protocol if isinstance(fs.protocol, str) else fs.protocol[0],

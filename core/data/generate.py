@@ -18,8 +18,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from core.data.episodes import EpisodeConfig, run_episode
 from core.data.builder import ManifestBuilder
+from core.data.episodes import EpisodeConfig, run_episode
 from core.data.store import SHARDS_DIR, shard_name_for_unit, write_shard
 
 UNSEEN_TOWN = "carla_Town10HD"

@@ -22,7 +22,6 @@ Every problem raises :class:`DatasetError` naming the shard and file.
 from __future__ import annotations
 
 import contextlib
-import datetime as _dt
 import hashlib
 import json
 import logging
@@ -30,7 +29,7 @@ import os
 import re
 import subprocess
 from collections import Counter
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -281,7 +280,7 @@ def _check_segments(segments: Sequence[Segment], splits: Sequence[str]) -> None:
         for name in STATE_FIELDS:
             if getattr(seg.agents, name).dtype != np.float32:
                 raise DatasetError(f"segment {seg.segment_id!r}: agents.{name} must be float32 (storage precision, "
-                                   "AgentTrajectories.as_float32), got {getattr(seg.agents, name).dtype}")
+                                   f"AgentTrajectories.as_float32), got {getattr(seg.agents, name).dtype}")
         if not isinstance(seg.meta, dict) or not _json_roundtrips(seg.meta):
             raise DatasetError(f"segment {seg.segment_id!r}: meta must survive a JSON round trip (str keys; "
                                "lists, not tuples; no numpy values or NaN)")
