@@ -364,8 +364,7 @@ def _child_generate(out: Path, workers: int, episodes: int) -> None:
     import hashlib
 
     content = hashlib.sha256(json.dumps(sorted(
-        (sh["unit_id"], name, rec["sha256"]) for sh in manifest["shards"] for name, rec in sh["files"].items()
-        if name != "shard.json")).encode()).hexdigest()
+        (sh["unit_id"], sh["sha256"]) for sh in manifest["shards"])).encode()).hexdigest()
     print(json.dumps({"generate_wall_s": wall, "episode_done_at_s": done_at, "num_segments": manifest["num_segments"],
                       "content_sha256": content,
                       "bytes_on_disk": manifest["bytes_on_disk"], "units": len(manifest["shards"]),

@@ -90,17 +90,19 @@ def random_access_ms(readers: dict, ids: list[str]) -> dict:
     """``reader[index of id]`` for every id, the stores alternating read by read (same load on both)."""
     index = {name: {str(sid): i for i, sid in enumerate(_all_ids(r))} for name, r in readers.items()}
     times: dict[str, list[float]] = {name: [] for name in readers}
+    cpu: dict[str, list[float]] = {name: [] for name in readers}
     for sid in ids:
         for name, reader in readers.items():
-            t0 = time.perf_counter()
+            c, t0 = time.thread_time(), time.perf_counter()
             seg = reader[index[name][sid]]
             times[name].append(time.perf_counter() - t0)
+            cpu[name].append(time.thread_time() - c)
             assert seg.segment_id == sid
     out = {}
     for name, t in times.items():
-        ms = 1e3 * np.array(t)
+        ms, cpu_ms = 1e3 * np.array(t), 1e3 * np.array(cpu[name])
         out[name] = {"n": len(ids), "p50_ms": float(np.median(ms)), "p90_ms": float(np.percentile(ms, 90)),
-                     "mean_ms": float(ms.mean())}
+                     "mean_ms": float(ms.mean()), "cpu_p50_ms": float(np.median(cpu_ms))}
     return out
 
 
@@ -215,6 +217,7 @@ def main() -> None:
         "bytes": w["bytes"] / o["bytes"], "write_segments_per_s": w["write_segments_per_s"] / o["write_segments_per_s"],
         **{f"training_{k}": w["training"][k] / o["training"][k] for k in o["training"] if k != "segments"},
         "random_access_p50": w["random_access"]["p50_ms"] / o["random_access"]["p50_ms"],
+        "random_access_cpu_p50": w["random_access"]["cpu_p50_ms"] / max(o["random_access"]["cpu_p50_ms"], 1e-6),
     }
     if args.variants:
         result["variants"] = variants(shards, ids[:100])
@@ -243,7 +246,11 @@ def markdown(r: dict) -> str:
                                 ("raw_segments_per_cpu_s", "raw random reads, segments per CPU s"))),
              f"| random access by id, p50 ms (p90) | {o['random_access']['p50_ms']:.2f} "
              f"({o['random_access']['p90_ms']:.2f}) | {w['random_access']['p50_ms']:.2f} "
-             f"({w['random_access']['p90_ms']:.2f}) | {q['random_access_p50']:.2f} |"]
+             f"({w['random_access']['p90_ms']:.2f}) | {q['random_access_p50']:.2f} |",
+             f"| random access by id, CPU p50 ms | {o['random_access']['cpu_p50_ms']:.2f} | "
+             f"{w['random_access']['cpu_p50_ms']:.2f} | {q['random_access_cpu_p50']:.2f} |",
+             "", "Wall-clock rows depend on the machine's load (shared; the stores alternate read by read and batch "
+             "by batch, so both see the same load); the CPU rows are this process's CPU time."]
     if "variants" in r:
         lines += ["", "Parquet variants (same corpus):", "", "| zstd level | segments per row group | bytes / old | "
                   "write s | random access p50 ms |", "|---|---|---|---|---|"]
