@@ -84,10 +84,11 @@ def test_pandas_and_pyarrow_read_it_without_this_package(small, tmp_path):
 
 
 @pytest.mark.slow
-def test_ray_data_reads_it_on_a_local_ray(small):
+def test_ray_data_reads_it_on_a_local_ray(small, monkeypatch):
     import ray
 
     root, want = small
+    monkeypatch.setenv("RAY_raylet_start_wait_time_s", "180")     # Ray's 30 s start-up wait fails on a loaded machine
     ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
     try:
         ds = ray_dataset(root)
