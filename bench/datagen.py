@@ -173,7 +173,7 @@ class _TimedRoutes:
 def timed_episode(map_id: str, seed: int, cfg, shards_dir: Path, unit_id: str) -> tuple[dict, list]:
     """``run_episode`` + ``write_shard``, step by step (same calls, same order), with a timer around each."""
     from core.data.episodes import _segment, router_for_map
-    from core.data.storage import shard_name_for_unit, write_shard
+    from core.data.store import shard_name_for_unit, write_shard
     from core.scene import SEGMENT_STEPS
     from core.sim.scenario import ScenarioConfig, spawn_scenario
 
@@ -364,8 +364,7 @@ def _child_generate(out: Path, workers: int, episodes: int) -> None:
     import hashlib
 
     content = hashlib.sha256(json.dumps(sorted(
-        (sh["unit_id"], name, rec["sha256"]) for sh in manifest["shards"] for name, rec in sh["files"].items()
-        if name != "shard.json")).encode()).hexdigest()
+        (sh["unit_id"], sh["sha256"]) for sh in manifest["shards"])).encode()).hexdigest()
     print(json.dumps({"generate_wall_s": wall, "episode_done_at_s": done_at, "num_segments": manifest["num_segments"],
                       "content_sha256": content,
                       "bytes_on_disk": manifest["bytes_on_disk"], "units": len(manifest["shards"]),
