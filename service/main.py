@@ -30,6 +30,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.routing import APIRoute
 
 from core.errors import MapLoadError, PlannerError
+from service.admission import Admission, AdmissionMiddleware
 from service.api import errors
 from service.api.access import OPEN_PATHS, AccessControlMiddleware
 from service.api.deps import AppState
@@ -154,8 +155,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="MGAIL planning service", version="0.1.0", lifespan=lifespan,
                   description="Route -> sample the MGAIL policy in closed loop -> verify -> rank. Coordinates: "
                               "the map's right-handed frame (metres, radians); states 1/15 s apart.")
-    state = AppState(settings=settings, metrics=Metrics(),
-                     plan_slots=threading.BoundedSemaphore(settings.max_concurrent_plans))
+    metrics_ = Metrics()
+    admission = Admission(settings.max_admitted_plans, settings.max_concurrent_plans, metrics_)
+    state = AppState(settings=settings, metrics=metrics_, admission=admission)
     app.state.planner = state
     errors.install(app)
     routers = (plan.router, route.router, maps.router, model.router, health.router, metrics.router, viewer.router)
@@ -165,9 +167,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     json_routes = frozenset((m, x.path) for r in routers for x in r.routes
                             if isinstance(x, APIRoute) and x.body_field is not None for m in (x.methods or ()))
     # add_middleware wraps: the last added runs first. Outermost: the request id and access log, then
-    # metrics (they see every request, 401/413/415/429 included), CORS (so error answers carry its headers
-    # too), access control, the body limit.
+    # metrics (they see every request, 401/413/415/429/503 included), CORS (so error answers carry its headers
+    # too), access control, admission (service.admission: a refused or unauthenticated request never takes a
+    # place), the body limit.
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes, json_routes=json_routes)
+    app.add_middleware(AdmissionMiddleware, admission=admission)
     app.add_middleware(AccessControlMiddleware, keys=settings.api_keys, quota_rps=settings.quota_rps,
                        quota_burst=settings.quota_burst)
     if settings.cors_origins:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass, field
 from typing import Annotated, Any
 
@@ -27,7 +26,7 @@ class AppState:
     maps: dict[str, MapBundle] = field(default_factory=dict)
     ready: bool = False
     status: str = "starting"
-    plan_slots: threading.BoundedSemaphore | None = None
+    admission: Any = None                               # service.admission.Admission (the compute slots too)
 
 
 def get_state(request: Request) -> AppState:

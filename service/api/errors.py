@@ -6,6 +6,8 @@
   with the router's reason), any other ``PlannerError`` 422; an unknown ``options.model`` 404
   (``unknown_model``, the served names in the message and ``details``);
 * HTTP errors keep their status (404 unknown path, 405, 413 body too large, 415, 503 not ready);
+* back-pressure (``service.admission``): 503 ``overloaded`` with ``Retry-After`` beyond the admitted plans,
+  504 ``deadline_exceeded`` when ``options.deadline_ms`` passes before the plan is answered;
 * anything else is a bug: 500 ``internal_error`` (logged with its traceback, not shown to the client).
 """
 
@@ -25,12 +27,21 @@ log = logging.getLogger("service")
 HTTP_CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "not_found",
               405: "method_not_allowed", 406: "not_acceptable", 413: "body_too_large",
               415: "unsupported_media_type", 422: "validation_error", 429: "too_many_requests",
-              503: "not_ready"}
+              503: "not_ready", 504: "deadline_exceeded"}
 
 
 class ServiceNotReady(StarletteHTTPException):
     def __init__(self, message: str):
         super().__init__(503, message)
+
+
+class DeadlineExceededHTTP(StarletteHTTPException):
+    """``options.deadline_ms`` passed before the plan could be answered: 504 ``deadline_exceeded``."""
+
+    code = "deadline_exceeded"
+
+    def __init__(self, message: str):
+        super().__init__(504, message)
 
 
 class UnknownMapHTTP(StarletteHTTPException):

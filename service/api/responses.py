@@ -28,3 +28,13 @@ BODY: dict[int | str, dict] = {
                                                  "unknown goal lane, current state marked invalid"},
     **READ,
 }
+# POST /plan: back-pressure (service.admission) on top of the body operations' answers
+PLAN: dict[int | str, dict] = {
+    **BODY,
+    503: {"model": ErrorResponse, "description": "still loading (not_ready), or overloaded: the admitted plans "
+                                                 "are at PLANNER_MAX_ADMITTED_PLANS; Retry-After says when to "
+                                                 "retry",
+          "headers": {"Retry-After": {"description": "seconds (overloaded only)", "schema": {"type": "integer"}}}},
+    504: {"model": ErrorResponse, "description": "deadline_exceeded: options.deadline_ms passed before the plan "
+                                                 "was answered (while queued: it was not computed)"},
+}

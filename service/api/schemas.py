@@ -157,6 +157,10 @@ class PlanOptions(_Strict):
         DEFAULT_PLANNER, description="learned: the policy's samples; rule: the PDM-Closed-style rule planner's "
                                      "proposals (core.planning.rule); hybrid: both, verified and ranked together. "
                                      "Default: the one that drove best through the service (reports/served_drive.md)")
+    deadline_ms: Annotated[int, Field(ge=1, le=60_000), Strict(False), BeforeValidator(_json_integer)] | None = Field(
+        None, description="ms from the moment the service admits the request: a plan not answered by then is dropped "
+                    "(still queued: never computed) and answered 504 deadline_exceeded instead of late; "
+                    "default: no deadline")
     return_candidates: Literal["all", "valid", "selected"] | Annotated[
         int, Field(ge=1, le=_S.max_samples + 1), Strict(False), BeforeValidator(_json_integer)] = (
         Field("all", description="'all', 'valid', 'selected' or the top-k by rank"))

@@ -5,6 +5,7 @@
     PLANNER_MAP_CACHE=/tmp/mapcache  PLANNER_MAPS=carla_Town03,carla_Town01   (default: every fetched town)
     PLANNER_MAX_BODY_BYTES  PLANNER_MAX_AGENTS  PLANNER_MAX_HISTORY_STEPS  PLANNER_MAX_SAMPLES
     PLANNER_MAX_HORIZON_S  PLANNER_ONNX_THREADS  PLANNER_MAX_CONCURRENT_PLANS  PLANNER_WORKERS
+    PLANNER_MAX_ADMITTED_PLANS=16   (plans admitted at once; beyond: 503 + Retry-After, service.admission)
     PLANNER_API_KEYS=team-a:<sha256 hex of the key>[:RPS:BURST],...   (off when unset; `planner api-key`)
     PLANNER_QUOTA_RPS=5 PLANNER_QUOTA_BURST=10   (per key; per client address without keys; off when unset)
     PLANNER_CORS_ORIGINS=http://localhost:5173,...   PLANNER_LOG_FORMAT=json|text  PLANNER_ACCESS_LOG=true
@@ -94,6 +95,9 @@ class Settings(BaseSettings):
     onnx_threads: int = Field(1, ge=1, le=64)
     rollout_splits: int = Field(2, ge=1, le=16, description="a plan's samples run in this many groups side by side")
     max_concurrent_plans: int = Field(2, ge=1, le=64, description="plans computed at once; more requests queue")
+    # 16: at ~18 plans/s on 2 cores (bench/results/plan.json, 8 clients) the last admitted plan waits < 1 s
+    max_admitted_plans: int = Field(16, ge=1, le=1024, description="plans admitted at once (computing + queued); "
+                                    "beyond it POST /plan answers 503 with Retry-After (service.admission)")
     api_keys: Annotated[tuple[ApiKey, ...], NoDecode] = Field(
         (), description="clients allowed in: NAME:SHA256HEX[:RPS:BURST], comma-separated; empty: no access control")
     quota_rps: float | None = Field(None, gt=0, le=1e6, description="token-bucket refill per key (per client "
@@ -153,6 +157,10 @@ class Settings(BaseSettings):
     def _horizon_steps(self) -> Settings:
         if self.max_horizon_steps < 1:
             raise ValueError("PLANNER_MAX_HORIZON_S is shorter than one step (1/15 s)")
+        if self.max_admitted_plans < self.max_concurrent_plans:
+            raise ValueError(f"PLANNER_MAX_ADMITTED_PLANS ({self.max_admitted_plans}) must be at least "
+                             f"PLANNER_MAX_CONCURRENT_PLANS ({self.max_concurrent_plans}): the admitted plans "
+                             f"include the ones computing")
         return self
 
     @property

@@ -6,7 +6,7 @@ can be told apart on a dashboard."""
 
 from __future__ import annotations
 
-from prometheus_client import CollectorRegistry, Counter, Histogram
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 LATENCY_BUCKETS_S = (0.005, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.08, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0, 5.0)
 STAGE_BUCKETS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.03, 0.05, 0.1, 0.2, 0.5, 1.0)
@@ -31,6 +31,20 @@ class Metrics:
                                         buckets=(0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0), registry=r)
         self.fallbacks = Counter("planner_plan_fallbacks", "/plan answers whose selected plan is the fallback",
                                  ("model",), registry=r)
+        # back-pressure (service.admission)
+        self.admitted = Counter("planner_admission_admitted", "/plan requests admitted", registry=r)
+        self.rejected = Counter("planner_admission_rejected", "/plan requests refused with 503 + Retry-After: "
+                                "the admitted plans were at PLANNER_MAX_ADMITTED_PLANS", registry=r)
+        self.expired = Counter("planner_admission_expired", "/plan requests answered 504: options.deadline_ms "
+                               "passed while queued (not computed) or while computing", ("stage",), registry=r)
+        for stage in ("queued", "computing"):
+            self.expired.labels(stage)                      # exported as 0 before the first one
+        self.in_flight = Gauge("planner_admission_in_flight", "/plan requests admitted now (waiting + computing)",
+                               registry=r)
+        self.computing = Gauge("planner_admission_computing", "/plan requests holding a compute slot now",
+                               registry=r)
+        self.admission_wait = Histogram("planner_admission_wait_seconds", "time an admitted /plan waited for a "
+                                        "compute slot", buckets=STAGE_BUCKETS_S, registry=r)
 
     def observe_plan(self, body: dict) -> None:
         model = body["model"]["id"]

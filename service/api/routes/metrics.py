@@ -15,5 +15,5 @@ router = APIRouter(tags=["health"])
 @router.get("/metrics", response_class=Response, responses={**AUTH, 200: {
     "description": "Prometheus text exposition format",
     "content": {"text/plain": {"schema": {"type": "string"}}}}})
-def metrics(state: State) -> Response:
+async def metrics(state: State) -> Response:      # on the event loop: scraped under any load
     return Response(generate_latest(state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
