@@ -26,6 +26,12 @@ checked: the AV is where it is), A other agents. Boxes ``(..., 5)`` = [x, y, len
   ~0.5 m/s per step, which is noise, not a 7 m/s^2 acceleration); lateral acceleration = smoothed speed x
   smoothed yaw rate, curvature = smoothed yaw rate / smoothed speed (only above
   ``curvature_min_speed_mps``); reversing faster than ``max_reverse_mps`` (smoothed speed).
+
+Speed (``bench/verify.py``): the loops that dominated are compiled (``core.planning.verify_kernels``):
+the first contact of each (candidate, agent) pair without the (S, A, T) cube, the lane grid looked up for
+every box corner and centre in one pass (only the points it does not settle go to the exact
+``FastLaneQuery.lane_flags``), and the progress projection. The results are those of today's numpy
+implementation, kept as ``tests/verify_reference.py`` and tested equal on recorded requests.
 """
 
 from __future__ import annotations
@@ -35,13 +41,14 @@ from typing import Any
 
 import numpy as np
 
-from core.geometry import box_corners, boxes_overlap, project_to_polyline, wrap_angle
+from core.geometry import _check_polyline, box_corners, boxes_overlap, polyline_arclength, wrap_angle
 from core.metrics.checks import OFFROAD_TOLERANCE_M, ROUTE_TOLERANCE_M
 from core.metrics.lane_query import FastLaneQuery
+from core.planning.verify_kernels import first_contacts, project_many, settled_by_cells
 from core.scene import DT_S
 
 NO_FAILURE = -1
-LANE_CHUNK_STEPS = 15          # 1 s
+LANE_CHUNK_STEPS = 30          # 2 s of the points the grid does not settle per exact query
 STOPPED_SPEED_MPS = 0.05       # nuPlan's stopped threshold for the fault rules
 COLLISION_RULES = ("at_fault", "any")
 
@@ -157,13 +164,17 @@ def collision_fault(hit: np.ndarray, ego: np.ndarray, ego_speed_mps: np.ndarray,
     signed speeds (S, T); the agents' boxes (A, T, 5) and speeds (A, T). Returns ``first`` (S, A): the first
     contact step index (0-based, -1: never) and ``at_fault`` (S, A) bool, judged at that step by the rules
     of the module docstring."""
-    s, a, _ = hit.shape
-    any_ = hit.any(axis=-1)
-    first = np.where(any_, np.argmax(hit, axis=-1), -1)
-    at_fault = np.zeros((s, a), dtype=bool)
-    si, ai = np.nonzero(any_)
+    first = np.where(hit.any(axis=-1), np.argmax(hit, axis=-1), -1)
+    return first, fault_at_first_contact(first, ego, ego_speed_mps, others, others_speed_mps)
+
+
+def fault_at_first_contact(first: np.ndarray, ego: np.ndarray, ego_speed_mps: np.ndarray, others: np.ndarray,
+                           others_speed_mps: np.ndarray) -> np.ndarray:
+    """``collision_fault``'s ``at_fault`` (S, A) from the first contact steps ``first`` (S, A) (-1: none)."""
+    at_fault = np.zeros(first.shape, dtype=bool)
+    si, ai = np.nonzero(first >= 0)
     if len(si) == 0:
-        return first, at_fault
+        return at_fault
     ti = first[si, ai]
     e, o = ego[si, ti], others[ai, ti]
     ego_stopped = np.abs(ego_speed_mps[si, ti]) <= STOPPED_SPEED_MPS
@@ -171,7 +182,23 @@ def collision_fault(hit: np.ndarray, ego: np.ndarray, ego_speed_mps: np.ndarray,
     front = boxes_overlap(_bumper(e, 1.0), o)
     rear = boxes_overlap(_bumper(e, -1.0), o)
     at_fault[si, ai] = ~ego_stopped & (agent_stopped | front | ~rear)
-    return first, at_fault
+    return at_fault
+
+
+def first_contact_steps(ego: np.ndarray, others: np.ndarray, others_valid: np.ndarray) -> np.ndarray:
+    """(S, A) the first step index (0-based, -1: never) where candidate s's box ``ego (S, T, 5)`` overlaps
+    agent a's ``others (A, T, 5)``, valid ``(A, T)`` there: ``collisions(...)``'s first True along T,
+    compiled (``verify_kernels.first_contacts``), stopping at the first contact."""
+    s, a = ego.shape[0], others.shape[0]
+    if a == 0 or s == 0:
+        return np.full((s, a), -1, dtype=np.int64)
+    if np.any(ego[..., 2:4] < 0) or np.any(others[..., 2:4] < 0):
+        raise ValueError("box lengths and widths must be non-negative")
+    ego_reach = 0.5 * np.hypot(ego[..., 2], ego[..., 3])
+    oth_reach = 0.5 * np.hypot(others[..., 2], others[..., 3])
+    return first_contacts(np.ascontiguousarray(ego, dtype=np.float64), np.cos(ego[..., 4]), np.sin(ego[..., 4]),
+                          ego_reach, np.ascontiguousarray(others, dtype=np.float64), np.cos(others[..., 4]),
+                          np.sin(others[..., 4]), oth_reach, np.ascontiguousarray(others_valid, dtype=np.bool_))
 
 
 def speeds_from_boxes(boxes: np.ndarray, valid: np.ndarray, dt_s: float = DT_S) -> np.ndarray:
@@ -231,12 +258,24 @@ def kinematics(poses: np.ndarray, speed0_mps: float, limits: KinematicLimits, dt
 
 def lane_checks(boxes: np.ndarray, lanes: FastLaneQuery, road_lanes: frozenset[int],
                 chunk_steps: int = LANE_CHUNK_STEPS) -> tuple[np.ndarray, np.ndarray]:
-    """First off-road and first off-route step (S,) of boxes (S, T, 5). Steps are tested in chunks of
-    ``chunk_steps``; a candidate leaves a check's queries once it has failed it (only the first failure is
-    reported), so a sample that drifts off the road does not pay for every later point."""
+    """First off-road and first off-route step (S,) of boxes (S, T, 5). The grid of settled cells is looked
+    up for every corner and centre at once (``verify_kernels.settled_by_cells``: ``lane_flags``' own first
+    step); the points it leaves go to the exact ``lanes.lane_flags`` in chunks of ``chunk_steps``, and a
+    candidate leaves a check's queries once it has failed it (only the first failure is reported)."""
     s, t = boxes.shape[:2]
     offroad_step = np.full(s, NO_FAILURE)
     route_step = np.full(s, NO_FAILURE)
+    if s == 0 or t == 0:
+        return offroad_step, route_step
+    corners = box_corners(boxes)                                                  # (S, T, 4, 2)
+    centres = np.ascontiguousarray(boxes[..., :2])
+    cells = getattr(lanes, "cells", None)
+    if cells is not None and OFFROAD_TOLERANCE_M >= lanes.CELL_TOLERANCE_M and ROUTE_TOLERANCE_M >= \
+            lanes.CELL_TOLERANCE_M:
+        corner_ok, centre_ok = settled_by_cells(corners, centres, cells, lanes.cell_origin, float(lanes.CELL_M),
+                                                lanes._wanted_dense(road_lanes))
+    else:
+        corner_ok, centre_ok = np.zeros((s, t), bool), np.zeros((s, t), bool)
     one_query = OFFROAD_TOLERANCE_M == ROUTE_TOLERANCE_M
     for lo in range(0, t, chunk_steps):
         hi = min(t, lo + chunk_steps)
@@ -244,20 +283,44 @@ def lane_checks(boxes: np.ndarray, lanes: FastLaneQuery, road_lanes: frozenset[i
         route_rows = np.flatnonzero(route_step == NO_FAILURE)
         if len(off_rows) == 0 and len(route_rows) == 0:
             break
-        corners = box_corners(boxes[off_rows, lo:hi]).reshape(-1, 2)          # (s' * c * 4, 2)
-        centres = boxes[route_rows, lo:hi, :2].reshape(-1, 2)                   # (s'' * c, 2)
-        if one_query:
-            pts = np.concatenate([corners, centres])
-            need_road = np.r_[np.ones(len(corners), bool), np.zeros(len(centres), bool)]
-            on_road, in_route = lanes.lane_flags(pts, OFFROAD_TOLERANCE_M, road_lanes, need_road)
-            corner_on, centre_in = on_road[:len(corners)], in_route[len(corners):]
-        else:
-            corner_on, _ = lanes.lane_flags(corners, OFFROAD_TOLERANCE_M)
-            _, centre_in = lanes.lane_flags(centres, ROUTE_TOLERANCE_M, road_lanes, np.zeros(len(centres), bool))
-        off = first_true(np.asarray(~corner_on.reshape(len(off_rows), hi - lo, 4).all(axis=-1)), offset=lo + 1)
-        offroad_step[off_rows] = off
-        route_step[route_rows] = first_true(~centre_in.reshape(len(route_rows), hi - lo), offset=lo + 1)
+        off_todo = ~corner_ok[off_rows, lo:hi]                                    # (s', c) not settled
+        route_todo = ~centre_ok[route_rows, lo:hi]
+        corner_on = np.ones((len(off_rows), hi - lo), bool)
+        centre_in = np.ones((len(route_rows), hi - lo), bool)
+        oi, ot = np.nonzero(off_todo)
+        ri, rt = np.nonzero(route_todo)
+        if len(oi) or len(ri):
+            pts_c = corners[off_rows[oi], lo + ot].reshape(-1, 2)                 # (n * 4, 2)
+            pts_r = centres[route_rows[ri], lo + rt]
+            if one_query:
+                pts = np.concatenate([pts_c, pts_r])
+                need_road = np.r_[np.ones(len(pts_c), bool), np.zeros(len(pts_r), bool)]
+                on_road, in_route = lanes.lane_flags(pts, OFFROAD_TOLERANCE_M, road_lanes, need_road)
+                c_on, r_in = on_road[:len(pts_c)], in_route[len(pts_c):]
+            else:
+                c_on, _ = lanes.lane_flags(pts_c, OFFROAD_TOLERANCE_M)
+                _, r_in = lanes.lane_flags(pts_r, ROUTE_TOLERANCE_M, road_lanes, np.zeros(len(pts_r), bool))
+            corner_on[oi, ot] = c_on.reshape(-1, 4).all(axis=1)
+            centre_in[ri, rt] = r_in
+        offroad_step[off_rows] = first_true(~corner_on, offset=lo + 1)
+        route_step[route_rows] = first_true(~centre_in, offset=lo + 1)
     return offroad_step, route_step
+
+
+def route_progress_m(poses: np.ndarray, route_polyline: np.ndarray) -> np.ndarray:
+    """(S,) arc length gained along the route polyline (P, 2) from the first to the last pose of each
+    candidate ``poses`` (S, T + 1, 3): ``core.geometry.project_to_polyline``'s arc positions (the nearest
+    segment's), compiled (``verify_kernels.project_many``); 0 for a route of one waypoint."""
+    poly = np.asarray(route_polyline, dtype=np.float64)
+    if not has_length(poly):    # a route of one waypoint (the AV is at its goal): nothing to progress along
+        return np.zeros(len(poses))
+    _check_polyline(poly)
+    a = np.ascontiguousarray(poly[:-1])
+    ab = np.ascontiguousarray(poly[1:] - a)
+    ab2 = np.maximum(np.einsum("sk,sk->s", ab, ab), 1e-12)
+    ends = project_many(np.ascontiguousarray(poses[:, [0, -1], :2].reshape(-1, 2)), a, ab, ab2,
+                        polyline_arclength(poly))
+    return ends.reshape(len(poses), 2) @ np.array([-1.0, 1.0])
 
 
 def verify(poses: np.ndarray, length_m: float, width_m: float, speed0_mps: float, agent_boxes: np.ndarray,
@@ -279,20 +342,19 @@ def verify(poses: np.ndarray, length_m: float, width_m: float, speed0_mps: float
                          f"{agent_valid.shape}")
     boxes = ego_boxes(poses[:, 1:], length_m, width_m)                       # (S, T, 5)
 
-    hit = collisions(boxes, agent_boxes, agent_valid)                        # (S, A, T)
-    hit_any = np.asarray(hit.any(axis=1))                                    # (S, T)
-    collision_step = first_true(hit_any)
+    first = first_contact_steps(boxes, np.asarray(agent_boxes, dtype=np.float64), agent_valid)   # (S, A)
+    never = 2 ** 62
+    contact = np.where(first >= 0, first, never)
+    collision_step = np.where((first >= 0).any(axis=1), contact.min(axis=1, initial=never) + 1, NO_FAILURE)
     collision_agent = np.full(s, -1, dtype=np.int64)
     ids = np.asarray(agent_ids, dtype=np.int64)
     for i in np.flatnonzero(collision_step != NO_FAILURE).tolist():
-        who = np.flatnonzero(hit[i, :, collision_step[i] - 1])
-        collision_agent[i] = int(ids[who].min())
+        collision_agent[i] = int(ids[contact[i] == collision_step[i] - 1].min())
 
     kin = kinematics(poses, speed0_mps, limits)
     if agent_speed_mps is None:
         agent_speed_mps = speeds_from_boxes(agent_boxes, agent_valid)
-    first, fault = collision_fault(hit, boxes, kin["speed"][:, 1:], agent_boxes, np.asarray(agent_speed_mps))
-    never = 2 ** 62
+    fault = fault_at_first_contact(first, boxes, kin["speed"][:, 1:], agent_boxes, np.asarray(agent_speed_mps))
     fault_first = np.where(fault, first, never)                                   # (S, A)
     at_fault_step = np.where(fault.any(axis=1), fault_first.min(axis=1, initial=never) + 1, NO_FAILURE)
     at_fault_agent = np.full(s, -1, dtype=np.int64)
@@ -301,12 +363,7 @@ def verify(poses: np.ndarray, length_m: float, width_m: float, speed0_mps: float
 
     offroad_step, route_step = lane_checks(boxes, lanes, road_lanes)
 
-    poly = np.asarray(route_polyline, dtype=np.float64)
-    if has_length(poly):
-        ends, _ = project_to_polyline(poses[:, [0, -1], :2].reshape(-1, 2), poly)
-        progress = ends.reshape(s, 2) @ np.array([-1.0, 1.0])
-    else:                       # a route of one waypoint (the AV is at its goal): nothing to progress along
-        progress = np.zeros(s)
+    progress = route_progress_m(poses, route_polyline)
 
     return Verification(collision_step, collision_agent, at_fault_step, at_fault_agent, offroad_step, route_step,
                         kin["step"], kin["reason"], progress, kin["speed"], kin["max_accel"], kin["max_decel"],
