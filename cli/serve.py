@@ -6,7 +6,8 @@ applies (``service/core/config.py``), and each option given overrides its variab
 variable, so the command line alone says what is served). The settings are checked before uvicorn starts,
 so a bad value is a usage error (exit 2) naming the variable; a model or map that fails its checks is
 refused by the service as always (exit 3). API keys are never options (a command line is visible to every
-user of the machine): set ``PLANNER_API_KEYS`` to entries made by ``planner api-key``.
+user of the machine): set ``PLANNER_API_KEYS`` to entries made by ``planner api-key``. ``--ray`` serves
+``--replicas`` copies of the same app with Ray Serve (``service.ray_serve``) on the same host and port.
 """
 
 from __future__ import annotations
@@ -44,6 +45,12 @@ def configure_serve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cors-origins", metavar="URL,URL", help="browser origins allowed (PLANNER_CORS_ORIGINS)")
     p.add_argument("--log-format", choices=("json", "text"), help="log lines (PLANNER_LOG_FORMAT, default json)")
     p.add_argument("--check", action="store_true", help="print the effective settings and exit (keys hidden)")
+    ray = p.add_argument_group("Ray Serve (service/ray_serve.py; the ray extra)")
+    ray.add_argument("--ray", action="store_true", help="serve N replicas of the app with Ray Serve instead of uvicorn")
+    ray.add_argument("--replicas", type=int, default=2, help="replicas with --ray (default 2)")
+    ray.add_argument("--ray-address", metavar="ADDR", help="join this Ray cluster (e.g. ray://head:10001 or "
+                                                          "auto); default: start a local one-node Ray")
+    ray.add_argument("--replica-cpus", type=float, default=1.0, help="CPUs Ray reserves per replica (default 1)")
 
 
 def run_serve(args: argparse.Namespace) -> int:
@@ -72,6 +79,17 @@ def run_serve(args: argparse.Namespace) -> int:
         for k, v in sorted(shown.items()):
             print(f"PLANNER_{k.upper()}={v}")
         return 0
+    if args.ray:
+        if args.workers is not None:
+            raise PlannerError("--workers is uvicorn's; with --ray the replicas are --replicas")
+        if args.replicas < 1 or args.replica_cpus <= 0:
+            raise PlannerError("--replicas must be >= 1 and --replica-cpus > 0")
+        from service.ray_serve import run
+
+        return run(settings.host, settings.port, args.replicas, settings.max_admitted_plans, args.ray_address,
+                   args.replica_cpus)
+    if args.ray_address is not None:
+        raise PlannerError("--ray-address needs --ray")
     import uvicorn
 
     # our access log (JSON, with request ids) replaces uvicorn's

@@ -17,6 +17,7 @@ Nothing under ``service/`` imports torch.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import os
 import sys
@@ -143,13 +144,18 @@ async def lifespan(app: FastAPI):
         state.map_ids = maps_to_serve(state.settings)
     except (PlannerError, OSError) as exc:
         refuse(str(exc))
-    thread = threading.Thread(target=load_maps, args=(state,), name="planner-load", daemon=True)
-    thread.start()
+    if getattr(app.state, "foreground_load", False):      # Ray Serve replicas: started = loaded
+        await asyncio.to_thread(load_maps, state)
+    else:
+        thread = threading.Thread(target=load_maps, args=(state,), name="planner-load", daemon=True)
+        thread.start()
     yield
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    """The ASGI app (cheap: nothing is loaded until the lifespan runs)."""
+def create_app(settings: Settings | None = None, foreground_load: bool = False) -> FastAPI:
+    """The ASGI app (cheap: nothing is loaded until the lifespan runs). ``foreground_load``: the lifespan
+    loads the maps and warms up before it lets the server start (``service.ray_serve``'s replicas), instead
+    of in the background behind a 503 ``/readyz``."""
     settings = settings or get_settings()
     configure_logging(settings.log_format)
     app = FastAPI(title="MGAIL planning service", version="0.1.0", lifespan=lifespan,
@@ -159,6 +165,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     admission = Admission(settings.max_admitted_plans, settings.max_concurrent_plans, metrics_)
     state = AppState(settings=settings, metrics=metrics_, admission=admission)
     app.state.planner = state
+    app.state.foreground_load = foreground_load
     errors.install(app)
     routers = (plan.router, route.router, maps.router, model.router, health.router, metrics.router, viewer.router)
     for r in routers:
