@@ -161,4 +161,4 @@ def test_lane_checks_settle_most_points_by_the_grid_and_equal_the_reference():
     corners = box_corners(boxes)
     on, _ = kernels.settled_by_cells(corners, np.ascontiguousarray(boxes[..., :2]), lanes.cells, lanes.cell_origin,
                                      lanes.CELL_M, lanes._wanted_dense(road))
-    assert on.mean() > 0.3, on.mean()
+    assert on.shape == (32, 90, 4) and on.mean() > 0.3, on.mean()

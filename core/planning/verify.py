@@ -275,7 +275,7 @@ def lane_checks(boxes: np.ndarray, lanes: FastLaneQuery, road_lanes: frozenset[i
         corner_ok, centre_ok = settled_by_cells(corners, centres, cells, lanes.cell_origin, float(lanes.CELL_M),
                                                 lanes._wanted_dense(road_lanes))
     else:
-        corner_ok, centre_ok = np.zeros((s, t), bool), np.zeros((s, t), bool)
+        corner_ok, centre_ok = np.zeros((s, t, 4), bool), np.zeros((s, t), bool)
     one_query = OFFROAD_TOLERANCE_M == ROUTE_TOLERANCE_M
     for lo in range(0, t, chunk_steps):
         hi = min(t, lo + chunk_steps)
@@ -283,14 +283,12 @@ def lane_checks(boxes: np.ndarray, lanes: FastLaneQuery, road_lanes: frozenset[i
         route_rows = np.flatnonzero(route_step == NO_FAILURE)
         if len(off_rows) == 0 and len(route_rows) == 0:
             break
-        off_todo = ~corner_ok[off_rows, lo:hi]                                    # (s', c) not settled
-        route_todo = ~centre_ok[route_rows, lo:hi]
-        corner_on = np.ones((len(off_rows), hi - lo), bool)
-        centre_in = np.ones((len(route_rows), hi - lo), bool)
-        oi, ot = np.nonzero(off_todo)
-        ri, rt = np.nonzero(route_todo)
+        corner_in = corner_ok[off_rows, lo:hi].copy()                            # (s', c, 4) settled so far
+        centre_in = centre_ok[route_rows, lo:hi].copy()
+        oi, ot, oc = np.nonzero(~corner_in)
+        ri, rt = np.nonzero(~centre_in)
         if len(oi) or len(ri):
-            pts_c = corners[off_rows[oi], lo + ot].reshape(-1, 2)                 # (n * 4, 2)
+            pts_c = corners[off_rows[oi], lo + ot, oc]                            # the corners left, (n, 2)
             pts_r = centres[route_rows[ri], lo + rt]
             if one_query:
                 pts = np.concatenate([pts_c, pts_r])
@@ -300,9 +298,9 @@ def lane_checks(boxes: np.ndarray, lanes: FastLaneQuery, road_lanes: frozenset[i
             else:
                 c_on, _ = lanes.lane_flags(pts_c, OFFROAD_TOLERANCE_M)
                 _, r_in = lanes.lane_flags(pts_r, ROUTE_TOLERANCE_M, road_lanes, np.zeros(len(pts_r), bool))
-            corner_on[oi, ot] = c_on.reshape(-1, 4).all(axis=1)
+            corner_in[oi, ot, oc] = c_on
             centre_in[ri, rt] = r_in
-        offroad_step[off_rows] = first_true(~corner_on, offset=lo + 1)
+        offroad_step[off_rows] = first_true(~corner_in.all(axis=-1), offset=lo + 1)
         route_step[route_rows] = first_true(~centre_in, offset=lo + 1)
     return offroad_step, route_step
 

@@ -62,28 +62,22 @@ def first_contacts(ego, ego_cos, ego_sin, ego_reach, others, oth_cos, oth_sin, o
 
 @njit(cache=True)
 def settled_by_cells(corners, centres, cells, origin, cell_m, wanted_dense):
-    """``FastLaneQuery``'s step -1 for the corners (S, T, 4, 2) and centres (S, T, 2) of boxes: per (s, t),
-    whether every corner lies in a cell settled on some lane (on the road within the tolerance), and
-    whether the centre lies in a cell settled on a lane with ``wanted_dense`` (on the road-route). False
-    means "not proven here", never "off": those points go to the exact query."""
+    """``FastLaneQuery``'s step -1 for the corners (S, T, 4, 2) and centres (S, T, 2) of boxes: per corner
+    (S, T, 4), whether it lies in a cell settled on some lane (on the road within the tolerance), and per
+    (s, t) whether the centre lies in a cell settled on a lane with ``wanted_dense`` (on the road-route).
+    False means "not proven here", never "off": those points go to the exact query."""
     s_n, t_n = corners.shape[0], corners.shape[1]
     nx, ny = cells.shape[0], cells.shape[1]
-    on_road = np.zeros((s_n, t_n), dtype=np.bool_)
+    on_road = np.zeros((s_n, t_n, 4), dtype=np.bool_)
     in_route = np.zeros((s_n, t_n), dtype=np.bool_)
     for s in range(s_n):
         for t in range(t_n):
-            ok = True
             for c in range(4):
                 x, y = corners[s, t, c, 0], corners[s, t, c, 1]
-                if not (math.isfinite(x) and math.isfinite(y)):
-                    ok = False
-                    break
-                i = math.floor((x - origin[0]) / cell_m)
-                j = math.floor((y - origin[1]) / cell_m)
-                if i < 0 or i >= nx or j < 0 or j >= ny or cells[i, j] < 0:
-                    ok = False
-                    break
-            on_road[s, t] = ok
+                if math.isfinite(x) and math.isfinite(y):
+                    i = math.floor((x - origin[0]) / cell_m)
+                    j = math.floor((y - origin[1]) / cell_m)
+                    on_road[s, t, c] = 0 <= i < nx and 0 <= j < ny and cells[i, j] >= 0
             x, y = centres[s, t, 0], centres[s, t, 1]
             if math.isfinite(x) and math.isfinite(y):
                 i = math.floor((x - origin[0]) / cell_m)
