@@ -4,7 +4,8 @@
   from the moment the middleware sees it until its answer is sent; at most ``PLANNER_MAX_ADMITTED_PLANS``
   are admitted at once (computing + waiting for one of the ``PLANNER_MAX_CONCURRENT_PLANS`` compute
   slots). One more is answered at once, before its body is read, with **503** ``overloaded`` and a
-  ``Retry-After`` header (whole seconds: the estimated time to drain the queue ahead of it, at least 1).
+  ``Retry-After`` header (whole seconds, at least 1: when it is likely to be admitted, after the plans
+  queued now and the clients refused before it; ``Admission.retry_after_s``).
   It runs on the event loop, not in the thread pool the plans run in, so a refusal never waits behind a
   plan; it sits inside access control and the quota (an unauthenticated or over-quota request never takes
   a place) and outside the body limit.
@@ -53,6 +54,7 @@ class Admission:
         self.admitted = 0              # in the service: waiting for a slot or computing
         self.computing = 0
         self.mean_plan_s: float | None = None
+        self._next_retry_s = -math.inf        # the retry time told to the last refused request (clock)
 
     # ---- on the event loop
     def try_admit(self) -> bool:
@@ -75,12 +77,19 @@ class Admission:
         self.metrics.in_flight.dec()
 
     def retry_after_s(self) -> int:
-        """Whole seconds until the queue ahead of a refused request has likely drained: the waiting plans
-        and one more, at the running mean compute time, over the compute slots (1 s before any plan)."""
+        """Whole seconds until this refused request is likely to be admitted: a virtual queue of retries.
+        The first refused client is told when the plans waiting now (and one more) are done, at the
+        running mean compute time over the compute slots (1 s per plan before any plan); each refused
+        after it is told one service time (mean / slots) later than the one before, so a burst refused
+        together does not come back together. At least 1 s, at most ``RETRY_AFTER_MAX_S``."""
+        now = self.clock()
         with self._lock:
             waiting = max(0, self.admitted - self.computing)
-        per_plan = self.mean_plan_s if self.mean_plan_s is not None else 1.0
-        return int(min(RETRY_AFTER_MAX_S, max(1, math.ceil((waiting + 1) * per_plan / self.max_concurrent))))
+            per_slot_s = (self.mean_plan_s if self.mean_plan_s is not None else 1.0) / self.max_concurrent
+            self._next_retry_s = min(now + RETRY_AFTER_MAX_S,
+                                     max(now + (waiting + 1) * per_slot_s, self._next_retry_s + per_slot_s))
+            wait_s = self._next_retry_s - now
+        return int(min(RETRY_AFTER_MAX_S, max(1, math.ceil(wait_s))))
 
     def load(self) -> dict:
         with self._lock:
