@@ -23,6 +23,7 @@ import os
 import shlex
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -34,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def start(max_admitted: int) -> tuple[subprocess.Popen, str, Path]:
     port = free_port()
-    log = ROOT / "bench" / "results" / ".backpressure_server.log"
+    log = Path(tempfile.gettempdir()) / f"backpressure_server_{port}.log"
     env = {**os.environ, "PLANNER_MAPS": "carla_Town03", "PLANNER_ONNX_THREADS": "1",
            "PLANNER_MAX_CONCURRENT_PLANS": "2", "PLANNER_MAX_ADMITTED_PLANS": str(max_admitted),
            "PLANNER_ACCESS_LOG": "false"}
