@@ -17,6 +17,7 @@ Nothing under ``service/`` imports torch.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import os
 import sys
@@ -30,6 +31,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.routing import APIRoute
 
 from core.errors import MapLoadError, PlannerError
+from service.admission import Admission, AdmissionMiddleware
 from service.api import errors
 from service.api.access import OPEN_PATHS, AccessControlMiddleware
 from service.api.deps import AppState
@@ -142,21 +144,28 @@ async def lifespan(app: FastAPI):
         state.map_ids = maps_to_serve(state.settings)
     except (PlannerError, OSError) as exc:
         refuse(str(exc))
-    thread = threading.Thread(target=load_maps, args=(state,), name="planner-load", daemon=True)
-    thread.start()
+    if getattr(app.state, "foreground_load", False):      # Ray Serve replicas: started = loaded
+        await asyncio.to_thread(load_maps, state)
+    else:
+        thread = threading.Thread(target=load_maps, args=(state,), name="planner-load", daemon=True)
+        thread.start()
     yield
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    """The ASGI app (cheap: nothing is loaded until the lifespan runs)."""
+def create_app(settings: Settings | None = None, foreground_load: bool = False) -> FastAPI:
+    """The ASGI app (cheap: nothing is loaded until the lifespan runs). ``foreground_load``: the lifespan
+    loads the maps and warms up before it lets the server start (``service.ray_serve``'s replicas), instead
+    of in the background behind a 503 ``/readyz``."""
     settings = settings or get_settings()
     configure_logging(settings.log_format)
     app = FastAPI(title="MGAIL planning service", version="0.1.0", lifespan=lifespan,
                   description="Route -> sample the MGAIL policy in closed loop -> verify -> rank. Coordinates: "
                               "the map's right-handed frame (metres, radians); states 1/15 s apart.")
-    state = AppState(settings=settings, metrics=Metrics(),
-                     plan_slots=threading.BoundedSemaphore(settings.max_concurrent_plans))
+    metrics_ = Metrics()
+    admission = Admission(settings.max_admitted_plans, settings.max_concurrent_plans, metrics_)
+    state = AppState(settings=settings, metrics=metrics_, admission=admission)
     app.state.planner = state
+    app.state.foreground_load = foreground_load
     errors.install(app)
     routers = (plan.router, route.router, maps.router, model.router, health.router, metrics.router, viewer.router)
     for r in routers:
@@ -165,9 +174,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     json_routes = frozenset((m, x.path) for r in routers for x in r.routes
                             if isinstance(x, APIRoute) and x.body_field is not None for m in (x.methods or ()))
     # add_middleware wraps: the last added runs first. Outermost: the request id and access log, then
-    # metrics (they see every request, 401/413/415/429 included), CORS (so error answers carry its headers
-    # too), access control, the body limit.
+    # metrics (they see every request, 401/413/415/429/503 included), CORS (so error answers carry its headers
+    # too), access control, admission (service.admission: a refused or unauthenticated request never takes a
+    # place), the body limit.
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes, json_routes=json_routes)
+    app.add_middleware(AdmissionMiddleware, admission=admission)
     app.add_middleware(AccessControlMiddleware, keys=settings.api_keys, quota_rps=settings.quota_rps,
                        quota_burst=settings.quota_burst)
     if settings.cors_origins:
