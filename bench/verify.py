@@ -32,8 +32,7 @@ import numpy as np  # noqa: E402
 
 def record(data: str, limit: int) -> list[tuple[list, dict]]:
     import service.planning.pipeline as pipeline
-    from core.data import test_sets
-    from core.data.storage import DatasetReader
+    from core.data import DatasetReader, test_sets
     from core.errors import PlannerError
     from core.maps import load_map
     from export.runtime import PolicyRuntime
