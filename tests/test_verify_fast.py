@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import zlib
 
 import numpy as np
 import pytest
@@ -108,7 +109,7 @@ def _candidates_on(road_map, rng, s: int, t: int):
 @pytest.mark.parametrize("map_id", ["carla_Town03", "carla_Town04", "carla_Town07"])
 def test_verify_equals_todays_implementation_field_by_field(map_id):
     road_map, lanes = _town(map_id)
-    rng = np.random.default_rng(abs(hash(map_id)) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(map_id.encode()))      # hash() of a str differs per process
     checked = {"collision": 0, "fault": 0, "offroad": 0, "route": 0}
     for _ in range(6):
         s, t, a = 32, 90, 10

@@ -200,18 +200,20 @@ def replan(page) -> dict:
 
 def test_clicking_a_candidate_shows_its_checks(page):
     from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.support.ui import Select
 
+    from tests.test_service import _wall_in_front
+
+    # a scene where candidates must fail whatever the policy: the example with a wall of cars across the lane
+    # ahead, planned by the hybrid planner (the learned samples and the rule proposals, diverse in speed and
+    # offset, so the pointer can pick another candidate); the shipped policy passes every check on the plain
+    # example for every seed tried
+    wall, ids = _wall_in_front(json.loads(EXAMPLE.read_text()))
+    paste(page, json.dumps(wall))
+    wait_for(page, "the pasted scene", lambda s: s["numAgents"] == len(ids) and s["status"].endswith("(pasted JSON)"))
+    Select(page.find_element("id", "opt-planner")).select_by_value("hybrid")
+    assert replan(page)["message"] is None
     cands = page.execute_script("return window.viewerDebug.response.candidates")
-    # a good policy may pass every check on the example at 6 s: longer plans and more samples (other seeds)
-    # until one fails, the options restored afterwards
-    for seed in range(6):
-        if any(not c["valid"] for c in cands):
-            break
-        set_option(page, "samples", 64)
-        set_option(page, "horizon", 9)
-        set_option(page, "seed", seed + 1)
-        assert replan(page)["message"] is None
-        cands = page.execute_script("return window.viewerDebug.response.candidates")
     invalid = [i for i, c in enumerate(cands) if not c["valid"]]
     assert invalid, "no plan of the example has an invalid candidate to inspect"
     i = invalid[0]
@@ -244,8 +246,9 @@ def test_clicking_a_candidate_shows_its_checks(page):
         "return Math.min(...c.x.map((x, k) => { const p = v.toScreen(x, c.y[k]);"
         " return Math.hypot(p[0] - arguments[1][0], p[1] - arguments[1][1]); }));", st["inspected"], end)
     assert gap_px < 8.0
-    for name, value in (("samples", 32), ("horizon", 6), ("seed", 0)):
-        set_option(page, name, value)
+    page.find_element("id", "load-example").click()
+    wait_for(page, "the example again", lambda s: s["message"] is None and s["numCandidates"] == 0)
+    Select(page.find_element("id", "opt-planner")).select_by_value("learned")
     assert replan(page)["message"] is None                   # the next tests see the example's default plan
 
 
