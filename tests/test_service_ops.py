@@ -134,9 +134,12 @@ def test_cors_allows_the_configured_origin_only(anonymous):
 def test_request_ids_are_echoed_or_generated_and_in_every_answer(client, anonymous):
     r = client.get("/model", headers={"X-Request-ID": "trace-42.a:b"})
     assert r.headers["x-request-id"] == "trace-42.a:b"
-    for bad in (b"x" * 200, b"has space", "ünï".encode(), b"a\x7fb", b"<script>"):
+    for bad in (b"x" * 200, b"has space", "ünï".encode(), b"a\tb", b"<script>"):
         r = client.get("/model", headers={"X-Request-ID": bad})
         assert r.headers["x-request-id"].encode() != bad and len(r.headers["x-request-id"]) == 32
+    # DEL is not a legal field-value byte (RFC 9110 5.5): httptools refuses the request before the app sees it
+    r = client.get("/model", headers={"X-Request-ID": b"a\x7fb"})
+    assert r.status_code == 400 and client.get("/healthz").status_code == 200
     ids = {client.get("/healthz").headers["x-request-id"] for _ in range(5)}
     assert len(ids) == 5
     answers = [anonymous.get("/model"), client.get("/nope"), client.post("/plan", json={}),
