@@ -14,7 +14,7 @@ with the same thread count. Variants:
 * ``ort_loop_spinning``: the same model, 2 threads whose idle workers spin (PolicyRuntime: no spinning);
 * ``ort_loop_traced``: the same with the step graph traced by torch.export (``step="traced"``);
 * ``ort_per_step``: the traced prepare graph, then T calls of the traced step graph from Python;
-* ``torch_eager``: ``export.onnx_export.reference_rollout`` (encode_static + encode_dynamic +
+* ``torch_eager``: ``export.references.reference_rollout`` (encode_static + encode_dynamic +
   ``Policy.rollout``, no grad).
 Writes the JSON to ``--out`` and a markdown table next to it (same stem, ``.md``).
 """
@@ -109,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from export.onnx_export import export_graphs, reference_rollout, runtime_inputs
+    from export.onnx_export import export_graphs
+    from export.references import reference_rollout, runtime_inputs
     from export.runtime import PolicyRuntime, session_options
     from training.closed_loop import LearnedPolicy
 

@@ -2,11 +2,14 @@
 AV's collisions count (``core.planning.verify``, nuPlan's at-fault rules) against every overlap.
 
 Runs the service pipeline in-process (``service.planning.pipeline.plan``, the shipped ``models/default``,
-one onnxruntime thread) on ``--limit`` unbiased test snapshots (``service.snapshot``: the other agents'
-futures are not sent, so the service extrapolates them at constant velocity, as a client without a
-predictor would) and counts, from the same answers, candidates valid under each rule.
+one onnxruntime thread, ``options.planner = learned``) on ``--limit`` unbiased test snapshots
+(``service.snapshot``: the other agents' futures are not sent, so the service extrapolates them at constant
+velocity, as a client without a predictor would) and counts, from the same answers, candidates valid under
+each rule; and, for the snapshots where no candidate is valid (the fallback answers), which checks the
+candidates fail there (a candidate can fail several).
 
-    python bench/verify_fault.py --data data/full --limit 200 --out bench/results/verify_fault.json
+    python bench/verify_fault.py --data data/full --limit 200 --out bench/results/verify_fault.json \
+        [--model models/default]
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ def main() -> int:
     p.add_argument("--limit", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--model", type=Path, default=ROOT / "models" / "default", help="exported model directory")
     args = p.parse_args()
 
     from core.data import test_sets
@@ -40,7 +44,9 @@ def main() -> int:
     from service.snapshot import plan_request_from_segment
 
     reader = DatasetReader(args.data)
-    runtime = PolicyRuntime(ROOT / "models" / "default", threads=1)
+    runtime = PolicyRuntime(args.model, threads=1)
+    failing: dict[str, int] = {}            # in fallback snapshots: candidates failing each check
+    fallback_candidates = 0
     bundles: dict[str, MapBundle] = {}
     n = refused = 0
     cand = {"at_fault": 0, "any": 0}
@@ -53,6 +59,7 @@ def main() -> int:
         if seg.map_id not in bundles:
             bundles[seg.map_id] = MapBundle.build(load_map(seg.map_id))
         body = plan_request_from_segment(seg, bundles[seg.map_id].road_map, seed=case.index)
+        body["options"] = {**body.get("options", {}), "planner": "learned"}
         try:
             out = plan(PlanRequest.model_validate(body), bundles[seg.map_id], runtime)
         except PlannerError:
@@ -67,6 +74,15 @@ def main() -> int:
         cand["at_fault"] += sum(v_fault)
         cand["any"] += sum(v_any)
         fallback["at_fault"] += not any(v_fault)
+        if not any(v_fault):
+            fallback_candidates += len(sampled)
+            for c in sampled:
+                ch = c["checks"]
+                names = [k for k in ("collision", "offroad", "route") if not ch[k]["ok"]]
+                if not ch["kinematics"]["ok"]:
+                    names.append(f"kinematics: {ch['kinematics']['reason']}")
+                for name in names:
+                    failing[name] = failing.get(name, 0) + 1
         fallback["any"] += not any(v_any)
     result = {
         "command": shlex.join(["python", "bench/verify_fault.py", *sys.argv[1:]]),
@@ -74,6 +90,9 @@ def main() -> int:
         "valid_fraction": {k: round(v / max(total_candidates, 1), 4) for k, v in cand.items()},
         "fallback_rate": {k: round(v / max(n, 1), 4) for k, v in fallback.items()},
         "valid_only_because_not_at_fault": rear_only,
+        "model": runtime.manifest["version"],
+        "fallback_snapshots_candidates_failing_pct": {k: round(100.0 * v / max(fallback_candidates, 1), 1)
+                                                      for k, v in sorted(failing.items(), key=lambda kv: -kv[1])},
         "seconds": round(time.perf_counter() - t0, 1),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -16,7 +16,7 @@ TRAIN_VARIANTS = ("bc", "bc_route", "mgail", "mgail_route", "mgail_bc", "mgail_b
                   "mgail_bc_traj_route")
 TRAIN_DEFAULTS = {"steps": 1000, "batch_size": 8, "horizon": 30, "seed": 0, "eval_every": 100, "workers": 0,
                   "lr": 3e-4, "perturb": 0.0, "dart": 0.0, "curriculum_steps": 0, "val_closed_loop": 0,
-                  "lane_prior": 0.0}
+                  "lane_prior": 0.0, "lane_prior_rate": 0.0}
 
 
 def configure_train(p: argparse.ArgumentParser) -> None:
@@ -68,12 +68,18 @@ def configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lane-prior", type=float, default=d["lane_prior"], metavar="GAIN",
                    help="the mixture means are offsets from a lane-keeping prior action (gain in 1/m, e.g. 0.1; "
                         "needs --residual-actions --route-frame; default: off)")
+    p.add_argument("--lane-prior-rate", type=float, default=d["lane_prior_rate"], metavar="RATE",
+                   help="with --lane-prior: scale its gain with speed to RATE / speed (1/s, e.g. 1.5), the "
+                        "--lane-prior gain its floor, so an offset decays in time at every speed (default: off)")
     p.add_argument("--lead-features", action="store_true",
                    help="route variants with --route-frame: the gaps along the route to the car ahead and to a red "
                         "light's stop line join the AV's own features")
     p.add_argument("--idm-prior", action="store_true",
                    help="with --lane-prior and --lead-features: the prior's speed follows IDM on the car ahead and "
                         "the red light instead of keeping the previous speed")
+    p.add_argument("--sign-prior", action="store_true",
+                   help="with --idm-prior: the prior also stops at stop and yield signs, stands 1 s and goes, as "
+                        "the expert does")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the rollout step (faster closed-loop steps after ~1-2 min of compiling)")
     p.add_argument("--init-from", type=Path, metavar="runs/NAME",
@@ -92,6 +98,7 @@ def run_train(args: argparse.Namespace) -> int:
                       curriculum_steps=args.curriculum_steps, val_closed_loop=args.val_closed_loop,
                       residual_actions=args.residual_actions, route_frame=args.route_frame, compile=args.compile,
                       lane_prior=args.lane_prior, lead_features=args.lead_features, idm_prior=args.idm_prior,
+                      sign_prior=args.sign_prior, lane_prior_rate=args.lane_prior_rate,
                       init_from=str(args.init_from) if args.init_from else None)
     last = train(cfg, ["planner", *sys.argv[1:]])
     if os.environ.get("RANK", "0") != "0":                          # under torchrun, rank 0 speaks
@@ -120,7 +127,7 @@ def configure_export(p: argparse.ArgumentParser) -> None:
 def run_export(args: argparse.Namespace) -> int:
     import shlex
 
-    from export.onnx_export import export_run  # torch: imported only here
+    from export.package import export_run  # torch: imported only here
 
     manifest = export_run(args.checkpoint, args.out, name=args.name, version=args.version,
                           eval_report=args.eval_report, command=shlex.join(["planner", *sys.argv[1:]]))

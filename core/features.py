@@ -18,6 +18,10 @@ Groups (F = feature width):
   first models were trained with).
 * lights (L, 8): [x, y, dx, dy, unknown, red, yellow, green] for the L nearest controlled stop lines.
 * route (P, 4): [x, y, dx, dy], P points every ``route_step_m`` along the goal route from the AV onwards.
+* signs (G, 4): [x, y, dx, dy] of G stop and yield signs' stop lines, one point per lane, those on the route
+  ahead first (``max_signs``; 0, the default of the models trained before them, packs none). Not an
+  encoder group: the longitudinal prior's stop-wait-go reads them (``training.lead.sign_scan``), as the
+  expert does at those signs.
 Every group has a boolean mask of its leading shape: True where real, False where padding.
 """
 
@@ -53,6 +57,7 @@ class FeatureConfig:
     light_radius_m: float = 80.0
     route_points: int = 40
     route_step_m: float = 4.0          # 160 m of route ahead: more than a 9 s horizon at 15 m/s
+    max_signs: int = 0                 # stop/yield-sign stop lines within light_radius_m (0: none, legacy)
 
 
 # What a feature config recorded before a field existed meant: packing made before the route corridor was
@@ -88,6 +93,8 @@ class PackedFeatures:
     route: np.ndarray
     route_mask: np.ndarray
     frame: np.ndarray
+    signs: np.ndarray
+    signs_mask: np.ndarray
 
 
 def to_frame(xy: np.ndarray, frame: np.ndarray) -> np.ndarray:
@@ -142,6 +149,18 @@ class StaticContext:
         self.light_ids = np.array([s.id for s in lights], dtype=np.int64)
         self.light_xy = np.array([[s.x, s.y] for s in lights]).reshape(-1, 2)
         self.light_dir = np.array([[np.cos(s.heading), np.sin(s.heading)] for s in lights]).reshape(-1, 2)
+        # a sign's stop line once per lane it controls, on that lane's centreline (where the expert stops;
+        # the line's own point sits up to 2.3 m off a lane when it spans two)
+        sign_xy, sign_h = [np.zeros((0, 2))], [np.zeros(0)]
+        for sl in road_map.stop_lines:
+            if sl.kind != "traffic_light":
+                for lid, ls in zip(sl.lane_ids, sl.lane_s_m, strict=True):
+                    xy, h = interpolate_polyline(road_map.lanes[lid].centerline, np.array([ls]))
+                    sign_xy.append(xy)
+                    sign_h.append(h)
+        self.sign_xy = np.concatenate(sign_xy)
+        h = np.concatenate(sign_h)
+        self.sign_dir = np.stack([np.cos(h), np.sin(h)], axis=-1)
 
 
 _STATIC: dict[tuple[str, float], StaticContext] = {}
@@ -233,8 +252,16 @@ def pack(road_map: RoadMap, ego_hist: np.ndarray, others_hist: np.ndarray, other
         route[:n, 2:4] = _rotate(np.stack([np.cos(h), np.sin(h)], axis=-1), -frame[2])
         route_mask[:n] = True
 
+    signs = np.zeros((config.max_signs, 4), np.float32)
+    signs_mask = np.zeros(config.max_signs, bool)
+    if config.max_signs and len(ctx.sign_xy):
+        cand = _sign_selection(ctx, cur, frame, np.asarray(route_polyline, dtype=np.float64), config)
+        signs[:len(cand), :2] = to_frame(ctx.sign_xy[cand], frame)
+        signs[:len(cand), 2:4] = _rotate(ctx.sign_dir[cand], -frame[2])
+        signs_mask[:len(cand)] = True
+
     return PackedFeatures(ego, ego_mask, agents, agents_mask, agent_ids, roadgraph, rg_mask, lights, lights_mask,
-                          packed_light_ids, route, route_mask, frame)
+                          packed_light_ids, route, route_mask, frame, signs, signs_mask)
 
 
 def pack_segment(segment: Segment, road_map: RoadMap, config: FeatureConfig, step: int = CURRENT_STEP,
@@ -283,6 +310,22 @@ def _roadgraph_selection(ctx: StaticContext, cur: np.ndarray, frame: np.ndarray,
     fill = near[n_near:]                                       # a short corridor leaves budget: nearest first
     fill = fill[~np.isin(fill, corridor)][: budget - n_near - len(corridor)]
     return np.concatenate([taken, corridor, fill]).astype(np.int64)
+
+
+def _sign_selection(ctx: StaticContext, cur: np.ndarray, frame: np.ndarray, route_polyline: np.ndarray,
+                    config: FeatureConfig) -> np.ndarray:
+    """Indices into ``ctx.sign_xy`` of the packed sign lines within ``light_radius_m``: those on the route
+    ahead first (within 1.5 m of it, in route order: the ones the AV will meet), then the nearest others
+    (Town07 has up to 19 sign lines within 80 m of a lane)."""
+    d = np.hypot(ctx.sign_xy[:, 0] - cur[0], ctx.sign_xy[:, 1] - cur[1])
+    cand = np.flatnonzero(d <= config.light_radius_m)
+    cand = cand[_nearest_first(d[cand], to_frame(ctx.sign_xy[cand], frame))]
+    if len(route_polyline) >= 2 and len(cand):
+        s_av = float(project_to_polyline(cur[None, :2], route_polyline)[0][0])
+        s, off = project_to_polyline(ctx.sign_xy[cand], route_polyline)
+        on = (np.abs(off) < 1.5) & (s > s_av - 2.0)
+        cand = np.concatenate([cand[on][np.argsort(s[on], kind="stable")], cand[~on]])
+    return cand[: config.max_signs]
 
 
 def _nearest_first(d: np.ndarray, local_xy: np.ndarray) -> np.ndarray:

@@ -20,13 +20,13 @@ Shapes: the feature sizes are fixed by the ``FeatureConfig``; the number of samp
 dynamic (limits in the manifest: ``MAX_SAMPLES``, ``MAX_HORIZON_STEPS``). Batch = one scene, no batch dim.
 Everything is float32; masks are bool.
 
-Torch only here; ``export.runtime`` runs the result with numpy + onnxruntime.
+Torch only here; ``export.runtime`` runs the result with numpy + onnxruntime; ``export.package`` writes a run
+as a model directory (``planner export``); ``export.references`` holds the torch rollout on the same inputs.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import onnx
@@ -48,8 +48,18 @@ MAX_HORIZON_STEPS = SEGMENT_STEPS - CURRENT_STEP - 1      # 135 = 9 s at 15 Hz: 
 PACKED_INPUTS = ("ego", "ego_mask", "agents", "agents_mask", "roadgraph", "roadgraph_mask", "lights",
                  "lights_mask", "route", "route_mask")
 STEP_INPUTS = ("agents_future", "agents_future_mask", "light_states")
+SIGN_INPUTS = ("signs", "signs_mask")     # sign-prior policies only (PolicyConfig.sign_prior)
 NOISE_INPUTS = ("gumbel", "normal")
 MODEL_INPUTS = (*PACKED_INPUTS, *STEP_INPUTS, *NOISE_INPUTS)
+
+
+def prepare_inputs(policy: Policy) -> tuple[str, ...]:
+    """The prepare graph's inputs (and, with the noise after them, the rollout model's)."""
+    return (*PACKED_INPUTS, *STEP_INPUTS, *(SIGN_INPUTS if policy.cfg.sign_prior else ()))
+
+
+def model_inputs(policy: Policy) -> tuple[str, ...]:
+    return (*prepare_inputs(policy), *NOISE_INPUTS)
 MODEL_OUTPUTS = ("poses", "actions", "log_probs", "logits", "means", "log_scales")
 
 
@@ -76,10 +86,11 @@ class PrepareGraph(nn.Module):
         self.policy, self.history = policy, history
 
     def forward(self, ego, ego_mask, agents, agents_mask, roadgraph, roadgraph_mask, lights, lights_mask, route,
-                route_mask, agents_future, agents_future_mask, light_states):
+                route_mask, agents_future, agents_future_mask, light_states, signs=None, signs_mask=None):
         policy, h = self.policy, self.history
         static = StaticInputs(roadgraph[None], roadgraph_mask[None], route[None], route_mask[None], lights[None],
-                              lights_mask[None])
+                              lights_mask[None], None if signs is None else signs[None],
+                              None if signs_mask is None else signs_mask[None])
         cache = policy.encode_static(static)
         track = av_track_from_packed(ego[None], ego_mask[None])
         hist_lights = lights[:, 4:8].unsqueeze(0).expand(h - 1, -1, -1)
@@ -116,9 +127,9 @@ class StepGraph(nn.Module):
     def forward(self, pose, motion, state, size, gumbel, normal, *caches):
         policy = self.policy
         enc = policy.encoder
-        if enc.route_frame:
-            raise ValueError("the traced step takes no route points: export route-frame policies with the fused "
-                             "step (the default)")
+        if enc.route_frame or policy.cfg.sign_prior:
+            raise ValueError("the traced step takes no route points or signs: export route-frame policies with the "
+                             "fused step (the default)")
         it = iter(caches)
         static_groups: dict[str, GroupCache] = {}
         dynamic_groups: dict[str, GroupCache] = {}
@@ -205,13 +216,20 @@ def example_inputs(policy: Policy, features: FeatureConfig, num_samples: int = 2
     route = torch.cat([torch.stack([torch.arange(p) * 4.0, torch.zeros(p)], -1),
                        torch.tensor([[1.0, 0.0]]).expand(p, 2)], -1)
     u = torch.rand(num_samples, horizon, k, generator=g).clamp(1e-9, 1 - 1e-9)
-    return {
+    x = {
         "ego": ego, "ego_mask": ego_mask, "agents": states(n, h), "agents_mask": mask(n, h), "roadgraph": rg,
         "roadgraph_mask": mask(r), "lights": lights, "lights_mask": mask(l), "route": route,
         "route_mask": torch.arange(p) < p - 3, "agents_future": states(horizon, n),
         "agents_future_mask": mask(horizon, n), "light_states": one_hot(horizon, l),
         "gumbel": -torch.log(-torch.log(u)), "normal": torch.randn(num_samples, horizon, 3, generator=g),
     }
+    if policy.cfg.sign_prior:     # sign lines on the route (y = 0) facing along it, 40 and 70 m ahead, the rest random
+        x["signs"] = torch.cat([torch.tensor([[40.0, 0.0, 1.0, 0.0], [70.0, 0.3, 1.0, 0.0]]),
+                                torch.cat([torch.randn(f.max_signs, 2, generator=g) * 30.0,
+                                           torch.nn.functional.normalize(torch.randn(f.max_signs, 2, generator=g),
+                                                                         dim=-1)], -1)])[: f.max_signs]
+        x["signs_mask"] = mask(f.max_signs)
+    return x
 
 
 def export_graphs(policy: Policy, features: FeatureConfig, step: str = "fused") -> ExportedGraphs:
@@ -224,10 +242,13 @@ def export_graphs(policy: Policy, features: FeatureConfig, step: str = "fused") 
     static_names, dynamic_names = _cache_names(policy)
     prepare_out = ["state0", "pose0", "motion0", "size", *static_names, *dynamic_names]
     prep_module = PrepareGraph(policy, features.history)
-    prep_args = tuple(x[n] for n in (*PACKED_INPUTS, *STEP_INPUTS))
+    names = prepare_inputs(policy)
+    if policy.cfg.sign_prior and not features.max_signs:
+        raise ValueError("a sign-prior policy needs features with max_signs > 0")
+    prep_args = tuple(x[n] for n in names)
     t_dim = torch.export.Dim("T", min=1, max=MAX_HORIZON_STEPS)
-    prep_shapes = {n: ({0: t_dim} if n in STEP_INPUTS else None) for n in (*PACKED_INPUTS, *STEP_INPUTS)}
-    prepare = _to_onnx(prep_module, prep_args, [*PACKED_INPUTS, *STEP_INPUTS], prepare_out, prep_shapes)
+    prep_shapes = {n: ({0: t_dim} if n in STEP_INPUTS else None) for n in names}
+    prepare = _to_onnx(prep_module, prep_args, list(names), prepare_out, prep_shapes)
     if step == "fused":
         return ExportedGraphs(prepare, None, fused_loop_model(prepare, policy, static_names, dynamic_names))
     if step != "traced":
@@ -276,7 +297,7 @@ def fused_loop_model(prepare: onnx.ModelProto, policy: Policy, static_names: lis
 
     enc = policy.encoder
     k = policy.cfg.num_components
-    hd = policy.cfg.gru_hidden
+    hd = policy.state_size
     outer = Builder("pre/")
     blocks = {}
     names = iter([*static_names, *dynamic_names])
@@ -553,126 +574,3 @@ def checked_bytes(model: onnx.ModelProto) -> bytes:
 
 # ----------------------------------------------------------------------------------------------------
 # A trained run -> models/NAME (model.onnx + manifest.json)
-
-
-def export_run(run_dir: str | Path, out_dir: str | Path, name: str | None = None, version: str | None = None,
-               eval_report: str | Path | None = None, command: str | None = None) -> dict:
-    """Export ``run_dir`` (config.json + best.pt, else checkpoint.pt, of ``planner train``) to ``out_dir``;
-    returns the manifest. The evaluation summary comes from ``eval_report`` or else reports/<run name>_unbiased.json."""
-    import dataclasses
-    import datetime
-    import json
-    import subprocess
-
-    import onnxruntime as ort
-
-    from core.fileio import atomic_write
-    from core.scene import DT_S
-    from export.manifest import (
-        FORMAT,
-        ModelError,
-        evaluation_summary,
-        io_spec,
-        sha256_bytes,
-        write_manifest,
-    )
-    from export.runtime import session_options
-    from training.closed_loop import LearnedPolicy
-
-    run_dir, out_dir = Path(run_dir), Path(out_dir)
-    learned = LearnedPolicy(run_dir)
-    policy, features = learned.policy, learned.features
-    report_path = Path(eval_report) if eval_report else Path("reports") / f"{run_dir.name}_unbiased.json"
-    if eval_report and not report_path.is_file():
-        raise ModelError(f"--eval-report {report_path}: no such file")
-    evaluation = (evaluation_summary(json.loads(report_path.read_text()), str(report_path))
-                  if report_path.is_file() else None)
-
-    graphs = export_graphs(policy, features)
-    data = checked_bytes(graphs.model)
-    session = ort.InferenceSession(data, session_options(1), providers=["CPUExecutionProvider"])
-    out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write(out_dir / "model.onnx", lambda f: f.write(data))
-    digest = sha256_bytes(data)
-
-    def git(*args: str) -> str | None:
-        try:
-            return subprocess.run(["git", *args], capture_output=True, text=True, check=True,
-                                  cwd=Path(__file__).parent).stdout.strip()
-        except (OSError, subprocess.CalledProcessError):
-            return None
-
-    import importlib.metadata as md
-
-    info = learned.run_info
-    manifest = {
-        "format": FORMAT,
-        "name": name or run_dir.name,
-        "version": version or f"{run_dir.name}-step{learned.step}-{digest[:8]}",
-        "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "files": {"model": {"path": "model.onnx", "sha256": digest, "bytes": len(data)}},
-        "sha256": digest,
-        "opset": OPSET,
-        "ir_version": graphs.model.ir_version,
-        "producer": graphs.model.producer_name,
-        "inputs": io_spec(session.get_inputs()),
-        "outputs": io_spec(session.get_outputs()),
-        "dt_s": DT_S,
-        "history_steps": features.history,
-        "limits": {"max_samples": MAX_SAMPLES, "max_horizon_steps": MAX_HORIZON_STEPS},
-        "num_components": policy.cfg.num_components,
-        "uses_route": policy.cfg.encoder.use_route,
-        "feature_config": dataclasses.asdict(features),
-        "rollout": {"graph": "prepare + Loop(step)", "noise": "gumbel (S, T, K) + normal (S, T, 3) inputs",
-                    "frame": "scene frame of core.features.pack (the AV's current pose)"},
-        "training": {"run": str(run_dir), "step": learned.step, "checkpoint_file": learned.checkpoint_file,
-                     "config": info.get("config"), "features": info.get("features"), "init_from": info.get("init_from"),
-                     "model": info.get("model"), "dataset_id": info.get("dataset_id"),
-                     "git_commit": info.get("git_commit"), "command": info.get("command"),
-                     "created": info.get("created")},
-        "dataset_id": info.get("dataset_id"),
-        # dirty: uncommitted changes to the code, not the files this export has just (re)written
-        "export": {"command": command, "git_commit": git("rev-parse", "HEAD"),
-                   "git_dirty": bool(git("status", "--porcelain", "--", ":/", f":(exclude){out_dir.resolve()}")),
-                   "torch": torch.__version__,
-                   "onnx": onnx.__version__, "onnxruntime": md.version("onnxruntime")},
-        "evaluation": evaluation,
-    }
-    write_manifest(out_dir, manifest)
-    return manifest
-
-
-# ----------------------------------------------------------------------------------------------------
-# Torch references (tests, bench/export.py)
-
-
-def runtime_inputs(example) -> dict:
-    """``PolicyRuntime.rollout`` arguments from a ``training.batch.SceneExample`` (its logged future):
-    packed, agents_future (T, N, 7), agents_future_mask (T, N), light_states (T, L, 4) one-hot at current + k."""
-    import numpy as np
-
-    h, t = example.history, example.horizon
-    states = example.light_states[h - 1: h - 1 + t]
-    return {"packed": example.packed, "agents_future": example.agents[h: h + t].astype(np.float32),
-            "agents_future_mask": example.agents_mask[h: h + t],
-            "light_states": np.eye(4, dtype=np.float32)[states]}
-
-
-def reference_rollout(policy: Policy, packed, agents_future, agents_future_mask, light_states,
-                      noise: tuple, naive: bool = False):
-    """``Policy.rollout`` (torch eager) on the runtime's inputs: history steps see the packed agents and the
-    packed light states, rollout step k the agents at current + k and ``light_states[k]``."""
-    gumbel, normal = (torch.as_tensor(x)[None] for x in noise)
-    t = normal.shape[2]
-    f = {k: torch.as_tensor(getattr(packed, k)) for k in PACKED_INPUTS}
-    h = f["ego"].shape[0]
-    static = StaticInputs(f["roadgraph"][None], f["roadgraph_mask"][None], f["route"][None], f["route_mask"][None],
-                          f["lights"][None], f["lights_mask"][None])
-    agents = torch.cat([f["agents"].transpose(0, 1), torch.as_tensor(agents_future[: t - 1])])[None]
-    mask = torch.cat([f["agents_mask"].transpose(0, 1), torch.as_tensor(agents_future_mask[: t - 1])])[None]
-    lights = torch.cat([f["lights"][None, :, 4:8].expand(h - 1, -1, -1), torch.as_tensor(light_states[:t])])[None]
-    with torch.no_grad():
-        cache = policy.encode_static(static, naive=naive)
-        dynamic = policy.encode_dynamic(cache, StepInputs(agents, mask, lights))
-        return policy.rollout(cache, dynamic, av_track_from_packed(f["ego"][None], f["ego_mask"][None]),
-                              (gumbel, normal))

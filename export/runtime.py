@@ -122,6 +122,8 @@ class PolicyRuntime:
             "light_states": np.asarray(light_states, f32), "gumbel": np.asarray(gumbel, f32),
             "normal": np.asarray(normal, f32),
         }
+        if "signs" in self._input_names:              # sign-prior models
+            feeds["signs"], feeds["signs_mask"] = packed.signs.astype(f32), packed.signs_mask.astype(b)
         dims: dict[str, int] = {}
         for spec in self.manifest["inputs"]:
             x = feeds[spec["name"]]

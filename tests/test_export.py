@@ -17,14 +17,9 @@ import torch
 from core.data.episodes import EpisodeConfig, run_episode
 from core.features import FeatureConfig
 from core.maps import load_map
-from export.onnx_export import (
-    MODEL_INPUTS,
-    example_inputs,
-    export_graphs,
-    export_run,
-    reference_rollout,
-    runtime_inputs,
-)
+from export.onnx_export import MODEL_INPUTS, example_inputs, export_graphs
+from export.package import export_run
+from export.references import reference_rollout, runtime_inputs
 from export.runtime import ModelError, PolicyRuntime
 from training.batch import segment_example
 from training.encoder import DynamicCache, EncoderConfig
@@ -131,11 +126,11 @@ def assert_relative(actual: np.ndarray, expected: np.ndarray, rel: float = 1e-4)
 # ---------------------------------------------------------------------------------------------- export
 
 
-def run_onnx(model: onnx.ModelProto, x: dict) -> dict[str, np.ndarray]:
+def run_onnx(model: onnx.ModelProto, x: dict, inputs: tuple[str, ...] = MODEL_INPUTS) -> dict[str, np.ndarray]:
     import onnxruntime as ort
 
     session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
-    assert [i.name for i in session.get_inputs()] == list(MODEL_INPUTS)
+    assert [i.name for i in session.get_inputs()] == list(inputs)
     feeds = {k: v.numpy() for k, v in x.items()}
     return dict(zip([o.name for o in session.get_outputs()], session.run(None, feeds), strict=True))
 
@@ -312,8 +307,11 @@ DEFAULT = REPO / "models" / "default"
 
 @pytest.mark.slow
 @pytest.mark.skipif(not (DEFAULT / "manifest.json").exists(), reason="models/default is not exported")
-def test_default_model_loads_and_matches_its_run(scene_inputs):
+def test_default_model_loads_and_matches_its_run():
     rt = PolicyRuntime(DEFAULT, threads=1)
+    seg = run_episode("synthetic_grid", 1, EpisodeConfig(num_agents=12, num_steps=160, egos_per_window=2))[0]
+    # packed as the service packs for this model: its own feature config
+    scene_inputs = runtime_inputs(segment_example(seg, load_map("synthetic_grid"), HORIZON, rt.feature_config))
     assert rt.manifest["evaluation"] is not None and rt.manifest["training"]["config"]["variant"]
     assert (DEFAULT / "model.onnx").stat().st_size < 8e6
     noise = rt.noise(0, 8, HORIZON, rt.num_components)

@@ -41,7 +41,7 @@ def circle_route(radius: float, turn: float, n: int = 36, step: float = 4.0):
     return xy, dirs, torch.ones(n, dtype=torch.bool)
 
 
-def drive(pose: torch.Tensor, route, ds: float, steps: int, gain: float = GAIN) -> torch.Tensor:
+def drive(pose: torch.Tensor, route, ds: float, steps: int, gain: float = GAIN, rate: float = 0.0) -> torch.Tensor:
     """The prior alone in closed loop through the delta dynamics: (steps + 1, 3) poses."""
     xy, dirs, mask = (t.view(1, 1, 1, *t.shape) for t in route)
     motion = torch.tensor([ds, 0.0, 0.0], dtype=torch.float64).view(1, 1, 3)
@@ -49,7 +49,7 @@ def drive(pose: torch.Tensor, route, ds: float, steps: int, gain: float = GAIN) 
     out = [pose[0, 0]]
     for _ in range(steps):
         st = route_state(pose.unsqueeze(2), xy, dirs, mask)
-        action = lane_prior_action(motion.unsqueeze(2), st, gain)[:, :, 0]
+        action = lane_prior_action(motion.unsqueeze(2), st, gain, rate)[:, :, 0]
         pose, motion = delta_step(pose, action), action
         out.append(pose[0, 0])
     return torch.stack(out)
@@ -65,6 +65,22 @@ def test_prior_returns_to_a_straight_lane_as_the_critically_damped_solution():
     expected = d0 * (1 + GAIN * s) * np.exp(-GAIN * s)
     assert np.abs(poses[:, 1].numpy() - expected).max() < 0.03
     assert poses[:, 1].min() > -0.02 and abs(float(poses[-1, 1])) < 0.1
+
+
+@pytest.mark.parametrize("speed", [4.0, 8.0])
+def test_speed_scaled_prior_returns_in_time_at_every_speed(speed):
+    """With ``rate`` the gain is rate / speed: an offset decays as d0 (1 + r t) exp(-r t) in *time* (within
+    3 cm), so at 4 and at 8 m/s a 0.5 m offset is back within 0.2 m after 3 s (``planner diagnose``'s
+    recovery criterion), where the fixed 0.1/m leaves 0.33 m at 4 m/s."""
+    from core.scene import DT_S
+    d0, rate = 0.5, 1.5
+    ds = speed * DT_S
+    poses = drive(torch.tensor([0.0, d0, 0.0], dtype=torch.float64), straight_route(), ds, 45, rate=rate)
+    t = np.arange(46) * DT_S
+    expected = d0 * (1 + rate * t) * np.exp(-rate * t)
+    assert np.abs(poses[:, 1].numpy() - expected).max() < 0.03 and abs(float(poses[-1, 1])) < 0.2
+    fixed = drive(torch.tensor([0.0, d0, 0.0], dtype=torch.float64), straight_route(), 4.0 * DT_S, 45)
+    assert abs(float(fixed[-1, 1])) > 0.3
 
 
 @pytest.mark.parametrize("turn", [1.0, -1.0])
@@ -122,8 +138,8 @@ def test_a_policy_with_a_zero_head_drives_the_prior(batch):
         Policy(dataclasses.replace(PolicyConfig(), lane_prior_gain=GAIN))
 
 
-@pytest.mark.parametrize("curvature", [True, False])
-def test_lane_prior_policy_exports_with_parity(curvature):
+@pytest.mark.parametrize(("curvature", "rate"), [(True, 0.0), (False, 0.0), (True, 1.5)])
+def test_lane_prior_policy_exports_with_parity(curvature, rate):
     """The fused ONNX step mirrors the prior: rollout poses and actions equal Policy.rollout, and its means
     minus the head's output are the prior computed in torch along the ONNX trajectory (for both route-frame
     feature geometries; the prior always uses the route polygon and circle)."""
@@ -132,7 +148,8 @@ def test_lane_prior_policy_exports_with_parity(curvature):
 
     torch.manual_seed(3)
     cfg = prior_config(TINY_POLICY)
-    cfg = dataclasses.replace(cfg, encoder=dataclasses.replace(cfg.encoder, route_frame_curvature=curvature))
+    cfg = dataclasses.replace(cfg, lane_prior_rate=rate,
+                              encoder=dataclasses.replace(cfg.encoder, route_frame_curvature=curvature))
     policy = Policy(cfg).eval()
     with torch.no_grad():
         policy.head.weight.mul_(5.0)
@@ -148,7 +165,7 @@ def test_lane_prior_policy_exports_with_parity(curvature):
     rmask = torch.as_tensor(inputs["packed"].route_mask)
     st = route_state(torch.as_tensor(out["poses"][None, :, :-1], dtype=torch.float64),
                      route[None, None, None, :, :2], route[None, None, None, :, 2:4], rmask[None, None, None])
-    prior = lane_prior_action(torch.as_tensor(motions[None, :, :-1], dtype=torch.float64), st, GAIN)[0].numpy()
+    prior = lane_prior_action(torch.as_tensor(motions[None, :, :-1], dtype=torch.float64), st, GAIN, rate)[0].numpy()
     plain = Policy(dataclasses.replace(cfg, lane_prior_gain=0.0, residual_actions=False)).eval()
     plain.load_state_dict(policy.state_dict())
     plain.action_scale.copy_(policy.action_scale)

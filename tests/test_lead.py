@@ -99,7 +99,8 @@ def test_lead_feature_policy_exports_with_parity(prior):
     a real synthetic-grid scene where both occur: rollout poses, actions and log-probs equal Policy.rollout's,
     with and without the lane prior, and with the longitudinal (IDM) prior on top of it."""
     from core.features import FeatureConfig
-    from export.onnx_export import PACKED_INPUTS, export_graphs, reference_rollout, runtime_inputs
+    from export.onnx_export import PACKED_INPUTS, export_graphs
+    from export.references import reference_rollout, runtime_inputs
     from tests.test_export import TINY_POLICY, run_onnx
 
     torch.manual_seed(4)
@@ -231,3 +232,157 @@ def test_reset_dx_residual_makes_every_components_dx_the_longitudinal_prior():
     torch.testing.assert_close(after[..., 0], want[..., None].expand_as(after[..., 0]))
     assert (before[..., 0] - after[..., 0]).abs().max() > 1e-4          # the source's head did move dx
     torch.testing.assert_close(after[..., 1:], before[..., 1:])
+
+
+def _sign_drive(route, signs, v0: float, steps: int = 400):
+    """The longitudinal prior alone in closed loop along a straight route (x axis) from x = 0 at v0 m/s with
+    stop or yield signs [(x, y, heading)] and no other car or light: (AV centre x, speed) per step."""
+    from training.lead import idm_prior_accel, initial_sign_state, sign_lines, sign_scan
+    xy, dirs, mask = (t.view(1, 1, 1, *t.shape) for t in route)
+    f64 = torch.float64
+    st_signs = torch.tensor([[x, y, math.cos(h), math.sin(h)] for x, y, h in signs], dtype=f64).view(1, 1, 1, -1, 4)
+    no_car = torch.zeros(1, 1, 1, 1, 7, dtype=f64)
+    far_light = torch.tensor([0.0, -50.0, 1.0, 0.0], dtype=f64).view(1, 1, 1, 1, 4)
+    length = torch.tensor([LEN], dtype=f64)
+    x, v, xs, vs = 0.0, v0, [], []
+    state = initial_sign_state(torch.zeros(1, 1, dtype=f64))
+    for _ in range(steps):
+        av = route_state(torch.tensor([x, 0.0, 0.0], dtype=f64).view(1, 1, 1, 3), xy, dirs, mask)
+        lead = lead_state(av, length, (xy, dirs, mask), no_car, torch.zeros(1, 1, 1, 1, dtype=torch.bool), far_light,
+                          torch.ones(1, 1, 1, 1, dtype=torch.bool), torch.zeros(1, 1, 1, 1, dtype=torch.bool))
+        speed = torch.tensor([[[v]]], dtype=f64)
+        lines = sign_lines(av, length, (xy, dirs, mask), st_signs,
+                           torch.ones(1, 1, 1, st_signs.shape[3], dtype=torch.bool))
+        gap, state = sign_scan(lines, speed, state)
+        acc = float(idm_prior_accel(lead, speed, length, gap))
+        dx = max(v * DT_S + DT_S * DT_S * acc, 0.0)
+        x, v = x + dx, dx / DT_S
+        xs.append(x)
+        vs.append(v)
+    return np.array(xs), np.array(vs)
+
+
+def test_sign_prior_stops_at_each_stop_sign_stands_a_second_and_goes():
+    """The expert's stop-wait-go (``core.sim.world``): from 10 m/s toward stop signs 45 m and 110 m ahead
+    on the route, the AV's front bumper stops within 2 m short of each line and never past it while it has
+    not stood still (< 0.1 m/s) for 1 s there, then drives on past it; a sign facing the other way and one
+    in the next lane (3.5 m off the route) are no obstacle."""
+    from training.lead import STILL_MPS
+    xs, vs = _sign_drive(straight_route(), [(45.0, 0.0, 0.0), (110.0, 0.0, 0.0)], 10.0, steps=600)
+    front = xs + LEN / 2
+    for line in (45.0, 110.0):
+        before = front <= line
+        crossed = int(np.argmax(~before))
+        assert not before.all(), f"never passed the sign at {line} m"
+        still = (vs[:crossed] < STILL_MPS) & (front[:crossed] > line - 2.0)
+        assert still.sum() * DT_S >= 1.0 - 1e-9, f"stood {still.sum() * DT_S:.2f} s at {line} m"
+        assert front[:crossed].max() <= line + 1e-6
+    xs, vs = _sign_drive(straight_route(), [(45.0, 0.0, math.pi), (45.0, 3.5, 0.0)], 10.0, steps=150)
+    assert vs.min() > 9.0 and xs[-1] > 60.0
+
+
+SIGN_TOWN, SIGN_SEED = "carla_Town07", 6      # the expert's first AV stops at a stop sign 16.6 m ahead
+
+
+@pytest.fixture(scope="module")
+def stop_sign_segment():
+    return run_episode(SIGN_TOWN, SIGN_SEED, EpisodeConfig(num_agents=6, num_steps=160, egos_per_window=2))[0]
+
+
+def sign_policy(zero_head: bool) -> Policy:
+    from tests.test_export import TINY_POLICY
+    cfg = prior_config(TINY_POLICY)
+    cfg = dataclasses.replace(cfg, idm_prior=True, sign_prior=True,
+                              encoder=dataclasses.replace(cfg.encoder, lead_features=True))
+    torch.manual_seed(0)
+    policy = Policy(cfg).eval()
+    if zero_head:
+        with torch.no_grad():
+            policy.head.weight.zero_()
+            policy.head.bias.zero_()
+    return policy
+
+
+@pytest.mark.maps
+def test_packed_signs_sit_on_their_lanes_and_the_routes_come_first(stop_sign_segment):
+    """Each packed sign point lies on the centreline of a lane its stop line controls, facing along it
+    (shapely distance to the raw lanelet centreline); the sign on the AV's route is first; without
+    ``max_signs`` nothing is packed."""
+    from shapely.geometry import LineString, Point
+
+    from core.features import FeatureConfig, from_frame, pack_segment
+    road_map = load_map(SIGN_TOWN)
+    packed = pack_segment(stop_sign_segment, road_map, FeatureConfig(max_signs=8))
+    assert packed.signs_mask.sum() >= 2
+    lanes = [(lid, ls) for sl in road_map.stop_lines if sl.kind != "traffic_light"
+             for lid, ls in zip(sl.lane_ids, sl.lane_s_m, strict=True)]
+    for row in packed.signs[packed.signs_mask]:
+        xy = from_frame(row[:2].astype(np.float64), packed.frame)
+        heading = math.atan2(row[3], row[2]) + packed.frame[2]
+        near = [(LineString(road_map.lanes[lid].centerline).distance(Point(xy)), lid, ls) for lid, ls in lanes]
+        d, lid, ls = min(near)
+        line = LineString(road_map.lanes[lid].centerline)
+        assert d < 1e-3 and abs(line.project(Point(xy)) - ls) < 0.05
+        a, b = line.interpolate(max(ls - 0.5, 0.0)), line.interpolate(ls + 0.5)
+        assert math.cos(math.atan2(b.y - a.y, b.x - a.x) - heading) > 0.999
+    first = packed.signs[0]
+    assert abs(first[1]) < 0.5 and 10.0 < first[0] < 25.0          # on the route, ahead (scene frame: x along)
+    assert pack_segment(stop_sign_segment, road_map, FeatureConfig()).signs.shape == (0, 4)
+
+
+@pytest.mark.maps
+def test_teacher_forced_sign_prior_equals_stepping_along_the_expert(stop_sign_segment):
+    """BC's teacher-forced pass (the stop-wait-go scanned over the whole track at once) gives the same mixture
+    at every future step as ``warm_up`` + ``step`` along the expert's own poses (the sign state carried in
+    the policy state), over 8 s in which the expert stops at the sign and the sign state changes."""
+    from core.features import FeatureConfig
+
+    policy = sign_policy(zero_head=False)
+    horizon = 120
+    b = collate([segment_example(stop_sign_segment, load_map(SIGN_TOWN), horizon, FeatureConfig(max_signs=8))])
+    h = b.history
+    with torch.no_grad():
+        cache = policy.encode_static(b.static)
+        dyn = policy.encode_dynamic(cache, b.steps)
+        tf = policy.teacher_forced(cache, dyn, b.expert)
+        state = policy.warm_up(cache, dyn.steps(0, h - 1), b.history_track.steps(0, h - 1))
+        waits = []
+        for k in range(horizon):
+            t = h - 1 + k
+            gmm, state = policy.step(cache, dyn.steps(t, t + 1), b.expert.pose[:, t:t + 1], b.expert.motion[:, t:t + 1],
+                                     b.expert.size, state)
+            torch.testing.assert_close(gmm.means[:, 0], tf.means[:, t], rtol=1e-4, atol=1e-5)
+            waits.append(float(state[0, 0, -2]))
+    assert max(waits) >= 0.5                       # the expert stood still at the sign within the horizon
+
+
+@pytest.mark.maps
+def test_sign_prior_exports_with_parity_on_a_real_stop_sign(stop_sign_segment):
+    """Town07, an expert approaching a stop sign 16.6 m ahead at 6.9 m/s (seed 6): the sign prior alone (a
+    zero head, no Gaussian noise) stops at the line, stands 1 s and drives on within 8 s, and the fused ONNX
+    rollout (the sign state carried in the Loop after the GRU's) equals Policy.rollout's."""
+    from core.features import FeatureConfig
+    from export.onnx_export import export_graphs, model_inputs, prepare_inputs
+    from export.references import reference_rollout, runtime_inputs
+    from tests.test_export import run_onnx
+    from training.lead import STILL_MPS
+
+    policy = sign_policy(zero_head=True)
+    feat = FeatureConfig(max_signs=8)
+    horizon, samples = 120, 2
+    inputs = runtime_inputs(segment_example(stop_sign_segment, load_map(SIGN_TOWN), horizon, feat))
+    rng = np.random.default_rng(0)
+    noise = (rng.gumbel(size=(samples, horizon, 8)).astype(np.float32), np.zeros((samples, horizon, 3), np.float32))
+    ref = reference_rollout(policy, **inputs, noise=noise)
+    speed = ref.motions[0, :, 1:, 0].numpy() / DT_S                                         # (S, T)
+    for v in speed:
+        still = np.flatnonzero(v < STILL_MPS)
+        assert len(still) >= round(1.0 / DT_S), "never stood 1 s at the sign"
+        assert v[still[-1]:].max() > 0.5, "did not drive on after the stop"
+    packed = inputs["packed"]
+    x = {k: torch.as_tensor(getattr(packed, k)) for k in prepare_inputs(policy) if hasattr(packed, k)}
+    x.update({k: torch.as_tensor(inputs[k]) for k in ("agents_future", "agents_future_mask", "light_states")})
+    x.update(gumbel=torch.as_tensor(noise[0]), normal=torch.as_tensor(noise[1]))
+    out = run_onnx(export_graphs(policy, feat, step="fused").model, x, model_inputs(policy))
+    np.testing.assert_allclose(out["poses"], ref.poses[0].numpy(), atol=1e-3, rtol=0)
+    np.testing.assert_allclose(out["actions"], ref.actions[0].numpy(), atol=1e-5, rtol=0)

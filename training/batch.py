@@ -161,7 +161,8 @@ def collate(examples: list[SceneExample], dtype: torch.dtype = torch.float32) ->
     static = StaticInputs(
         roadgraph=stack(lambda x: x.packed.roadgraph), roadgraph_mask=stack_bool(lambda x: x.packed.roadgraph_mask),
         route=stack(lambda x: x.packed.route), route_mask=stack_bool(lambda x: x.packed.route_mask),
-        lights=stack(lambda x: x.packed.lights), lights_mask=stack_bool(lambda x: x.packed.lights_mask))
+        lights=stack(lambda x: x.packed.lights), lights_mask=stack_bool(lambda x: x.packed.lights_mask),
+        signs=stack(lambda x: x.packed.signs), signs_mask=stack_bool(lambda x: x.packed.signs_mask))
     one_hot = torch.nn.functional.one_hot(stack(lambda x: x.light_states, torch.int64), LIGHT_STATES)
     steps = StepInputs(stack(lambda x: x.agents), stack_bool(lambda x: x.agents_mask), one_hot.to(dtype))
 

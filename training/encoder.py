@@ -315,6 +315,7 @@ class StaticCache:
     naive: bool
     geometry_kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)  # per block
     route_points: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None  # xy m, dir, mask (B, 1, 1, P, .)
+    signs: tuple[torch.Tensor, torch.Tensor] | None = None   # sign lines (B, 1, 1, G, 4) m and mask (B, 1, 1, G)
 
 
 @dataclass
@@ -426,8 +427,11 @@ class SceneEncoder(nn.Module):
                                         for i, g in enumerate(self.block_groups)}
         route_points = ((self._sample_dims(static.route[..., :2], 2), self._sample_dims(static.route[..., 2:4], 2),
                          self._sample_dims(static.route_mask, 1)) if self.route_frame else None)
+        signs = None
+        if static.signs is not None and static.signs_mask is not None and static.signs.shape[1]:
+            signs = (self._sample_dims(static.signs, 2), self._sample_dims(static.signs_mask, 1))
         return StaticCache(groups, lxy, ldirs, psi_features(lxy, ldirs), self._sample_dims(static.lights_mask, 1),
-                           naive, geometry_kv, route_points)
+                           naive, geometry_kv, route_points, signs)
 
     def encode_dynamic(self, cache: StaticCache, steps: StepInputs) -> DynamicCache:
         """Agents and light states over T' steps, once for all samples: (B, T', ...) -> (B, 1, T', ...)."""

@@ -26,7 +26,8 @@ class StaticInputs:
     """Per scene, scene frame (``core.features.PackedFeatures`` as tensors, batch first).
 
     roadgraph (B, R, 7) + mask (B, R); route (B, P, 4) + mask (B, P); lights (B, L, 8) + mask (B, L): only
-    the light geometry [x, y, dx, dy] is static, its states come per step (``StepInputs``)."""
+    the light geometry [x, y, dx, dy] is static, its states come per step (``StepInputs``); signs (B, G, 4)
+    + mask (B, G): the stop and yield signs' lines (none: G = 0 or None)."""
 
     roadgraph: torch.Tensor
     roadgraph_mask: torch.Tensor
@@ -34,6 +35,8 @@ class StaticInputs:
     route_mask: torch.Tensor
     lights: torch.Tensor
     lights_mask: torch.Tensor
+    signs: torch.Tensor | None = None
+    signs_mask: torch.Tensor | None = None
 
 
 @dataclass

@@ -1,7 +1,7 @@
 """What a car-following model reads, as ego features: the gap along the goal route to the nearest car in the
 route's corridor ahead and that car's speed, and the gap to the next red (or yellow) light on the route.
 Joined to the ego group of policies with ``EncoderConfig.lead_features``; mirrored node by node in the fused
-ONNX step (``export.fused_step.lead_nodes``).
+ONNX step (``export.prior_nodes.lead_nodes``).
 
 Why: with lateral control solved by the lane-keeping prior, the shipped policy's remaining failures are speed
 errors against other cars (``planner diagnose``: 8.2 % of segments it hit something while > 2 m/s faster
@@ -21,7 +21,9 @@ from typing import NamedTuple
 
 import torch
 
+from core.scene import DT_S
 from core.sim.driver import MAX_BRAKE_MPS2
+from core.sim.world import STOP_SIGN_WAIT_S
 from training.route_frame import RouteState, route_state
 
 LEAD_FEATURES = 6
@@ -42,6 +44,12 @@ INPUT_GAIN = 10.0
 # 50 km/h limit (the CARLA files carry no other)
 IDM_ACCEL_MPS2, IDM_DECEL_MPS2, IDM_HEADWAY_S, IDM_MIN_GAP_M = 1.6, 2.0, 1.5, 2.75
 IDM_DESIRED_SPEED_MPS = 0.925 * 50 / 3.6
+# stop and yield signs, as the expert treats them (``core.sim.world``): stop at the line, stand still for
+# STOP_SIGN_WAIT_S, then go; a sign counts as stopped at within SIGN_CLEAR_GAP_M of its line below
+# SIGN_CLEAR_MPS, and standing still is below STILL_MPS
+SIGN_CLEAR_GAP_M, SIGN_CLEAR_MPS, STILL_MPS = 2.0, 0.3, 0.1
+SIGN_STATE = 2             # the carried state: [seconds standing still, route arc of the last sign cleared]
+NO_SIGN_CLEARED = -_FAR
 
 
 def _on_route(xy: torch.Tensor, dirs: torch.Tensor, mask: torch.Tensor, pose: torch.Tensor) -> RouteState:
@@ -117,10 +125,12 @@ def idm_accel(v: torch.Tensor, gap: torch.Tensor, dv: torch.Tensor) -> torch.Ten
     return IDM_ACCEL_MPS2 * (free - (s_star / gap.clamp(min=0.1)) ** 2)
 
 
-def idm_prior_accel(lead: LeadState, av_speed: torch.Tensor, av_length: torch.Tensor) -> torch.Tensor:
+def idm_prior_accel(lead: LeadState, av_speed: torch.Tensor, av_length: torch.Tensor,
+                    sign_gap: torch.Tensor | None = None) -> torch.Tensor:
     """The longitudinal prior's acceleration (B, S, T) m/s^2: IDM on the lead and on a red light's stop line
     (a standing obstacle ``IDM_MIN_GAP_M`` past the line, as the expert places it), the more cautious of the
-    two, within [-MAX_BRAKE_MPS2, IDM_ACCEL_MPS2]. av_length (B,).
+    two, within [-MAX_BRAKE_MPS2, IDM_ACCEL_MPS2]. av_length (B,). ``sign_gap`` (B, S, T): the bumper gap
+    to a sign's line the AV must stop at (``sign_scan``), a third obstacle placed the same way.
 
     Why: the policy's own speed changes are half the expert's (teacher-forced slope of the predicted on the
     expert's acceleration 0.56, R^2 0.50), so it brakes late for stopped cars (14 of its 32 collisions in
@@ -131,4 +141,56 @@ def idm_prior_accel(lead: LeadState, av_speed: torch.Tensor, av_length: torch.Te
     line_gap = torch.where(lead.has_red, lead.line - half - 0.5 + IDM_MIN_GAP_M, torch.full_like(lead.line, _FAR))
     a = torch.minimum(idm_accel(av_speed, lead.gap, av_speed - lead.speed),
                       idm_accel(av_speed, line_gap, av_speed))
+    if sign_gap is not None:
+        a = torch.minimum(a, idm_accel(av_speed, sign_gap.clamp(min=0.0) + IDM_MIN_GAP_M, av_speed))
     return a.clamp(-MAX_BRAKE_MPS2, IDM_ACCEL_MPS2)
+
+
+class SignLines(NamedTuple):
+    """Stop lines of stop and yield signs against the AV, all (B, S, T, G): ``along`` the line's route arc
+    (m), ``gap`` the AV's bumper gap to it as the expert measures it (line - front bumper - 0.5 m), ``on``:
+    a real line within 1.5 m of the route, facing along it, between 1 m behind the bumper and 60 m ahead."""
+
+    along: torch.Tensor
+    gap: torch.Tensor
+    on: torch.Tensor
+
+
+def sign_lines(av: RouteState, av_length: torch.Tensor, route: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+               signs: torch.Tensor, signs_mask: torch.Tensor) -> SignLines:
+    """av: the AV's route state (B, S, T); av_length (B,); route points (B, 1, 1, P, .); signs (B, 1, 1, G, 4)
+    [x, y, dx, dy] (m, scene frame) with signs_mask (B, 1, 1, G)."""
+    xy, dirs, mask = route
+    h = torch.atan2(signs[..., 3], signs[..., 2])
+    ls = _on_route(xy, dirs, mask, torch.cat([signs[..., :2], h[..., None]], -1))           # (B, 1, 1, G)
+    along = ls.along.expand(*av.along.shape, ls.along.shape[-1])
+    gap = along - av.along[..., None] - 0.5 * av_length.view(-1, 1, 1, 1) - 0.5
+    on = (signs_mask & (ls.offset.abs() < STOP_LINE_CORRIDOR_M) & (ls.cos_err > ALIGNED_COS) & (ls.valid > 0)
+          & (gap > -1.0) & (gap < RANGE_M))
+    return SignLines(along, gap, on)
+
+
+def sign_scan(lines: SignLines, speed: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The expert's stop-wait-go over T steps: the bumper gap (B, S, T) to the sign line the AV must stop at
+    (``_FAR``: none) and the carried state (B, S, SIGN_STATE) after the last step. speed (B, S, T) m/s;
+    state (B, S, SIGN_STATE) before the first step.
+
+    At each step the still-time grows while the AV stands (else resets); the nearest line ahead not yet
+    cleared is cleared once the AV has stood within 2 m of it for 1 s, and is then no obstacle any more."""
+    wait, cleared = state[..., 0], state[..., 1]
+    gaps = []
+    for t in range(speed.shape[-1]):
+        v, along, gap = speed[..., t], lines.along[..., t, :], lines.gap[..., t, :]
+        wait = torch.where(v < STILL_MPS, wait + DT_S, torch.zeros_like(wait))
+        open_ = lines.on[..., t, :] & (along > cleared[..., None] + 0.1)
+        g, idx = torch.where(open_, gap, torch.full_like(gap, _FAR)).min(-1)
+        clear = open_.any(-1) & (g < SIGN_CLEAR_GAP_M) & (v < SIGN_CLEAR_MPS) & (wait >= STOP_SIGN_WAIT_S)
+        cleared = torch.where(clear, torch.gather(along, -1, idx[..., None])[..., 0], cleared)
+        open_ = open_ & (along > cleared[..., None] + 0.1)
+        gaps.append(torch.where(open_, gap, torch.full_like(gap, _FAR)).min(-1).values)
+    return torch.stack(gaps, -1), torch.stack([wait, cleared], -1)
+
+
+def initial_sign_state(like: torch.Tensor) -> torch.Tensor:
+    """(..., SIGN_STATE) for ``like`` (...): not standing, no sign cleared."""
+    return torch.stack([torch.zeros_like(like), torch.full_like(like, NO_SIGN_CLEARED)], -1)

@@ -31,7 +31,7 @@ from core.scene import DT_S
 from training.encoder import DynamicCache, EncoderConfig, SceneEncoder, StaticCache
 from training.gmm import ACTION_DIM, GaussianMixture, squash_log_scales
 from training.inputs import AVTrack, StaticInputs, StepInputs, delta_step
-from training.lead import idm_prior_accel
+from training.lead import SIGN_STATE, idm_prior_accel, initial_sign_state, sign_lines, sign_scan
 from training.route_frame import lane_prior_action, route_state
 
 
@@ -53,9 +53,15 @@ class PolicyConfig:
     # ``training.route_frame.lane_prior_action`` with this gain (1/m) instead of from the previous action;
     # 0 = off (the models trained before it)
     lane_prior_gain: float = 0.0
+    # ... scaled with speed to this rate (1/s; ``lane_prior_action``'s rate, the gain its floor; 0 = off)
+    lane_prior_rate: float = 0.0
     # longitudinal prior (needs the lane prior and the lead features): the prior's dx follows IDM on the lead
     # and the red light (``training.lead.idm_prior_accel``) instead of keeping the previous speed
     idm_prior: bool = False
+    # stop and yield signs in the longitudinal prior (needs it and ``FeatureConfig.max_signs``): stop at the
+    # line, stand 1 s, go, as the expert does (``training.lead.sign_scan``); the policy's state then carries
+    # SIGN_STATE more channels after the GRU's (still-time, the last sign cleared)
+    sign_prior: bool = False
 
 
 @dataclass
@@ -105,26 +111,41 @@ class Policy(nn.Module):
     def encode_dynamic(self, cache: StaticCache, steps: StepInputs) -> DynamicCache:
         return self.encoder.encode_dynamic(cache, steps)
 
+    @property
+    def state_size(self) -> int:
+        """Channels of the recurrent state: the GRU's, then the sign prior's."""
+        return self.cfg.gru_hidden + (SIGN_STATE if self.cfg.sign_prior else 0)
+
     def initial_state(self, batch: int, samples: int, like: torch.Tensor) -> torch.Tensor:
-        return like.new_zeros((batch, samples, self.cfg.gru_hidden))
+        state = like.new_zeros((batch, samples, self.cfg.gru_hidden))
+        if self.cfg.sign_prior:
+            state = torch.cat([state, initial_sign_state(state[..., 0])], -1)
+        return state
 
     def _encode(self, cache: StaticCache, dynamic: DynamicCache, pose: torch.Tensor, motion: torch.Tensor,
-                size: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                size: torch.Tensor, signs: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """Latents and what the means are offsets from (``gmm``) for poses and previous actions (B, S, T, 3); the
-        route state (curvature geometry) is computed once for the prior and the encoder's route features."""
+        route state (curvature geometry) is computed once for the prior and the encoder's route features.
+        ``signs``: the sign prior's state (B, S, SIGN_STATE) before these T steps; the third value is the
+        state after them (None without the sign prior)."""
         if not self.cfg.lane_prior_gain:
-            return self.encoder(cache, dynamic, pose, motion, size), motion
+            return self.encoder(cache, dynamic, pose, motion, size), motion, None
         assert cache.route_points is not None
         st = route_state(pose, *cache.route_points)
         lead = self.encoder.lead_state(cache, dynamic, st, size) if self.encoder.lead else None
-        prior = lane_prior_action(motion, st, self.cfg.lane_prior_gain)
+        prior = lane_prior_action(motion, st, self.cfg.lane_prior_gain, self.cfg.lane_prior_rate)
         if self.cfg.idm_prior:
             assert lead is not None
-            accel = idm_prior_accel(lead, motion[..., 0] / DT_S, size[:, 0])
+            speed, sign_gap = motion[..., 0] / DT_S, None
+            if self.cfg.sign_prior and cache.signs is not None:
+                assert signs is not None
+                sign_gap, signs = sign_scan(sign_lines(st, size[:, 0], cache.route_points, *cache.signs), speed, signs)
+            accel = idm_prior_accel(lead, speed, size[:, 0], sign_gap)
             dx = (motion[..., 0] + DT_S * DT_S * accel).clamp(min=0.0)
             dx = st.valid * dx + (1.0 - st.valid) * motion[..., 0]
             prior = torch.cat([dx[..., None], prior[..., 1:]], -1)
-        return self.encoder(cache, dynamic, pose, motion, size, route=st, lead=lead), prior
+        return self.encoder(cache, dynamic, pose, motion, size, route=st, lead=lead), prior, signs
 
     def gmm(self, hidden: torch.Tensor, base: torch.Tensor) -> GaussianMixture:
         """GMM parameters from GRU outputs (..., hidden) and what the means are offsets from (..., 3) with
@@ -145,30 +166,41 @@ class Policy(nn.Module):
     def step(self, cache: StaticCache, dynamic: DynamicCache, pose: torch.Tensor, motion: torch.Tensor,
              size: torch.Tensor, state: torch.Tensor) -> tuple[GaussianMixture, torch.Tensor]:
         """One step for S samples: pose, motion (B, S, 3), state (B, S, Hd), ``dynamic`` one step (T' = 1).
-        Returns the GMM (B, S, K, ...) and the new GRU state."""
-        x, base = self._encode(cache, dynamic, pose.unsqueeze(2), motion.unsqueeze(2), size)
-        state = self._gru_step(x.squeeze(2), state)
-        return self.gmm(state, base.squeeze(2)), state
+        Returns the GMM (B, S, K, ...) and the new state (``state_size`` channels)."""
+        hd = self.cfg.gru_hidden
+        signs = state[..., hd:] if self.cfg.sign_prior else None
+        x, base, signs = self._encode(cache, dynamic, pose.unsqueeze(2), motion.unsqueeze(2), size, signs)
+        h = self._gru_step(x.squeeze(2), state[..., :hd])
+        return self.gmm(h, base.squeeze(2)), (h if signs is None else torch.cat([h, signs], -1))
 
     def warm_up(self, cache: StaticCache, dynamic: DynamicCache, track: AVTrack) -> torch.Tensor:
         """Teacher-forced GRU state (B, 1, Hd) after the T steps of ``track`` (invalid steps skipped);
-        ``dynamic`` covers the same T steps."""
-        x = self.encoder(cache, dynamic, track.pose.unsqueeze(1), track.motion.unsqueeze(1), track.size)[:, 0]
-        state = self.initial_state(x.shape[0], 1, x)
+        ``dynamic`` covers the same T steps. With the sign prior the state goes on with the sign state after
+        the track (the expert's own stops at signs count)."""
+        pose, motion = track.pose.unsqueeze(1), track.motion.unsqueeze(1)
+        signs = None
+        if self.cfg.sign_prior:
+            x, _, signs = self._encode(cache, dynamic, pose, motion, track.size, initial_sign_state(pose[:, :, 0, 0]))
+        else:
+            x = self.encoder(cache, dynamic, pose, motion, track.size)
+        x = x[:, 0]
+        state = x.new_zeros((x.shape[0], 1, self.cfg.gru_hidden))
         for t in range(x.shape[1]):
             new = self._gru_step(x[:, t:t + 1], state)
             state = torch.where(track.valid[:, t, None, None], new, state)
-        return state
+        return state if signs is None else torch.cat([state, signs], -1)
 
     def teacher_forced(self, cache: StaticCache, dynamic: DynamicCache, track: AVTrack) -> GaussianMixture:
         """BC: the GMM (B, T, K, ...) at every step of an expert track (B, T, ...), the GRU fed the expert's
         states (open loop). The GMM at step t predicts the action from pose t to pose t+1."""
-        x, base = self._encode(cache, dynamic, track.pose.unsqueeze(1), track.motion.unsqueeze(1), track.size)
+        pose = track.pose.unsqueeze(1)
+        signs = initial_sign_state(pose[:, :, 0, 0]) if self.cfg.sign_prior else None
+        x, base, _ = self._encode(cache, dynamic, pose, track.motion.unsqueeze(1), track.size, signs)
         x, base = x[:, 0], base[:, 0]
         if bool(track.valid.all()):
             out, _ = self.gru(x)
         else:
-            state = self.initial_state(x.shape[0], 1, x)
+            state = x.new_zeros((x.shape[0], 1, self.cfg.gru_hidden))
             outs = []
             for t in range(x.shape[1]):
                 new = self._gru_step(x[:, t:t + 1], state)

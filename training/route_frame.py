@@ -2,7 +2,7 @@
 features a lane keeper steers by, joined to the ego group of route-frame policies
 (``EncoderConfig.route_frame``), and the lane-keeping prior action the GMM's means are offsets from
 (``PolicyConfig.lane_prior_gain``); both mirrored node by node in the fused ONNX step
-(``export.fused_step.route_frame_nodes``)."""
+(``export.prior_nodes.route_frame_nodes``)."""
 
 from __future__ import annotations
 
@@ -10,9 +10,12 @@ from typing import NamedTuple
 
 import torch
 
+from core.scene import DT_S
+
 ROUTE_FRAME_FEATURES = 3
 ROUTE_OFFSET_SCALE_M = 2.0
 PRIOR_MAX_CURVATURE = 0.25          # 1/m: a 4 m turning radius, tighter than any CARLA junction turn
+PRIOR_MAX_GAIN = 0.5                # 1/m: the speed-scaled lane prior's gain at walking pace
 
 
 class RouteState(NamedTuple):
@@ -97,7 +100,7 @@ def features_of(st: RouteState) -> torch.Tensor:
     return feats * st.valid[..., None]
 
 
-def lane_prior_action(motion: torch.Tensor, st: RouteState, gain: float) -> torch.Tensor:
+def lane_prior_action(motion: torch.Tensor, st: RouteState, gain: float, rate: float = 0.0) -> torch.Tensor:
     """The lane keeper's next delta action (..., 3) [dx, dy, dheading] from the previous action ``motion``
     (..., 3) and the route state (``route_state`` with curvature): keep the speed (dx = the previous dx),
     steer along the route with a critically damped correction in arc length,
@@ -106,6 +109,9 @@ def lane_prior_action(motion: torch.Tensor, st: RouteState, gain: float) -> torc
 
     ds = max(dx, 0), g = ``gain`` (1/m; an offset decays over ~3 / g metres), and dy = ds * dheading / 2
     (the chord of that arc in the AV's frame). Without route points it is the previous action (residual).
+    ``rate`` (1/s; 0: off): the gain becomes rate / speed within [gain, PRIOR_MAX_GAIN], so an offset decays
+    in time (~3 / rate s) at every speed, not in distance, with the lateral acceleration rate^2 * offset
+    bounded alike (a fixed 0.1/m took 30 m, 6 s at 5 m/s, to recover: ``planner diagnose``'s recovery test).
 
     Why: the policy learned no lane keeping from its features (steering response ~1e-4 rad/step to a 0.5 m
     shift where a lane keeper needs ~1e-3, ``planner diagnose``), so it drifted off the road in 26 % of
@@ -113,8 +119,10 @@ def lane_prior_action(motion: torch.Tensor, st: RouteState, gain: float) -> torc
     256 validation segments (README, "Lane-keeping prior"). The GMM still predicts every action: its means
     are this prior plus the head's output, so the policy can leave the lane centre (swerve, change lanes)."""
     ds = motion[..., 0].clamp(min=0.0)
-    turn = (st.kappa - gain * gain * st.offset - 2.0 * gain * st.sin_err).clamp(-PRIOR_MAX_CURVATURE,
-                                                                                 PRIOR_MAX_CURVATURE)
+    g: torch.Tensor | float = gain
+    if rate:
+        g = (rate * DT_S / ds.clamp(min=1e-6)).clamp(gain, PRIOR_MAX_GAIN)
+    turn = (st.kappa - g * g * st.offset - 2.0 * g * st.sin_err).clamp(-PRIOR_MAX_CURVATURE, PRIOR_MAX_CURVATURE)
     dh = ds * turn
     prior = torch.stack([motion[..., 0], 0.5 * ds * dh, dh], -1)
     v = st.valid[..., None]

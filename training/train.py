@@ -74,6 +74,7 @@ PAPER_VARIANTS = ("bc", "bc_route", "mgail", "mgail_route", "mgail_bc", "mgail_b
 TRAJ_VARIANTS = ("bc_traj_route", "mgail_bc_traj_route")
 VARIANTS = PAPER_VARIANTS + TRAJ_VARIANTS
 MAX_HORIZON = SEGMENT_STEPS - CURRENT_STEP - 1          # future steps a segment holds after the current one
+SIGN_SLOTS = 8      # sign stop lines packed for the sign prior (those on the route ahead first)
 CHECKPOINT_FILE = "checkpoint.pt"
 BEST_FILE = "best.pt"                                 # the policy with the best closed-loop validation success
 CONFIG_FILE = "config.json"
@@ -115,10 +116,13 @@ class TrainConfig:
     #                                      own features (route variants; EncoderConfig.route_frame)
     lane_prior: float = 0.0              # the means are offsets from a lane-keeping prior action with this
     #                                      gain (1/m; PolicyConfig.lane_prior_gain; 0: off)
+    lane_prior_rate: float = 0.0         # ... its gain rate / speed (1/s) with lane_prior the floor (0: off)
     lead_features: bool = False          # the gaps to the car ahead on the route and to a red light join the
     #                                      ego group (EncoderConfig.lead_features; route-frame policies)
     idm_prior: bool = False              # the lane prior's dx follows IDM on the lead and the red light
     #                                      (PolicyConfig.idm_prior; needs lane_prior and lead_features)
+    sign_prior: bool = False             # ... and stops at stop and yield signs, waits 1 s, goes (needs idm_prior;
+    #                                      PolicyConfig.sign_prior, FeatureConfig.max_signs = SIGN_SLOTS)
     compile: bool = False                # torch.compile the rollout step (~1.35x on CPU after ~90 s compiling)
     init_from: str | None = None         # a fresh run starts from this policy: a run dir (best.pt, else
     #                                      checkpoint.pt) or a checkpoint file
@@ -152,6 +156,10 @@ class TrainConfig:
                                "route variant")
         if self.idm_prior and not (self.lane_prior and self.lead_features):
             raise PlannerError("idm_prior needs lane_prior and lead_features")
+        if self.lane_prior_rate < 0 or (self.lane_prior_rate and not self.lane_prior):
+            raise PlannerError("lane_prior_rate must be >= 0 and needs lane_prior (its floor)")
+        if self.sign_prior and not self.idm_prior:
+            raise PlannerError("sign_prior needs idm_prior")
 
     @property
     def route(self) -> bool:
@@ -169,7 +177,9 @@ class TrainConfig:
     def features(self) -> FeatureConfig:
         """Route variants pack the roadgraph along the route corridor too; the others never see the route,
         not even through which roadgraph points are packed."""
-        return FeatureConfig() if self.route else FeatureConfig(roadgraph_corridor_m=0.0)
+        if not self.route:
+            return FeatureConfig(roadgraph_corridor_m=0.0)
+        return FeatureConfig(max_signs=SIGN_SLOTS if self.sign_prior else 0)
 
     def rollout_steps(self, step: int) -> int:
         """Rollout length at 0-based ``step``: the curriculum's multiple of 15 steps (1 s), up to horizon."""
@@ -244,6 +254,9 @@ def git_commit() -> str | None:
 
 def check_resumable(saved: dict[str, Any], cfg: TrainConfig, saved_dataset: str, dataset: str) -> None:
     now = cfg.to_json()
+    # a field added after the run was saved means its default there (the run could not have set it)
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    saved = {**{k: defaults[k] for k in now if k not in saved and k in defaults}, **saved}
     diff = sorted(k for k in set(saved) | set(now) if k not in RESUMABLE_CHANGES and saved.get(k) != now.get(k))
     if diff:
         raise PlannerError("cannot resume: the run was made with different "
@@ -403,7 +416,8 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
 
     # ---- models and optimizers
     base = PolicyConfig(residual_actions=cfg.residual_actions, lane_prior_gain=cfg.lane_prior,
-                        idm_prior=cfg.idm_prior)
+                        lane_prior_rate=cfg.lane_prior_rate,
+                        idm_prior=cfg.idm_prior, sign_prior=cfg.sign_prior)
     base = dataclasses.replace(base, encoder=dataclasses.replace(base.encoder, route_frame=cfg.route_frame,
                                                                  lead_features=cfg.lead_features))
     policy = Policy(with_route(base, cfg.route))

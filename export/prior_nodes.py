@@ -1,0 +1,307 @@
+"""The policy's priors and route quantities as ONNX nodes, node for node the torch code they mirror: the route
+state and route-frame features (``training.route_frame``), the lane-keeping prior, the lead features, the
+longitudinal (IDM) prior and its stop-wait-go at signs (``training.lead``). ``export.fused_step`` calls them
+inside the rollout's ``Loop`` body; tests/test_lead.py and tests/test_export.py check them against torch."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from onnx import TensorProto
+
+from core.scene import DT_S
+from core.sim.driver import MAX_BRAKE_MPS2
+from core.sim.world import STOP_SIGN_WAIT_S
+from export.graph_builder import Builder
+from training.lead import (
+    _FAR,
+    ALIGNED_COS,
+    CORRIDOR_M,
+    GAP_SCALE_M,
+    IDM_ACCEL_MPS2,
+    IDM_DECEL_MPS2,
+    IDM_DESIRED_SPEED_MPS,
+    IDM_HEADWAY_S,
+    IDM_MIN_GAP_M,
+    RANGE_M,
+    SIGN_CLEAR_GAP_M,
+    SIGN_CLEAR_MPS,
+    SPEED_SCALE_MPS,
+    STILL_MPS,
+    STOP_LINE_CORRIDOR_M,
+)
+from training.route_frame import PRIOR_MAX_CURVATURE, PRIOR_MAX_GAIN, ROUTE_FRAME_FEATURES, ROUTE_OFFSET_SCALE_M
+
+
+def route_frame_nodes(b: Builder, pose: str, curvature: bool = True, st: dict[str, str] | None = None) -> str:
+    """``training.route_frame.route_frame_features`` for pose (S, 1, 3) against the outer-scope model inputs
+    ``route`` (P, 4) and ``route_mask`` (P,): (S, 3). ``st``: ``route_state_nodes`` of the same geometry, if
+    the caller has them."""
+    st = st or route_state_nodes(b, pose, curvature)
+    feats = b.op("Concat", [b.op("Tanh", [b.op("Mul", [st["offset"], b.const(1.0 / ROUTE_OFFSET_SCALE_M)])]),
+                            st["sin_err"], b.op("Sub", [st["cos_err"], b.const(1.0)])], axis=2)     # (S, 1, 3)
+    return b.op("Reshape", [b.op("Mul", [feats, st["valid"]]), b.shape(-1, ROUTE_FRAME_FEATURES)])
+
+
+def lane_prior_nodes(b: Builder, motion: str, gain: float, st: dict[str, str], rate: float = 0.0) -> str:
+    """``training.route_frame.lane_prior_action`` for the previous action ``motion`` (S, 3) and the route state
+    ``st`` (``route_state_nodes`` with curvature) at the pose: (S, 3)."""
+    col = b.shape(-1, 1)
+    dx = b.op("Slice", [motion, b.const([0], "st", np.int64), b.const([1], "en", np.int64),
+                        b.const([1], "ax", np.int64)])                                      # (S, 1)
+    ds = b.op("Max", [dx, b.const(0.0)])
+    if rate:                                                 # the gain rate / speed within [gain, max]
+        g = b.op("Clip", [b.op("Div", [b.const(rate * DT_S), b.op("Max", [ds, b.const(1e-6)])]), b.const(gain),
+                          b.const(PRIOR_MAX_GAIN)])
+        g2, g_2 = b.op("Mul", [g, g]), b.op("Mul", [g, b.const(2.0)])
+    else:
+        g2, g_2 = b.const(gain * gain), b.const(2.0 * gain)
+    turn = b.op("Sub", [b.op("Reshape", [st["kappa"], col]),
+                        b.op("Add", [b.op("Mul", [b.op("Reshape", [st["offset"], col]), g2]),
+                                     b.op("Mul", [b.op("Reshape", [st["sin_err"], col]), g_2])])])
+    dh = b.op("Mul", [ds, b.op("Clip", [turn, b.const(-PRIOR_MAX_CURVATURE), b.const(PRIOR_MAX_CURVATURE)])])
+    prior = b.op("Concat", [dx, b.op("Mul", [b.op("Mul", [ds, dh]), b.const(0.5)]), dh], axis=1)   # (S, 3)
+    valid = st["valid"]                                                                      # (1,)
+    return b.op("Add", [b.op("Mul", [prior, valid]), b.op("Mul", [motion, b.op("Sub", [b.const(1.0), valid])])])
+
+
+def route_state_nodes(b: Builder, pose: str, curvature: bool = True, cos_sin: bool = False) -> dict[str, str]:
+    """``training.route_frame.route_state`` for pose (S, 1, 3) against the outer-scope model inputs ``route``
+    (P, 4) and ``route_mask`` (P,): offset, sin_err, cos_err (S, 1, 1), kappa and along (S, 1, 1; with
+    ``curvature`` only) and valid (1,). ``cos_sin``: pose is (S, 1, 4) [x, y, cos h, sin h] (agents, stop
+    lines: ONNX has no atan2)."""
+    ax1, ax2 = b.const([1], "ax", np.int64), b.const([2], "ax", np.int64)
+    xy = b.op("Slice", ["route", b.const([0], "st", np.int64), b.const([2], "en", np.int64), ax1])   # (P, 2)
+    dirs = b.op("Slice", ["route", b.const([2], "st", np.int64), b.const([4], "en", np.int64), ax1])
+    maskf = b.op("Cast", ["route_mask"], to=TensorProto.FLOAT)
+    penalty = b.op("Mul", [b.op("Sub", [b.const(1.0), maskf]), b.const(1e12)])   # (P,)
+    pxy = b.op("Slice", [pose, b.const([0], "st", np.int64), b.const([2], "en", np.int64), ax2])     # (S, 1, 2)
+    diff = b.op("Sub", [xy, pxy])                                                  # (S, P, 2)
+    d2 = b.op("Add", [b.op("ReduceSum", [b.op("Mul", [diff, diff]), ax2], keepdims=0), penalty])      # (S, P)
+    k = b.op("ArgMin", [d2], axis=1, keepdims=0)                                   # (S,)
+
+    def at(t: str, idx: str) -> str:
+        return b.op("Unsqueeze", [b.op("Gather", [t, idx], axis=0), ax1])           # (S, 1, 2)
+
+    def xy_of(t: str) -> tuple[str, str]:
+        x, y = b.op("Split", [t, b.const([1, 1], "split", np.int64)], "xy", n_out=2, axis=2)
+        return x, y
+
+    def cross(u: str, v: str) -> str:
+        (ux, uy), (vx, vy) = xy_of(u), xy_of(v)
+        return b.op("Sub", [b.op("Mul", [ux, vy]), b.op("Mul", [uy, vx])])
+
+    def dot(u: str, v: str) -> str:
+        return b.op("ReduceSum", [b.op("Mul", [u, v]), ax2], keepdims=1)            # (S, 1, 1)
+
+    def norm(u: str) -> str:
+        return b.op("Sqrt", [dot(u, u)])
+
+    p, e = at(xy, k), at(dirs, k)
+    w = b.op("Sub", [pxy, p])
+    offset = cross(e, w)
+    if curvature:
+        one = b.const(1, "one", np.int64)
+        last = b.op("Max", [b.op("Sub", [b.op("Cast", [b.op("ReduceSum", [maskf], keepdims=0)], to=TensorProto.INT64),
+                                         one]), b.const(0, "zero", np.int64)])
+        centre = b.op("Where", [b.op("GreaterOrEqual", [last, b.const(2, "two", np.int64)]),
+                                b.op("Max", [b.op("Min", [k, b.op("Sub", [last, one])]), one]), k])
+        p = at(xy, centre)
+        w = b.op("Sub", [pxy, p])
+        a = at(xy, b.op("Max", [b.op("Sub", [centre, one]), b.const(0, "zero", np.int64)]))
+        c3 = at(xy, b.op("Min", [b.op("Add", [centre, one]), last]))
+
+        def chord(p0: str, p1: str) -> tuple[str, str]:
+            d, r = b.op("Sub", [p1, p0]), b.op("Sub", [pxy, p0])
+            n2 = dot(d, d)
+            t = b.op("Clip", [b.op("Div", [dot(r, d), b.op("Max", [n2, b.const(1e-9)])]), b.const(0.0), b.const(1.0)])
+            dist = b.op("Add", [norm(b.op("Sub", [r, b.op("Mul", [t, d])])),
+                                b.op("Mul", [b.op("Cast", [b.op("Less", [n2, b.const(1e-6)])], to=TensorProto.FLOAT),
+                                             b.const(1e9)])])
+            return dist, b.op("Div", [cross(d, r), b.op("Sqrt", [b.op("Max", [n2, b.const(1e-9)])])])
+
+        (d1, v1), (d2_, v2) = chord(a, p), chord(p, c3)
+        offset = b.op("Where", [b.op("LessOrEqual", [d1, d2_]), v1, v2])
+        chord_ac = b.op("Sub", [c3, a])
+        span = norm(chord_ac)
+        e = b.op("Where", [b.op("Greater", [span, b.const(1e-3)]),
+                           b.op("Div", [chord_ac, b.op("Max", [span, b.const(1e-3)])]), e])
+        index = b.op("Reshape", [b.op("Cast", [centre], to=TensorProto.FLOAT), b.shape(-1, 1, 1)])
+        along = b.op("Add", [b.op("Mul", [b.op("Mul", [index, span]), b.const(0.5)]), dot(e, w)])
+        ab, bc = b.op("Sub", [p, a]), b.op("Sub", [c3, p])
+        kappa = b.op("Div", [b.op("Mul", [b.const(2.0), cross(ab, bc)]),
+                             b.op("Max", [b.op("Mul", [b.op("Mul", [norm(ab), norm(bc)]), span]), b.const(1e-6)])])
+        th = b.op("Mul", [kappa, dot(e, w)])
+        ca, sa = b.op("Cos", [th]), b.op("Sin", [th])
+        ex0, ey0 = xy_of(e)
+        e = b.op("Concat", [b.op("Sub", [b.op("Mul", [ex0, ca]), b.op("Mul", [ey0, sa])]),
+                            b.op("Add", [b.op("Mul", [ex0, sa]), b.op("Mul", [ey0, ca])])], axis=2)
+    ex, ey = xy_of(e)
+    if cos_sin:
+        c, sn = (b.op("Slice", [pose, b.const([i], "st", np.int64), b.const([i + 1], "en", np.int64), ax2])
+                 for i in (2, 3))
+    else:
+        heading = b.op("Slice", [pose, b.const([2], "st", np.int64), b.const([3], "en", np.int64), ax2])  # (S,1,1)
+        c, sn = b.op("Cos", [heading]), b.op("Sin", [heading])
+    out = {"offset": offset, "sin_err": b.op("Sub", [b.op("Mul", [sn, ex]), b.op("Mul", [c, ey])]),
+           "cos_err": b.op("Add", [b.op("Mul", [c, ex]), b.op("Mul", [sn, ey])]),
+           "valid": b.op("ReduceMax", [maskf, b.const([0], "ax", np.int64)], keepdims=1)}  # (1,)
+    if curvature:
+        out["kappa"], out["along"] = kappa, along
+    return out
+
+
+def lead_nodes(b: Builder, av: dict[str, str], motion: str, context: tuple[str, str, str]
+               ) -> tuple[str, dict[str, str]]:
+    """``training.lead.lead_features`` (S, 6) for the AV's route state ``av`` (``route_state_nodes`` with
+    curvature) and previous action ``motion`` (S, 3); context = this step's agents (N, 7), their mask (N,)
+    and red-or-yellow (L,) (bool); the stop lines are the outer-scope input ``lights`` (L, 8) and
+    ``lights_mask``, the AV's size the outer-scope ``size`` (1, 2). Also returns ``training.lead.lead_state``
+    and the AV's speed and length as (S, 1) / (1, 1) names (has, gap, speed, has_red, line, av_speed,
+    av_len) for ``idm_prior_nodes``."""
+    agents, agents_mask, red = context
+    ax1 = b.const([1], "ax", np.int64)
+
+    def cols(t: str, lo: int, hi: int) -> str:
+        return b.op("Slice", [t, b.const([lo], "st", np.int64), b.const([hi], "en", np.int64), ax1])
+
+    def row(t: str) -> str:                                                    # (M, 1, 1) -> (1, M)
+        return b.op("Reshape", [t, b.shape(1, -1)])
+
+    av_along = b.op("Reshape", [av["along"], b.shape(-1, 1)])                  # (S, 1)
+    av_speed = b.op("Mul", [cols(motion, 0, 1), b.const(1.0 / DT_S)])          # (S, 1)
+    av_len = b.op("Slice", ["size", b.const([0, 0], "st", np.int64), b.const([1, 1], "en", np.int64),
+                            b.const([0, 1], "ax", np.int64)])                  # (1, 1)
+
+    def nearest(cand: str, dist: str) -> tuple[str, str, str]:
+        """min over the candidates (S, M) of dist: (has (S, 1) float, value (S, 1), index (S, 1))."""
+        masked = b.op("Where", [cand, dist, b.const(_FAR)])
+        return (b.op("ReduceMax", [b.op("Cast", [cand], to=TensorProto.FLOAT), ax1], keepdims=1),
+                b.op("ReduceMin", [masked, ax1], keepdims=1), b.op("ArgMin", [masked], axis=1, keepdims=1))
+
+    def gap_feature(has: str, g: str) -> str:
+        scaled = b.op("Tanh", [b.op("Mul", [b.op("Max", [g, b.const(0.0)]), b.const(1.0 / GAP_SCALE_M)])])
+        return b.op("Where", [b.op("Greater", [has, b.const(0.5)]), scaled, b.const(1.0)])
+
+    def aligned_near(st: dict[str, str], corridor: float) -> str:
+        return b.op("And", [b.op("Less", [b.op("Abs", [row(st["offset"])]), b.const(corridor)]),
+                            b.op("And", [b.op("Greater", [row(st["cos_err"]), b.const(ALIGNED_COS)]),
+                                         b.op("Greater", [st["valid"], b.const(0.5)])])])
+
+    def both(*conds: str) -> str:
+        out = conds[0]
+        for c in conds[1:]:
+            out = b.op("And", [out, c])
+        return out
+
+    # the lead: agents as (N, 1, 4) [x, y, cos, sin] on the route
+    ag_pose = b.op("Unsqueeze", [b.op("Concat", [cols(agents, 0, 2), cols(agents, 2, 4)], axis=1), ax1])
+    on = route_state_nodes(b, ag_pose, True, cos_sin=True)
+    ahead = b.op("Sub", [row(on["along"]), av_along])                          # (S, N)
+    half = b.op("Mul", [b.op("Add", [row(cols(agents, 5, 6)), av_len]), b.const(0.5)])
+    gap = b.op("Sub", [ahead, half])
+    cand = both(row(agents_mask), aligned_near(on, CORRIDOR_M), b.op("Greater", [ahead, b.const(0.0)]),
+                b.op("Less", [gap, b.const(RANGE_M)]))
+    has, g, idx = nearest(cand, gap)
+    speeds = b.op("Mul", [row(cols(agents, 4, 5)), row(on["cos_err"])])        # (1, N)
+    shape = b.op("Shape", [gap])
+    lead_v = b.op("GatherElements", [b.op("Expand", [speeds, shape]), idx], axis=1)          # (S, 1)
+    inv = b.const(1.0 / SPEED_SCALE_MPS)
+    feats = [has, gap_feature(has, g), b.op("Mul", [b.op("Mul", [has, lead_v]), inv]),
+             b.op("Mul", [b.op("Mul", [has, b.op("Sub", [lead_v, av_speed])]), inv])]
+
+    # the next red light's stop line on the route
+    l_pose = b.op("Unsqueeze", [b.op("Slice", ["lights", b.const([0], "st", np.int64), b.const([4], "en", np.int64),
+                                               ax1]), ax1])                    # (L, 1, 4)
+    ls = route_state_nodes(b, l_pose, True, cos_sin=True)
+    to_line = b.op("Sub", [row(ls["along"]), av_along])                        # (S, L)
+    stop = both(row(red), row("lights_mask"), aligned_near(ls, STOP_LINE_CORRIDOR_M),
+                b.op("Greater", [to_line, b.const(-1.0)]), b.op("Less", [to_line, b.const(RANGE_M)]))
+    has_red, gl, _ = nearest(stop, to_line)
+    feats += [has_red, gap_feature(has_red, gl)]
+    raw = {"has": has, "gap": g, "speed": b.op("Mul", [has, lead_v]), "has_red": has_red, "line": gl,
+           "av_speed": av_speed, "av_len": av_len}
+    return b.op("Concat", feats, axis=1), raw                                  # (S, 6)
+
+
+def idm_prior_nodes(b: Builder, motion: str, prior: str, lead: dict[str, str], st: dict[str, str],
+                    sign_gap: str | None = None) -> str:
+    """``PolicyConfig.idm_prior``: the lane prior ``prior`` (S, 3) with its dx from
+    ``training.lead.idm_prior_accel`` on the raw lead state of ``lead_nodes`` (where the route is valid);
+    ``sign_gap`` (S, 1) from ``sign_nodes`` (sign-prior policies)."""
+    v = lead["av_speed"]
+
+    def idm(gap: str, dv: str) -> str:
+        s_star = b.op("Add", [b.const(IDM_MIN_GAP_M), b.op("Max", [b.op("Add", [
+            b.op("Mul", [v, b.const(IDM_HEADWAY_S)]),
+            b.op("Mul", [b.op("Mul", [v, dv]), b.const(1.0 / (2.0 * math.sqrt(IDM_ACCEL_MPS2 * IDM_DECEL_MPS2)))])]),
+            b.const(0.0)])])
+        ratio = b.op("Div", [s_star, b.op("Max", [gap, b.const(0.1)])])
+        vr = b.op("Mul", [v, b.const(1.0 / IDM_DESIRED_SPEED_MPS)])
+        vr2 = b.op("Mul", [vr, vr])
+        free = b.op("Sub", [b.const(1.0), b.op("Mul", [vr2, vr2])])
+        return b.op("Mul", [b.op("Sub", [free, b.op("Mul", [ratio, ratio])]), b.const(IDM_ACCEL_MPS2)])
+
+    line_gap = b.op("Where", [b.op("Greater", [lead["has_red"], b.const(0.5)]),
+                              b.op("Add", [b.op("Sub", [lead["line"], b.op("Mul", [lead["av_len"], b.const(0.5)])]),
+                                           b.const(IDM_MIN_GAP_M - 0.5)]), b.const(_FAR)])
+    a = b.op("Min", [idm(lead["gap"], b.op("Sub", [v, lead["speed"]])), idm(line_gap, v)])
+    if sign_gap is not None:
+        a = b.op("Min", [a, idm(b.op("Add", [b.op("Max", [sign_gap, b.const(0.0)]), b.const(IDM_MIN_GAP_M)]), v)])
+    a = b.op("Clip", [a, b.const(-MAX_BRAKE_MPS2), b.const(IDM_ACCEL_MPS2)])
+    dx = b.op("Slice", [motion, b.const([0], "st", np.int64), b.const([1], "en", np.int64),
+                        b.const([1], "ax", np.int64)])                                      # (S, 1)
+    new_dx = b.op("Max", [b.op("Add", [dx, b.op("Mul", [a, b.const(DT_S * DT_S)])]), b.const(0.0)])
+    valid = st["valid"]
+    new_dx = b.op("Add", [b.op("Mul", [new_dx, valid]), b.op("Mul", [dx, b.op("Sub", [b.const(1.0), valid])])])
+    rest = b.op("Slice", [prior, b.const([1], "st", np.int64), b.const([3], "en", np.int64),
+                          b.const([1], "ax", np.int64)])
+    return b.op("Concat", [new_dx, rest], axis=1)
+
+
+def sign_nodes(b: Builder, av: dict[str, str], lead: dict[str, str], state: str) -> tuple[str, str]:
+    """``training.lead.sign_lines`` + one step of ``sign_scan`` for the AV's route state ``av`` (with
+    curvature), its speed and length from ``lead_nodes``'s raw state, and the sign state (S, 2) [still
+    seconds, route arc of the last sign cleared]; the lines are the outer-scope inputs ``signs`` (G, 4) and
+    ``signs_mask`` (G,). Returns (the bumper gap (S, 1) to the line to stop at, ``_FAR`` without one; the new
+    sign state (S, 2))."""
+    ax1 = b.const([1], "ax", np.int64)
+
+    def row(t: str) -> str:                                                    # (M, 1, 1) -> (1, M)
+        return b.op("Reshape", [t, b.shape(1, -1)])
+
+    def col(t: str, i: int) -> str:
+        return b.op("Slice", [t, b.const([i], "st", np.int64), b.const([i + 1], "en", np.int64), ax1])
+
+    v, wait, cleared = lead["av_speed"], col(state, 0), col(state, 1)          # (S, 1)
+    ls = route_state_nodes(b, b.op("Unsqueeze", ["signs", ax1]), True, cos_sin=True)     # (G, 1, 1)
+    along = row(ls["along"])                                                   # (1, G)
+    front = b.op("Add", [b.op("Reshape", [av["along"], b.shape(-1, 1)]),
+                         b.op("Add", [b.op("Mul", [lead["av_len"], b.const(0.5)]), b.const(0.5)])])
+    gap = b.op("Sub", [along, front])                                          # (S, G)
+    on = row("signs_mask")
+    for cond in (b.op("Less", [b.op("Abs", [row(ls["offset"])]), b.const(STOP_LINE_CORRIDOR_M)]),
+                 b.op("Greater", [row(ls["cos_err"]), b.const(ALIGNED_COS)]),
+                 b.op("Greater", [ls["valid"], b.const(0.5)]),
+                 b.op("Greater", [gap, b.const(-1.0)]), b.op("Less", [gap, b.const(RANGE_M)])):
+        on = b.op("And", [on, cond])
+    wait = b.op("Where", [b.op("Less", [v, b.const(STILL_MPS)]), b.op("Add", [wait, b.const(DT_S)]), b.const(0.0)])
+
+    def open_past(c: str) -> str:
+        return b.op("And", [on, b.op("Greater", [along, b.op("Add", [c, b.const(0.1)])])])
+
+    first = open_past(cleared)
+    masked = b.op("Where", [first, gap, b.const(_FAR)])
+    g = b.op("ReduceMin", [masked, ax1], keepdims=1)
+    idx = b.op("ArgMin", [masked], axis=1, keepdims=1)
+    has = b.op("Greater", [b.op("ReduceMax", [b.op("Cast", [first], to=TensorProto.FLOAT), ax1], keepdims=1),
+                           b.const(0.5)])
+    clear = has
+    for cond in (b.op("Less", [g, b.const(SIGN_CLEAR_GAP_M)]), b.op("Less", [v, b.const(SIGN_CLEAR_MPS)]),
+                 b.op("GreaterOrEqual", [wait, b.const(STOP_SIGN_WAIT_S)])):
+        clear = b.op("And", [clear, cond])
+    at = b.op("GatherElements", [b.op("Expand", [along, b.op("Shape", [gap])]), idx], axis=1)      # (S, 1)
+    cleared = b.op("Where", [clear, at, cleared])
+    gap_to_stop = b.op("ReduceMin", [b.op("Where", [open_past(cleared), gap, b.const(_FAR)]), ax1], keepdims=1)
+    return gap_to_stop, b.op("Concat", [wait, cleared], axis=1)
