@@ -80,6 +80,9 @@ def configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sign-prior", action="store_true",
                    help="with --idm-prior: the prior also stops at stop and yield signs, stands 1 s and goes, as "
                         "the expert does")
+    p.add_argument("--curve-prior", action="store_true",
+                   help="with --idm-prior: the prior's desired speed is capped by the route's curves ahead, as the "
+                        "expert's is")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the rollout step (faster closed-loop steps after ~1-2 min of compiling)")
     p.add_argument("--init-from", type=Path, metavar="runs/NAME",
@@ -98,7 +101,7 @@ def run_train(args: argparse.Namespace) -> int:
                       curriculum_steps=args.curriculum_steps, val_closed_loop=args.val_closed_loop,
                       residual_actions=args.residual_actions, route_frame=args.route_frame, compile=args.compile,
                       lane_prior=args.lane_prior, lead_features=args.lead_features, idm_prior=args.idm_prior,
-                      sign_prior=args.sign_prior, lane_prior_rate=args.lane_prior_rate,
+                      sign_prior=args.sign_prior, lane_prior_rate=args.lane_prior_rate, curve_prior=args.curve_prior,
                       init_from=str(args.init_from) if args.init_from else None)
     last = train(cfg, ["planner", *sys.argv[1:]])
     if os.environ.get("RANK", "0") != "0":                          # under torchrun, rank 0 speaks

@@ -27,6 +27,7 @@ from onnx import TensorProto
 from core.scene import DT_S
 from export.graph_builder import Builder, _np
 from export.prior_nodes import (
+    curve_speed_nodes,
     idm_prior_nodes,
     lane_prior_nodes,
     lead_nodes,
@@ -205,7 +206,8 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
             sign_gap = None
             if sign_state is not None:
                 sign_gap, sign_state = sign_nodes(b, route_st, lead_raw, sign_state)
-            base = idm_prior_nodes(b, motion, base, lead_raw, route_st, sign_gap)
+            v0 = curve_speed_nodes(b, route_st, lead_raw) if policy.cfg.curve_prior else None
+            base = idm_prior_nodes(b, motion, base, lead_raw, route_st, sign_gap, v0)
         means = b.op("Add", [means, b.op("Reshape", [base, b.shape(-1, 1, ACTION_DIM)])])
     lo, hi = _np(policy.log_scale_min), _np(policy.log_scale_max)
     log_scales = b.op("Add", [b.op("Mul", [b.op("Sigmoid", [ls_raw]), b.const(hi - lo)]), b.const(lo)])

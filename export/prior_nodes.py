@@ -18,6 +18,8 @@ from training.lead import (
     _FAR,
     ALIGNED_COS,
     CORRIDOR_M,
+    CURVE_LAT_ACCEL_MPS2,
+    CURVE_PREVIEW_M,
     GAP_SCALE_M,
     IDM_ACCEL_MPS2,
     IDM_DECEL_MPS2,
@@ -226,11 +228,13 @@ def lead_nodes(b: Builder, av: dict[str, str], motion: str, context: tuple[str, 
 
 
 def idm_prior_nodes(b: Builder, motion: str, prior: str, lead: dict[str, str], st: dict[str, str],
-                    sign_gap: str | None = None) -> str:
+                    sign_gap: str | None = None, v0: str | None = None) -> str:
     """``PolicyConfig.idm_prior``: the lane prior ``prior`` (S, 3) with its dx from
     ``training.lead.idm_prior_accel`` on the raw lead state of ``lead_nodes`` (where the route is valid);
-    ``sign_gap`` (S, 1) from ``sign_nodes`` (sign-prior policies)."""
+    ``sign_gap`` (S, 1) from ``sign_nodes`` (sign-prior policies), ``v0`` (S, 1) from ``curve_speed_nodes``
+    (curve-prior policies)."""
     v = lead["av_speed"]
+    vr = (b.op("Mul", [v, b.const(1.0 / IDM_DESIRED_SPEED_MPS)]) if v0 is None else b.op("Div", [v, v0]))
 
     def idm(gap: str, dv: str) -> str:
         s_star = b.op("Add", [b.const(IDM_MIN_GAP_M), b.op("Max", [b.op("Add", [
@@ -238,7 +242,6 @@ def idm_prior_nodes(b: Builder, motion: str, prior: str, lead: dict[str, str], s
             b.op("Mul", [b.op("Mul", [v, dv]), b.const(1.0 / (2.0 * math.sqrt(IDM_ACCEL_MPS2 * IDM_DECEL_MPS2)))])]),
             b.const(0.0)])])
         ratio = b.op("Div", [s_star, b.op("Max", [gap, b.const(0.1)])])
-        vr = b.op("Mul", [v, b.const(1.0 / IDM_DESIRED_SPEED_MPS)])
         vr2 = b.op("Mul", [vr, vr])
         free = b.op("Sub", [b.const(1.0), b.op("Mul", [vr2, vr2])])
         return b.op("Mul", [b.op("Sub", [free, b.op("Mul", [ratio, ratio])]), b.const(IDM_ACCEL_MPS2)])
@@ -305,3 +308,35 @@ def sign_nodes(b: Builder, av: dict[str, str], lead: dict[str, str], state: str)
     cleared = b.op("Where", [clear, at, cleared])
     gap_to_stop = b.op("ReduceMin", [b.op("Where", [open_past(cleared), gap, b.const(_FAR)]), ax1], keepdims=1)
     return gap_to_stop, b.op("Concat", [wait, cleared], axis=1)
+
+
+def curve_speed_nodes(b: Builder, av: dict[str, str], lead: dict[str, str]) -> str:
+    """``training.lead.curve_speed`` (S, 1) for the AV's route state ``av`` (with curvature) and its length
+    from ``lead_nodes``'s raw state, against the outer-scope inputs ``route`` (P, 4) and ``route_mask``."""
+    ax0, ax1 = b.const([0], "ax", np.int64), b.const([1], "ax", np.int64)
+
+    def rows(t: str, lo: int, hi: int, axis: str = ax0) -> str:
+        return b.op("Slice", [t, b.const([lo], "st", np.int64), b.const([hi], "en", np.int64), axis])
+
+    xy, dirs = rows("route", 0, 2, ax1), rows("route", 2, 4, ax1)                         # (P, 2)
+    big = 1 << 30
+    diff = b.op("Sub", [rows(xy, 1, big), rows(xy, 0, -1)])
+    chord = b.op("Sqrt", [b.op("ReduceSum", [b.op("Mul", [diff, diff]), ax1], keepdims=0)])          # (P - 1,)
+    s = b.op("Concat", [b.const([0.0]), b.op("CumSum", [chord, b.const(0, "ax", np.int64)])], axis=0)  # (P,)
+    dot = b.op("ReduceSum", [b.op("Mul", [rows(dirs, 0, -2), rows(dirs, 2, big)]), ax1], keepdims=0)
+    turn = b.op("Acos", [b.op("Clip", [dot, b.const(-1.0), b.const(1.0)])])
+    kappa = b.op("Div", [turn, b.op("Max", [b.op("Sub", [rows(s, 2, big), rows(s, 0, -2)]), b.const(1e-3)])])
+    ahead = b.op("Sub", [b.op("Reshape", [rows(s, 1, -1), b.shape(1, -1)]),
+                         b.op("Reshape", [av["along"], b.shape(-1, 1)])])                 # (S, P - 2)
+    d = b.op("Max", [b.op("Sub", [ahead, b.op("Mul", [lead["av_len"], b.const(0.5)])]), b.const(0.0)])
+    v2 = b.op("Add", [b.op("Div", [b.const(CURVE_LAT_ACCEL_MPS2), b.op("Max", [kappa, b.const(1e-4)])]),
+                      b.op("Mul", [d, b.const(2.0 * IDM_DECEL_MPS2)])])
+    mask = b.op("And", [rows("route_mask", 2, big), rows("route_mask", 0, -2)])
+    cand = b.op("And", [b.op("Reshape", [mask, b.shape(1, -1)]),
+                        b.op("And", [b.op("Greater", [ahead, b.const(-2.0)]),
+                                     b.op("Less", [ahead, b.const(CURVE_PREVIEW_M)])])])
+    top = IDM_DESIRED_SPEED_MPS ** 2
+    v = b.op("ReduceMin", [b.op("Where", [cand, v2, b.const(top)]), ax1], keepdims=1)          # (S, 1)
+    k_here = b.op("Mul", [b.op("Abs", [b.op("Reshape", [av["kappa"], b.shape(-1, 1)])]), av["valid"]])
+    here = b.op("Div", [b.const(CURVE_LAT_ACCEL_MPS2), b.op("Max", [k_here, b.const(1e-4)])])
+    return b.op("Sqrt", [b.op("Min", [b.op("Min", [v, here]), b.const(top)])])

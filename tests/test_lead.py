@@ -93,11 +93,12 @@ def test_a_widened_policy_computes_what_its_source_did():
         load_widened(source, wide.state_dict())
 
 
-@pytest.mark.parametrize("prior", ["lane", "none", "lane+idm"])
+@pytest.mark.parametrize("prior", ["lane", "none", "lane+idm", "lane+idm+curve"])
 def test_lead_feature_policy_exports_with_parity(prior):
     """The fused ONNX step mirrors the lead features (the car ahead on the route, the next red stop line) on
     a real synthetic-grid scene where both occur: rollout poses, actions and log-probs equal Policy.rollout's,
-    with and without the lane prior, and with the longitudinal (IDM) prior on top of it."""
+    with and without the lane prior, with the longitudinal (IDM) prior on top of it, and with its curve
+    speed (where a turning AV's desired speed falls below the limit)."""
     from core.features import FeatureConfig
     from export.onnx_export import PACKED_INPUTS, export_graphs
     from export.references import reference_rollout, runtime_inputs
@@ -106,6 +107,7 @@ def test_lead_feature_policy_exports_with_parity(prior):
     torch.manual_seed(4)
     cfg = prior_config(TINY_POLICY)
     cfg = dataclasses.replace(cfg, lane_prior_gain=GAIN if prior != "none" else 0.0, idm_prior="idm" in prior,
+                              curve_prior="curve" in prior,
                               encoder=dataclasses.replace(cfg.encoder, lead_features=True))
     policy = Policy(cfg).eval()
     with torch.no_grad():
@@ -123,6 +125,10 @@ def test_lead_feature_policy_exports_with_parity(prior):
     f = lead_features(policy.encoder.lead_state(cache, dyn, route_state(pose, *cache.route_points), b.expert.size),
                       motion[..., 0] / DT_S)
     assert f[:, 0, b.history - 1, 0].any() and f[..., 4].any()
+    if policy.cfg.curve_prior:
+        from training.lead import IDM_DESIRED_SPEED_MPS, curve_speed
+        v0 = curve_speed(route_state(pose, *cache.route_points), b.expert.size[:, 0], cache.route_points)
+        assert float(v0.min()) < 0.7 * IDM_DESIRED_SPEED_MPS
     model = export_graphs(policy, FeatureConfig(), step="fused").model
     rng = np.random.default_rng(0)
     for example in examples:
@@ -386,3 +392,55 @@ def test_sign_prior_exports_with_parity_on_a_real_stop_sign(stop_sign_segment):
     out = run_onnx(export_graphs(policy, feat, step="fused").model, x, model_inputs(policy))
     np.testing.assert_allclose(out["poses"], ref.poses[0].numpy(), atol=1e-3, rtol=0)
     np.testing.assert_allclose(out["actions"], ref.actions[0].numpy(), atol=1e-5, rtol=0)
+
+
+def _bend_route(radius: float = 15.0, straight: float = 48.0, step: float = 4.0, n: int = 40):
+    """Route points every ``step`` m: ``straight`` m along x, a 90-degree left arc of ``radius``, then straight
+    along y; and the position / heading / curvature at arc length s (numpy)."""
+    arc = math.pi / 2 * radius
+
+    def at(s: float):
+        if s <= straight:
+            return (s, 0.0), 0.0, 0.0
+        if s <= straight + arc:
+            a = (s - straight) / radius
+            return (straight + radius * math.sin(a), radius - radius * math.cos(a)), a, 1.0 / radius
+        return (straight + radius, radius + s - straight - arc), math.pi / 2, 0.0
+
+    pts = [at(-8.0 + i * step) for i in range(n)]
+    xy = torch.tensor([p[0] for p in pts], dtype=torch.float64)
+    dirs = torch.tensor([[math.cos(p[1]), math.sin(p[1])] for p in pts], dtype=torch.float64)
+    return (xy, dirs, torch.ones(n, dtype=torch.bool)), at
+
+
+def test_curve_prior_slows_for_a_bend_to_the_experts_lateral_acceleration():
+    """From 12.5 m/s on a straight toward a 15 m radius bend (no car, no light): with the curve speed the
+    prior (driven along the route) takes the bend at 4.4 m/s^2 of lateral acceleration (IDM follows a falling
+    desired speed with a lag, the expert's IDM alike; verification allows 6) braking at most 3.2 m/s^2 before
+    it; with the towns' fixed desired speed it takes it at 11 m/s^2."""
+    from training.lead import curve_speed, idm_prior_accel
+    route, at = _bend_route()
+    xy, dirs, mask = (t.view(1, 1, 1, *t.shape) for t in route)
+    f64 = torch.float64
+    length = torch.tensor([LEN], dtype=f64)
+    no_car = torch.zeros(1, 1, 1, 1, 7, dtype=f64)
+    far_light = torch.tensor([0.0, -50.0, 1.0, 0.0], dtype=f64).view(1, 1, 1, 1, 4)
+    results = {}
+    for curve in (True, False):
+        s, v, lat, acc = 0.0, 12.5, [], []
+        for _ in range(120):
+            (x, y), h, k = at(s)
+            av = route_state(torch.tensor([x, y, h], dtype=f64).view(1, 1, 1, 3), xy, dirs, mask)
+            lead = lead_state(av, length, (xy, dirs, mask), no_car, torch.zeros(1, 1, 1, 1, dtype=torch.bool),
+                              far_light, torch.ones(1, 1, 1, 1, dtype=torch.bool),
+                              torch.zeros(1, 1, 1, 1, dtype=torch.bool))
+            speed = torch.tensor([[[v]]], dtype=f64)
+            v0 = curve_speed(av, length, (xy, dirs, mask)) if curve else None
+            a = float(idm_prior_accel(lead, speed, length, None, v0))
+            v = max(v + DT_S * a, 0.0)
+            s += v * DT_S
+            lat.append(v * v * k)
+            acc.append(a)
+        results[curve] = (max(lat), min(acc))
+    assert results[True][0] <= 5.0 and results[True][1] >= -3.5
+    assert results[False][0] > 9.0

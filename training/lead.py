@@ -49,6 +49,9 @@ IDM_DESIRED_SPEED_MPS = 0.925 * 50 / 3.6
 # SIGN_CLEAR_MPS, and standing still is below STILL_MPS
 SIGN_CLEAR_GAP_M, SIGN_CLEAR_MPS, STILL_MPS = 2.0, 0.3, 0.1
 SIGN_STATE = 2             # the carried state: [seconds standing still, route arc of the last sign cleared]
+# curves, as the expert takes them: its desired speed is capped by sqrt(a_lat / curvature) of the path ahead,
+# reachable with comfortable braking (a_lat the middle of its [1.8, 2.8] m/s^2, the braking IDM's b)
+CURVE_LAT_ACCEL_MPS2, CURVE_PREVIEW_M = 2.3, 60.0
 NO_SIGN_CLEARED = -_FAR
 
 
@@ -117,20 +120,23 @@ def lead_features(lead: LeadState, av_speed: torch.Tensor) -> torch.Tensor:
         -1)
 
 
-def idm_accel(v: torch.Tensor, gap: torch.Tensor, dv: torch.Tensor) -> torch.Tensor:
-    """IDM (``core.sim.driver.idm_accel``) with the prior's parameters: speed v, bumper gap, approach rate dv."""
+def idm_accel(v: torch.Tensor, gap: torch.Tensor, dv: torch.Tensor,
+              v0: torch.Tensor | float = IDM_DESIRED_SPEED_MPS) -> torch.Tensor:
+    """IDM (``core.sim.driver.idm_accel``) with the prior's parameters: speed v, bumper gap, approach rate dv,
+    desired speed v0."""
     s_star = IDM_MIN_GAP_M + (v * IDM_HEADWAY_S + v * dv / (2.0 * math.sqrt(IDM_ACCEL_MPS2 * IDM_DECEL_MPS2))
                               ).clamp(min=0.0)
-    free = 1.0 - (v / IDM_DESIRED_SPEED_MPS) ** 4
+    free = 1.0 - (v / v0) ** 4
     return IDM_ACCEL_MPS2 * (free - (s_star / gap.clamp(min=0.1)) ** 2)
 
 
 def idm_prior_accel(lead: LeadState, av_speed: torch.Tensor, av_length: torch.Tensor,
-                    sign_gap: torch.Tensor | None = None) -> torch.Tensor:
+                    sign_gap: torch.Tensor | None = None, v0: torch.Tensor | None = None) -> torch.Tensor:
     """The longitudinal prior's acceleration (B, S, T) m/s^2: IDM on the lead and on a red light's stop line
     (a standing obstacle ``IDM_MIN_GAP_M`` past the line, as the expert places it), the more cautious of the
     two, within [-MAX_BRAKE_MPS2, IDM_ACCEL_MPS2]. av_length (B,). ``sign_gap`` (B, S, T): the bumper gap
-    to a sign's line the AV must stop at (``sign_scan``), a third obstacle placed the same way.
+    to a sign's line the AV must stop at (``sign_scan``), a third obstacle placed the same way; ``v0``
+    (B, S, T): the desired speed (``curve_speed``; default the towns' limit).
 
     Why: the policy's own speed changes are half the expert's (teacher-forced slope of the predicted on the
     expert's acceleration 0.56, R^2 0.50), so it brakes late for stopped cars (14 of its 32 collisions in
@@ -139,10 +145,11 @@ def idm_prior_accel(lead: LeadState, av_speed: torch.Tensor, av_length: torch.Te
     and 31 to 17 collisions (README, "Longitudinal prior")."""
     half = 0.5 * av_length.view(-1, *([1] * (av_speed.dim() - 1)))
     line_gap = torch.where(lead.has_red, lead.line - half - 0.5 + IDM_MIN_GAP_M, torch.full_like(lead.line, _FAR))
-    a = torch.minimum(idm_accel(av_speed, lead.gap, av_speed - lead.speed),
-                      idm_accel(av_speed, line_gap, av_speed))
+    v0_ = IDM_DESIRED_SPEED_MPS if v0 is None else v0
+    a = torch.minimum(idm_accel(av_speed, lead.gap, av_speed - lead.speed, v0_),
+                      idm_accel(av_speed, line_gap, av_speed, v0_))
     if sign_gap is not None:
-        a = torch.minimum(a, idm_accel(av_speed, sign_gap.clamp(min=0.0) + IDM_MIN_GAP_M, av_speed))
+        a = torch.minimum(a, idm_accel(av_speed, sign_gap.clamp(min=0.0) + IDM_MIN_GAP_M, av_speed, v0_))
     return a.clamp(-MAX_BRAKE_MPS2, IDM_ACCEL_MPS2)
 
 
@@ -194,3 +201,30 @@ def sign_scan(lines: SignLines, speed: torch.Tensor, state: torch.Tensor) -> tup
 def initial_sign_state(like: torch.Tensor) -> torch.Tensor:
     """(..., SIGN_STATE) for ``like`` (...): not standing, no sign cleared."""
     return torch.stack([torch.zeros_like(like), torch.full_like(like, NO_SIGN_CLEARED)], -1)
+
+
+def curve_speed(av: RouteState, av_length: torch.Tensor,
+                route: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """The expert's curve-capped desired speed (B, S, T) m/s (``core.sim.world``): the towns' limit, capped by
+    sqrt(a_lat / curvature + 2 b d) over the route points up to 60 m ahead, d their distance beyond the AV's
+    front bumper (a curve's speed reachable with comfortable braking), and by sqrt(a_lat / curvature) of the
+    route where the AV is. The curvature at route point i is the
+    turn between the directions at i - 1 and i + 1 over the chords between them (8 m at the 4 m spacing).
+    av: the AV's route state (curvature geometry); av_length (B,); route points (B, 1, 1, P, .).
+
+    Why: the expert slows for every junction turn and the IDM prior did not (a fixed desired speed), so the
+    policy's candidates entered turns fast: in the served answers where none passed verification, 45 % of
+    the candidates failed its lateral-acceleration limit of 6 m/s^2 (``bench/verify_fault.py``)."""
+    xy, dirs, mask = route
+    chord = (xy[..., 1:, :] - xy[..., :-1, :]).norm(dim=-1)                                # (B, 1, 1, P - 1)
+    s = torch.cat([torch.zeros_like(chord[..., :1]), chord.cumsum(-1)], -1)               # (B, 1, 1, P)
+    a, c = dirs[..., :-2, :], dirs[..., 2:, :]
+    turn = torch.acos((a * c).sum(-1).clamp(-1.0, 1.0))          # unit directions (acos: ONNX has no atan2)
+    kappa = turn / (s[..., 2:] - s[..., :-2]).clamp(min=1e-3)                             # (B, 1, 1, P - 2)
+    ahead = s[..., 1:-1] - av.along[..., None]                                            # (B, S, T, P - 2)
+    d = (ahead - 0.5 * av_length.view(-1, 1, 1, 1)).clamp(min=0.0)
+    v2 = CURVE_LAT_ACCEL_MPS2 / kappa.clamp(min=1e-4) + 2.0 * IDM_DECEL_MPS2 * d
+    cand = mask[..., 2:] & mask[..., :-2] & (ahead > -2.0) & (ahead < CURVE_PREVIEW_M)
+    v = torch.where(cand, v2, torch.full_like(v2, IDM_DESIRED_SPEED_MPS ** 2)).min(-1).values
+    here = CURVE_LAT_ACCEL_MPS2 / (av.kappa.abs() * av.valid).clamp(min=1e-4)           # the curve the AV is in
+    return torch.minimum(v, here).clamp(max=IDM_DESIRED_SPEED_MPS ** 2).sqrt()

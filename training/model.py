@@ -31,7 +31,7 @@ from core.scene import DT_S
 from training.encoder import DynamicCache, EncoderConfig, SceneEncoder, StaticCache
 from training.gmm import ACTION_DIM, GaussianMixture, squash_log_scales
 from training.inputs import AVTrack, StaticInputs, StepInputs, delta_step
-from training.lead import SIGN_STATE, idm_prior_accel, initial_sign_state, sign_lines, sign_scan
+from training.lead import SIGN_STATE, curve_speed, idm_prior_accel, initial_sign_state, sign_lines, sign_scan
 from training.route_frame import lane_prior_action, route_state
 
 
@@ -62,6 +62,9 @@ class PolicyConfig:
     # line, stand 1 s, go, as the expert does (``training.lead.sign_scan``); the policy's state then carries
     # SIGN_STATE more channels after the GRU's (still-time, the last sign cleared)
     sign_prior: bool = False
+    # ... and slows for curves as the expert does (``training.lead.curve_speed``: the desired speed capped by
+    # the route's curvature ahead)
+    curve_prior: bool = False
 
 
 @dataclass
@@ -100,6 +103,8 @@ class Policy(nn.Module):
             raise ValueError("the lane-keeping prior needs residual actions and route-frame features")
         if cfg.idm_prior and not (cfg.lane_prior_gain and self.encoder.lead):
             raise ValueError("the longitudinal prior needs the lane-keeping prior and the lead features")
+        if (cfg.sign_prior or cfg.curve_prior) and not cfg.idm_prior:
+            raise ValueError("the sign and curve priors are parts of the longitudinal prior (idm_prior)")
 
     def l2_penalty(self, weight: float = 0.01) -> torch.Tensor:
         """L2 regularisation of the group dense layers (paper: weight 0.01), to add to the policy loss."""
@@ -141,7 +146,8 @@ class Policy(nn.Module):
             if self.cfg.sign_prior and cache.signs is not None:
                 assert signs is not None
                 sign_gap, signs = sign_scan(sign_lines(st, size[:, 0], cache.route_points, *cache.signs), speed, signs)
-            accel = idm_prior_accel(lead, speed, size[:, 0], sign_gap)
+            v0 = curve_speed(st, size[:, 0], cache.route_points) if self.cfg.curve_prior else None
+            accel = idm_prior_accel(lead, speed, size[:, 0], sign_gap, v0)
             dx = (motion[..., 0] + DT_S * DT_S * accel).clamp(min=0.0)
             dx = st.valid * dx + (1.0 - st.valid) * motion[..., 0]
             prior = torch.cat([dx[..., None], prior[..., 1:]], -1)

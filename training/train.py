@@ -123,6 +123,7 @@ class TrainConfig:
     #                                      (PolicyConfig.idm_prior; needs lane_prior and lead_features)
     sign_prior: bool = False             # ... and stops at stop and yield signs, waits 1 s, goes (needs idm_prior;
     #                                      PolicyConfig.sign_prior, FeatureConfig.max_signs = SIGN_SLOTS)
+    curve_prior: bool = False            # ... and slows for curves ahead (PolicyConfig.curve_prior)
     compile: bool = False                # torch.compile the rollout step (~1.35x on CPU after ~90 s compiling)
     init_from: str | None = None         # a fresh run starts from this policy: a run dir (best.pt, else
     #                                      checkpoint.pt) or a checkpoint file
@@ -158,8 +159,8 @@ class TrainConfig:
             raise PlannerError("idm_prior needs lane_prior and lead_features")
         if self.lane_prior_rate < 0 or (self.lane_prior_rate and not self.lane_prior):
             raise PlannerError("lane_prior_rate must be >= 0 and needs lane_prior (its floor)")
-        if self.sign_prior and not self.idm_prior:
-            raise PlannerError("sign_prior needs idm_prior")
+        if (self.sign_prior or self.curve_prior) and not self.idm_prior:
+            raise PlannerError("sign_prior and curve_prior need idm_prior")
 
     @property
     def route(self) -> bool:
@@ -417,7 +418,7 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
     # ---- models and optimizers
     base = PolicyConfig(residual_actions=cfg.residual_actions, lane_prior_gain=cfg.lane_prior,
                         lane_prior_rate=cfg.lane_prior_rate,
-                        idm_prior=cfg.idm_prior, sign_prior=cfg.sign_prior)
+                        idm_prior=cfg.idm_prior, sign_prior=cfg.sign_prior, curve_prior=cfg.curve_prior)
     base = dataclasses.replace(base, encoder=dataclasses.replace(base.encoder, route_frame=cfg.route_frame,
                                                                  lead_features=cfg.lead_features))
     policy = Policy(with_route(base, cfg.route))
