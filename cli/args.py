@@ -1,10 +1,13 @@
-"""Argument types shared by the ``planner`` sub-commands (argparse ``type=`` callables)."""
+"""Argument types (argparse ``type=`` callables) and choices shared by the ``planner`` sub-commands."""
 
 from __future__ import annotations
 
 import argparse
 import math
 from pathlib import Path
+
+# /plan's options.planner (service.api.schemas.PlannerName; kept literal: tests/test_cli.py checks them).
+PLANNER_NAMES = ("learned", "rule", "hybrid")
 
 
 def positive_int(text: str) -> int:
