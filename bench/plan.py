@@ -187,7 +187,8 @@ def torch_rollout(policy, packed, fut, mask, lights, noise, naive: bool) -> np.n
     horizon = noise[1].shape[1]
     h = packed.ego.shape[0]
     static = StaticInputs(t(packed.roadgraph)[None], b(packed.roadgraph_mask)[None], t(packed.route)[None],
-                          b(packed.route_mask)[None], t(packed.lights)[None], b(packed.lights_mask)[None])
+                          b(packed.route_mask)[None], t(packed.lights)[None], b(packed.lights_mask)[None],
+                          t(packed.signs)[None], b(packed.signs_mask)[None])
     track = av_track_from_packed(t(packed.ego)[None], b(packed.ego_mask)[None])
     # steps [0, H - 1 + T): the history, then the agents at current + k for rollout step k (k = 0: the
     # packed current state), light states held over the history (as the export does)

@@ -148,6 +148,7 @@ def test_dart_batch_trains_toward_the_labels():
         route = np.zeros((3, 4)); route_mask = np.ones(3, bool)                  # noqa: E702
         lights = np.zeros((2, 3)); lights_mask = np.zeros(2, bool)               # noqa: E702
         ego = np.zeros((11, 7)); ego_mask = np.ones(11, bool)                    # noqa: E702
+        signs = np.zeros((0, 4)); signs_mask = np.zeros(0, bool)                 # noqa: E702
 
     import dataclasses
     a, b = (dataclasses.replace(x, packed=Packed()) for x in (driven, ex))
