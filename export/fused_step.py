@@ -35,12 +35,14 @@ from export.prior_nodes import (
     route_state_nodes,
     sign_nodes,
 )
+from export.yield_nodes import yield_nodes
 from training.encoder import STATIC_GROUPS, _frame_bases
 from training.gmm import ACTION_DIM
 from training.lead import INPUT_GAIN as LEAD_INPUT_GAIN
 from training.lead import LEAD_FEATURES
 from training.model import Policy
 from training.route_frame import ROUTE_FRAME_FEATURES
+
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -207,7 +209,8 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
             if sign_state is not None:
                 sign_gap, sign_state = sign_nodes(b, route_st, lead_raw, sign_state)
             v0 = curve_speed_nodes(b, route_st, lead_raw) if policy.cfg.curve_prior else None
-            base = idm_prior_nodes(b, motion, base, lead_raw, route_st, sign_gap, v0)
+            conflict = yield_nodes(b, route_st, lead_raw, context) if policy.cfg.yield_prior else None
+            base = idm_prior_nodes(b, motion, base, lead_raw, route_st, sign_gap, v0, conflict)
         means = b.op("Add", [means, b.op("Reshape", [base, b.shape(-1, 1, ACTION_DIM)])])
     lo, hi = _np(policy.log_scale_min), _np(policy.log_scale_max)
     log_scales = b.op("Add", [b.op("Mul", [b.op("Sigmoid", [ls_raw]), b.const(hi - lo)]), b.const(lo)])

@@ -161,7 +161,8 @@ def lead_nodes(b: Builder, av: dict[str, str], motion: str, context: tuple[str, 
     and red-or-yellow (L,) (bool); the stop lines are the outer-scope input ``lights`` (L, 8) and
     ``lights_mask``, the AV's size the outer-scope ``size`` (1, 2). Also returns ``training.lead.lead_state``
     and the AV's speed and length as (S, 1) / (1, 1) names (has, gap, speed, has_red, line, av_speed,
-    av_len) for ``idm_prior_nodes``."""
+    av_len) for ``idm_prior_nodes``, and the agents' own route state (agents_offset, agents_cos_err (N, 1, 1),
+    agents_valid (1,)) for ``export.yield_nodes``."""
     agents, agents_mask, red = context
     ax1 = b.const([1], "ax", np.int64)
 
@@ -223,16 +224,17 @@ def lead_nodes(b: Builder, av: dict[str, str], motion: str, context: tuple[str, 
     has_red, gl, _ = nearest(stop, to_line)
     feats += [has_red, gap_feature(has_red, gl)]
     raw = {"has": has, "gap": g, "speed": b.op("Mul", [has, lead_v]), "has_red": has_red, "line": gl,
-           "av_speed": av_speed, "av_len": av_len}
+           "av_speed": av_speed, "av_len": av_len,
+           "agents_offset": on["offset"], "agents_cos_err": on["cos_err"], "agents_valid": on["valid"]}
     return b.op("Concat", feats, axis=1), raw                                  # (S, 6)
 
 
 def idm_prior_nodes(b: Builder, motion: str, prior: str, lead: dict[str, str], st: dict[str, str],
-                    sign_gap: str | None = None, v0: str | None = None) -> str:
+                    sign_gap: str | None = None, v0: str | None = None, conflict_gap: str | None = None) -> str:
     """``PolicyConfig.idm_prior``: the lane prior ``prior`` (S, 3) with its dx from
     ``training.lead.idm_prior_accel`` on the raw lead state of ``lead_nodes`` (where the route is valid);
     ``sign_gap`` (S, 1) from ``sign_nodes`` (sign-prior policies), ``v0`` (S, 1) from ``curve_speed_nodes``
-    (curve-prior policies)."""
+    (curve-prior policies), ``conflict_gap`` (S, 1) from ``export.yield_nodes`` (yield-prior policies)."""
     v = lead["av_speed"]
     vr = (b.op("Mul", [v, b.const(1.0 / IDM_DESIRED_SPEED_MPS)]) if v0 is None else b.op("Div", [v, v0]))
 
@@ -252,6 +254,8 @@ def idm_prior_nodes(b: Builder, motion: str, prior: str, lead: dict[str, str], s
     a = b.op("Min", [idm(lead["gap"], b.op("Sub", [v, lead["speed"]])), idm(line_gap, v)])
     if sign_gap is not None:
         a = b.op("Min", [a, idm(b.op("Add", [b.op("Max", [sign_gap, b.const(0.0)]), b.const(IDM_MIN_GAP_M)]), v)])
+    if conflict_gap is not None:
+        a = b.op("Min", [a, idm(conflict_gap, v)])
     a = b.op("Clip", [a, b.const(-MAX_BRAKE_MPS2), b.const(IDM_ACCEL_MPS2)])
     dx = b.op("Slice", [motion, b.const([0], "st", np.int64), b.const([1], "en", np.int64),
                         b.const([1], "ax", np.int64)])                                      # (S, 1)

@@ -23,7 +23,7 @@ import torch
 
 from core.scene import DT_S
 from core.sim.driver import MAX_BRAKE_MPS2
-from core.sim.world import STOP_SIGN_WAIT_S
+from core.sim.world import CONFLICT_HORIZON_S, CONFLICT_MARGIN_M, STOP_SIGN_WAIT_S, WINDOW_M, YIELD_BUFFER_M
 from training.route_frame import RouteState, route_state
 
 LEAD_FEATURES = 6
@@ -53,6 +53,12 @@ SIGN_STATE = 2             # the carried state: [seconds standing still, route a
 # reachable with comfortable braking (a_lat the middle of its [1.8, 2.8] m/s^2, the braking IDM's b)
 CURVE_LAT_ACCEL_MPS2, CURVE_PREVIEW_M = 2.3, 60.0
 NO_SIGN_CLEARED = -_FAR
+# conflicts with crossing and merging traffic, as the expert yields (``core.sim.world._yield_gaps``): each
+# agent's path ahead, here its constant-velocity extrapolation (the expert reads the true paths of the cars it
+# simulates; a policy sees only their states), in YIELD_POINTS points over its reach
+YIELD_POINTS = 16
+YIELD_TIE_S = 0.1          # the expert yields when it reaches the shared spot more than this later
+YIELD_MIN_REACH_M = 8.0
 
 
 def _on_route(xy: torch.Tensor, dirs: torch.Tensor, mask: torch.Tensor, pose: torch.Tensor) -> RouteState:
@@ -130,13 +136,66 @@ def idm_accel(v: torch.Tensor, gap: torch.Tensor, dv: torch.Tensor,
     return IDM_ACCEL_MPS2 * (free - (s_star / gap.clamp(min=0.1)) ** 2)
 
 
+def yield_gap(av: RouteState, av_speed: torch.Tensor, av_size: torch.Tensor,
+              route: tuple[torch.Tensor, torch.Tensor, torch.Tensor], agents: torch.Tensor,
+              agents_mask: torch.Tensor) -> torch.Tensor:
+    """The bumper gap (B, S, T) to the spot where the route first meets the path of an agent that reaches it
+    sooner (``_FAR``: none), the expert's conflict rule without its memory: whoever reaches the shared spot
+    later yields, and stops ``YIELD_BUFFER_M`` short of it.
+
+    av: the AV's route state (curvature geometry) (B, S, T); av_speed (B, S, T) m/s; av_size (B, 2) [length,
+    width]; route points (B, 1, 1, P, .); agents (B, 1, T, N, 7) [x, y, cos, sin, speed, length, width] with
+    agents_mask (B, 1, T, N). Each agent's path: YIELD_POINTS points from its centre along its heading over
+    max(speed * 6 s, 8 m) + its length (at most 60 m). A conflict: a path point within (widths / 2 + 0.4 m)
+    of the route, on the route ahead of the AV's centre within the AV's own reach (the same rule) and before
+    the route's end. Agents in the AV's lane heading along it (a lead or a follower: car following, as the
+    expert excludes them) have none. Times: distance / max(speed, 1 m/s) on both sides.
+
+    Why: Table 1's progress ratio (112.5 %) and the AV's collisions while ahead of and faster than its log
+    (``planner diagnose``: 2.7 % of segments) are where the expert waited for crossing traffic and the prior,
+    which knew only leads, lights, signs and curves, drove on."""
+    xy, dirs, mask = route
+    length, width = av_size[:, 0].view(-1, 1, 1, 1), av_size[:, 1].view(-1, 1, 1, 1)
+    v_j, len_j, wid_j = agents[..., 4], agents[..., 5], agents[..., 6]                     # (B, 1, T, N)
+    heading = torch.atan2(agents[..., 3], agents[..., 2])
+    me = _on_route(xy, dirs, mask, torch.cat([agents[..., :2], heading[..., None]], -1))
+    following = (me.offset.abs() < CORRIDOR_M) & (me.cos_err > ALIGNED_COS) & (me.valid > 0)
+    reach_j = (v_j.clamp(min=0.0) * CONFLICT_HORIZON_S).clamp(min=YIELD_MIN_REACH_M) + len_j
+    dist_j = reach_j.clamp(max=WINDOW_M)[..., None] * torch.linspace(0.0, 1.0, YIELD_POINTS,
+                                                                     dtype=agents.dtype)  # (B, 1, T, N, K)
+    pts = agents[..., None, :2] + dist_j[..., None] * agents[..., None, 2:4]
+    n, k = pts.shape[-3], pts.shape[-2]
+    flat = torch.cat([pts, heading[..., None, None].expand(*heading.shape, k, 1)], -1).flatten(-3, -2)
+    on = _on_route(xy, dirs, mask, flat)                                                # (B, 1, T, N * K)
+    along, offset = on.along.unflatten(-1, (n, k)), on.offset.unflatten(-1, (n, k))
+    chord = (xy[..., 1:, :] - xy[..., :-1, :]).norm(dim=-1) * (mask[..., 1:] & mask[..., :-1])
+    route_end = chord.sum(-1)[..., None, None]                                           # (B, 1, 1, 1, 1)
+    d_i = along - av.along[..., None, None]                                              # (B, S, T, N, K)
+    reach_av = (av_speed.clamp(min=0.0) * CONFLICT_HORIZON_S).clamp(min=YIELD_MIN_REACH_M) + length[..., 0]
+    thr = 0.5 * (width + wid_j) + CONFLICT_MARGIN_M                                      # (B, 1, T, N)
+    conflict = ((offset.abs() < thr[..., None]) & (on.valid.unflatten(-1, (n, k)) > 0) & (along < route_end)
+                & (d_i > 0.0) & (d_i < reach_av[..., None, None])
+                & (agents_mask & ~following)[..., None])
+    far = torch.full_like(d_i, _FAR)
+    first_i = torch.where(conflict, d_i, far).min(-1).values                             # (B, S, T, N)
+    first_j = torch.where(conflict, dist_j.expand_as(d_i), far).min(-1).values
+    has = conflict.any(-1)
+    t_i = first_i / av_speed.clamp(min=1.0)[..., None]
+    t_j = first_j / v_j.clamp(min=1.0)
+    yields = has & (t_i > t_j + YIELD_TIE_S)
+    gap = (first_i - 0.5 * length - 0.5 * wid_j - YIELD_BUFFER_M).clamp(min=0.0)
+    return torch.where(yields, gap, torch.full_like(gap, _FAR)).min(-1).values
+
+
 def idm_prior_accel(lead: LeadState, av_speed: torch.Tensor, av_length: torch.Tensor,
-                    sign_gap: torch.Tensor | None = None, v0: torch.Tensor | None = None) -> torch.Tensor:
+                    sign_gap: torch.Tensor | None = None, v0: torch.Tensor | None = None,
+                    conflict_gap: torch.Tensor | None = None) -> torch.Tensor:
     """The longitudinal prior's acceleration (B, S, T) m/s^2: IDM on the lead and on a red light's stop line
     (a standing obstacle ``IDM_MIN_GAP_M`` past the line, as the expert places it), the more cautious of the
     two, within [-MAX_BRAKE_MPS2, IDM_ACCEL_MPS2]. av_length (B,). ``sign_gap`` (B, S, T): the bumper gap
     to a sign's line the AV must stop at (``sign_scan``), a third obstacle placed the same way; ``v0``
-    (B, S, T): the desired speed (``curve_speed``; default the towns' limit).
+    (B, S, T): the desired speed (``curve_speed``; default the towns' limit); ``conflict_gap`` (B, S, T): the
+    bumper gap to a conflict the AV yields at (``yield_gap``), a standing obstacle there (the expert's).
 
     Why: the policy's own speed changes are half the expert's (teacher-forced slope of the predicted on the
     expert's acceleration 0.56, R^2 0.50), so it brakes late for stopped cars (14 of its 32 collisions in
@@ -150,6 +209,8 @@ def idm_prior_accel(lead: LeadState, av_speed: torch.Tensor, av_length: torch.Te
                       idm_accel(av_speed, line_gap, av_speed, v0_))
     if sign_gap is not None:
         a = torch.minimum(a, idm_accel(av_speed, sign_gap.clamp(min=0.0) + IDM_MIN_GAP_M, av_speed, v0_))
+    if conflict_gap is not None:
+        a = torch.minimum(a, idm_accel(av_speed, conflict_gap, av_speed, v0_))
     return a.clamp(-MAX_BRAKE_MPS2, IDM_ACCEL_MPS2)
 
 

@@ -31,7 +31,15 @@ from core.scene import DT_S
 from training.encoder import DynamicCache, EncoderConfig, SceneEncoder, StaticCache
 from training.gmm import ACTION_DIM, GaussianMixture, squash_log_scales
 from training.inputs import AVTrack, StaticInputs, StepInputs, delta_step
-from training.lead import SIGN_STATE, curve_speed, idm_prior_accel, initial_sign_state, sign_lines, sign_scan
+from training.lead import (
+    SIGN_STATE,
+    curve_speed,
+    idm_prior_accel,
+    initial_sign_state,
+    sign_lines,
+    sign_scan,
+    yield_gap,
+)
 from training.route_frame import lane_prior_action, route_state
 
 
@@ -65,6 +73,9 @@ class PolicyConfig:
     # ... and slows for curves as the expert does (``training.lead.curve_speed``: the desired speed capped by
     # the route's curvature ahead)
     curve_prior: bool = False
+    # ... and yields at conflicts with crossing and merging traffic as the expert does (``training.lead.
+    # yield_gap``: whoever reaches the shared spot later waits)
+    yield_prior: bool = False
 
 
 @dataclass
@@ -103,7 +114,7 @@ class Policy(nn.Module):
             raise ValueError("the lane-keeping prior needs residual actions and route-frame features")
         if cfg.idm_prior and not (cfg.lane_prior_gain and self.encoder.lead):
             raise ValueError("the longitudinal prior needs the lane-keeping prior and the lead features")
-        if (cfg.sign_prior or cfg.curve_prior) and not cfg.idm_prior:
+        if (cfg.sign_prior or cfg.curve_prior or cfg.yield_prior) and not cfg.idm_prior:
             raise ValueError("the sign and curve priors are parts of the longitudinal prior (idm_prior)")
 
     def l2_penalty(self, weight: float = 0.01) -> torch.Tensor:
@@ -147,7 +158,11 @@ class Policy(nn.Module):
                 assert signs is not None
                 sign_gap, signs = sign_scan(sign_lines(st, size[:, 0], cache.route_points, *cache.signs), speed, signs)
             v0 = curve_speed(st, size[:, 0], cache.route_points) if self.cfg.curve_prior else None
-            accel = idm_prior_accel(lead, speed, size[:, 0], sign_gap, v0)
+            conflict = None
+            if self.cfg.yield_prior:
+                assert dynamic.context is not None
+                conflict = yield_gap(st, speed, size, cache.route_points, *dynamic.context[:2])
+            accel = idm_prior_accel(lead, speed, size[:, 0], sign_gap, v0, conflict)
             dx = (motion[..., 0] + DT_S * DT_S * accel).clamp(min=0.0)
             dx = st.valid * dx + (1.0 - st.valid) * motion[..., 0]
             prior = torch.cat([dx[..., None], prior[..., 1:]], -1)
