@@ -53,6 +53,12 @@ def configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
                    help="keep a Polyak average of the policy's weights (e.g. 0.99); closed-loop validation and "
                         "best.pt use it (default: off)")
+    p.add_argument("--disc-warmup", type=int, default=d["disc_warmup"], metavar="N",
+                   help="mgail* variants: the first N steps train only the discriminator (the policy stays as "
+                        "initialised), so it separates before its gradient moves the policy")
+    p.add_argument("--relative-mgail", type=float, metavar="R",
+                   help="mgail_bc* variants: the paper's relative MGAIL weight lambda_P / (lambda_P + lambda_BC) "
+                        "(default 2/3)")
     p.add_argument("--balance-bc", action="store_true",
                    help="scale the BC gradient to the closed-loop terms' norm times the weight ratio")
     p.add_argument("--curriculum-steps", type=int, default=d["curriculum_steps"], metavar="N",
@@ -105,7 +111,8 @@ def run_train(args: argparse.Namespace) -> int:
                       residual_actions=args.residual_actions, route_frame=args.route_frame, compile=args.compile,
                       lane_prior=args.lane_prior, lead_features=args.lead_features, idm_prior=args.idm_prior,
                       sign_prior=args.sign_prior, lane_prior_rate=args.lane_prior_rate, curve_prior=args.curve_prior,
-                      yield_prior=args.yield_prior, init_from=str(args.init_from) if args.init_from else None)
+                      yield_prior=args.yield_prior, disc_warmup=args.disc_warmup,
+                      relative_mgail=args.relative_mgail, init_from=str(args.init_from) if args.init_from else None)
     last = train(cfg, ["planner", *sys.argv[1:]])
     if os.environ.get("RANK", "0") != "0":                          # under torchrun, rank 0 speaks
         return 0

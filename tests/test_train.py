@@ -386,3 +386,26 @@ def test_best_checkpoint_rule_breaks_success_ties_by_the_progress_ratio():
     assert not better({"val_success": 95.7, "val_progress_ratio": 155.0}, best)
     assert not better({"val_success": 95.5, "val_progress_ratio": 100.0}, best)
     assert not better({"val_success": 95.7, "val_progress_ratio": None}, best)
+
+
+def test_discriminator_warmup_leaves_the_policy_as_initialised(dataset, tmp_path):
+    """--disc-warmup 2 of 3 steps: after 2 steps the policy equals its initialisation exactly while the
+    discriminator has moved; the third step moves the policy. --relative-mgail sets the paper's sweep weight."""
+    def run(steps, out):
+        cfg = TrainConfig("mgail_bc_route", str(dataset), str(tmp_path / out), steps=steps, eval_every=steps,
+                          val_segments=2, disc_warmup=2, relative_mgail=0.2, **TINY)
+        train(cfg, ["test"])
+        return load_checkpoint(tmp_path / out / "checkpoint.pt")
+
+    w = TrainConfig("mgail_bc_route", "d", "o", relative_mgail=0.2).loss_weights()
+    assert math.isclose(w.mgail, 0.2) and math.isclose(w.bc, 0.8)
+    init = run(1, "init")          # step 1 is a warm-up step: still the initial policy
+    warm, after = run(2, "warm"), run(3, "after")
+    for k, v in warm["policy"].items():
+        assert torch.equal(v, init["policy"][k]), k
+    assert any(not torch.equal(v, init["discriminator"][k]) for k, v in warm["discriminator"].items())
+    assert any(not torch.equal(v, warm["policy"][k]) for k, v in after["policy"].items())
+    with pytest.raises(PlannerError, match="disc_warmup"):
+        TrainConfig("bc_route", "d", "o", disc_warmup=5)
+    with pytest.raises(PlannerError, match="relative_mgail"):
+        TrainConfig("mgail_route", "d", "o", relative_mgail=0.5)

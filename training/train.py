@@ -336,13 +336,15 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
         t0 = time.perf_counter()
         values: dict[str, torch.Tensor] = {}
         bc_part: torch.Tensor | None = None
+        warm = step < cfg.disc_warmup          # only D learns: the policy's terms weigh nothing, it is not stepped
+        w = dataclasses.replace(weights, mgail=0.0, bc=0.0, trajectory=0.0) if warm else weights
         if cfg.closed_loop:
             gumbel, normal = draw_noise((cfg.batch_size, cfg.samples, cfg.horizon), policy.cfg.num_components,
                                         noise_gen)
             t_roll = cfg.rollout_steps(step)
             rows = slice(rank * (cfg.batch_size // world), (rank + 1) * (cfg.batch_size // world))
             losses = mgail_bc_losses(policy, disc, batch, (gumbel[rows, :, :t_roll], normal[rows, :, :t_roll]),
-                                     weights, cfg.bptt_window)
+                                     w, cfg.bptt_window)
             total = losses.total
             values.update(l2_policy=losses.l2_policy)
             if disc is not None:
@@ -350,12 +352,12 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
                               l2_discriminator=losses.l2_discriminator,
                               d_expert_acc=(losses.expert_logits > 0).float().mean(),
                               d_policy_acc=(losses.policy_logits < 0).float().mean())
-            if weights.trajectory:
+            if w.trajectory:
                 values["trajectory"] = losses.trajectory
-            if weights.bc:
+            if w.bc:
                 values["bc"] = losses.bc
                 if cfg.balance_bc:
-                    bc_part = weights.bc * losses.bc
+                    bc_part = w.bc * losses.bc
                     total = total - bc_part
         else:
             bc, l2 = bc_loss(policy, batch), policy.l2_penalty(weights.l2)
@@ -388,8 +390,9 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
             total.backward()
         all_reduce_mean([p.grad for p in params if p.grad is not None], world)
         grad_norms = {"grad_norm_policy": torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)}
-        opt_policy.step()
-        if ema_policy is not None:
+        if not warm:
+            opt_policy.step()
+        if ema_policy is not None and not warm:
             with torch.no_grad():
                 for avg, p in zip(ema_policy.parameters(), policy.parameters(), strict=True):
                     avg.lerp_(p, 1.0 - cfg.ema)

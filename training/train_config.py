@@ -68,6 +68,10 @@ class TrainConfig:
     #                                      checkpoint.pt) or a checkpoint file
     val_closed_loop: int = 0             # closed-loop validation on this many val segments (sampled actions,
     #                                      other agents on log) every eval_every steps; best.pt by success
+    disc_warmup: int = 0                 # the first N steps train only the discriminator (the policy and its
+    #                                      average stay as initialised), so D separates before it steers
+    relative_mgail: float | None = None  # the paper's relative MGAIL weight lambda_P / (lambda_P + lambda_BC)
+    #                                      for mgail_bc* variants (None: the paper's 2/3)
     ema: float = 0.0                     # Polyak average of the policy's weights, decay per step (0: off);
     #                                      closed-loop validation and best.pt use the average
 
@@ -86,6 +90,11 @@ class TrainConfig:
         if not (0.0 <= self.perturb <= 1.0 and 0.0 <= self.dart <= 1.0) or min(self.curriculum_steps,
                                                                                 self.val_closed_loop) < 0:
             raise PlannerError("perturb and dart must be in [0, 1]; curriculum_steps, val_closed_loop >= 0")
+        if self.disc_warmup < 0 or (self.disc_warmup and not self.adversarial):
+            raise PlannerError("disc_warmup must be >= 0 and needs an adversarial (mgail*) variant")
+        if self.relative_mgail is not None and not (0.0 < self.relative_mgail < 1.0
+                                                    and self.variant.startswith("mgail_bc")):
+            raise PlannerError("relative_mgail must be in (0, 1) and needs an mgail_bc* variant")
         if not 0.0 <= self.ema < 1.0:
             raise PlannerError(f"ema must be in [0, 1), got {self.ema}")
         if self.lead_features and not (self.route_frame and self.route):
@@ -131,12 +140,13 @@ class TrainConfig:
     def loss_weights(self) -> LossWeights:
         if self.weights is not None:
             return self.weights
+        rel = self.relative_mgail
         if self.variant == "mgail_bc_traj_route":
-            return LossWeights(trajectory=1.0)
+            return LossWeights(trajectory=1.0) if rel is None else LossWeights(mgail=rel, bc=1.0 - rel, trajectory=1.0)
         if self.variant == "bc_traj_route":
             return LossWeights(discriminator=0.0, mgail=0.0, bc=1.0, trajectory=1.0)
         if self.variant.startswith("mgail_bc"):
-            return LossWeights()
+            return LossWeights() if rel is None else LossWeights.from_relative_mgail(rel)
         if self.adversarial:
             return LossWeights(discriminator=1.0, mgail=1.0, bc=0.0)
         return LossWeights(discriminator=0.0, mgail=0.0, bc=1.0)
