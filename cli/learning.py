@@ -15,7 +15,7 @@ from core.errors import PlannerError
 TRAIN_VARIANTS = ("bc", "bc_route", "mgail", "mgail_route", "mgail_bc", "mgail_bc_route", "bc_traj_route",
                   "mgail_bc_traj_route")
 TRAIN_DEFAULTS = {"steps": 1000, "batch_size": 8, "horizon": 30, "seed": 0, "eval_every": 100, "workers": 0,
-                  "lr": 3e-4, "perturb": 0.0, "dart": 0.0, "curriculum_steps": 0, "val_closed_loop": 0,
+                  "disc_warmup": 0, "lr": 3e-4, "perturb": 0.0, "dart": 0.0, "curriculum_steps": 0, "val_closed_loop": 0,
                   "lane_prior": 0.0, "lane_prior_rate": 0.0}
 
 
