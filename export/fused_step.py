@@ -60,12 +60,17 @@ def frame_weight(num_dirs: int = 2) -> np.ndarray:
 
 
 def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, ego_bias: str, gumbel: str,
-               normal: str, caches: dict[int, tuple[str, str]], context: tuple[str, str, str] | None = None
-               ) -> dict[str, str]:
+               normal: str, caches: dict[int, tuple[str, str]], ctx: dict[str, str] | None = None,
+               tables: dict[str, str] | None = None, batch: str | None = None) -> dict[str, str]:
     """Emit one step. pose (S, 1, 3), motion (S, 3); state (S, Hd); ego_bias (1, hidden) from ``ego_bias_nodes``;
     gumbel (S, K, 1); normal (S, 1, 3); caches[block] = (keys^T (H, c, 1 + n) with key columns [W_k h, bias,
-    psi], values (H, 1 + n, dh + P + 1)), both from ``cache_nodes``; context: this step's agents, their mask and
-    red lights (``lead_nodes``; lead-feature policies only). Returns names of new_pose, action
+    psi], values (H, 1 + n, dh + P + 1)), both from ``cache_nodes``; tables: the route points' tables
+    (``prior_nodes.route_table_nodes``, outer scope; None: built in the step); ctx: the request-static values
+    of the lead features and the sign and curve priors (``prior_nodes.request_nodes``, outer scope), the
+    per-step ones at this step (lead-feature policies only). ``batch`` (cross-request batching,
+    ``export.batched_export``): the name of B (1,) int64; the S rows are then B scenes x S' samples
+    (scene-major), the caches per scene (B, H, c, 1 + n) / (B, H, 1 + n, dh + P + 1), and ego_bias, ctx and
+    tables per row. Returns names of new_pose, action
     (S, 1, 3), new_motion (S, 3), new_state (S, Hd), log_prob (S, 1), logits (S, K, 1), means, log_scales
     (S, K, 3). Sign-prior policies carry the sign state after the GRU's in ``state`` (S, Hd + 2); its
     lines are the outer-scope inputs ``signs`` and ``signs_mask``."""
@@ -81,15 +86,15 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
     pre1 = b.gemm(motion, kin[:, None] * w1[:, :3].T, ego_bias, "ego1")
     # the route state (curvature geometry) once for the lane prior, the route-frame and the lead features
     needs_state = policy.cfg.lane_prior_gain or enc.lead or (enc.route_frame and enc.cfg.route_frame_curvature)
-    route_st = route_state_nodes(b, pose, True) if needs_state else None
+    route_st = route_state_nodes(b, pose, True, tables=tables) if needs_state else None
     if enc.route_frame:                                                          # + the route-frame features
         shared = route_st if enc.cfg.route_frame_curvature else None
-        rf = route_frame_nodes(b, pose, enc.cfg.route_frame_curvature, shared)
+        rf = route_frame_nodes(b, pose, enc.cfg.route_frame_curvature, shared, tables)
         pre1 = b.op("Add", [pre1, b.linear(rf, w1[:, 5:5 + ROUTE_FRAME_FEATURES].T, None, "ego_rf")])
     lead_raw: dict[str, str] = {}
     if enc.lead:                                                                 # + the lead features
-        assert route_st is not None and context is not None
-        lead, lead_raw = lead_nodes(b, route_st, motion, context)
+        assert route_st is not None and ctx is not None
+        lead, lead_raw = lead_nodes(b, route_st, motion, ctx)
         c0 = 5 + ROUTE_FRAME_FEATURES
         pre1 = b.op("Add", [pre1, b.linear(lead, LEAD_INPUT_GAIN * w1[:, c0:c0 + LEAD_FEATURES].T, None, "ego_lead")])
     h1 = b.op("Relu", [pre1])
@@ -153,9 +158,16 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
         qe = b.op("MatMul", [b.op("Reshape", [qf, b.shape(-1, nl * nh, dh + 1 + nf)]), mq])     # (S, L*H, c)
         if nl > 1:
             qe = b.op("Reshape", [qe, b.shape(-1, nh, c)])                                     # (S*L, H, c)
-        qt = b.op("Transpose", [qe], perm=[1, 0, 2])                                           # (H, S*L, c)
-        attn = b.op("Softmax", [b.op("MatMul", [qt, keys_t])], axis=-1)                       # (H, S*L, 1+n)
-        out = b.op("Transpose", [b.op("MatMul", [attn, values])], perm=[1, 0, 2])             # (S*L, H, dh+P+1)
+        if batch is None:
+            qt = b.op("Transpose", [qe], perm=[1, 0, 2])                                       # (H, S*L, c)
+            attn = b.op("Softmax", [b.op("MatMul", [qt, keys_t])], axis=-1)                   # (H, S*L, 1+n)
+            out = b.op("Transpose", [b.op("MatMul", [attn, values])], perm=[1, 0, 2])         # (S*L, H, dh+P+1)
+        else:                                                  # per scene: (B, H, S'*L, c) against its keys
+            per_scene = b.op("Concat", [batch, b.const([-1, nh, c], "shape", np.int64)], axis=0)
+            qt = b.op("Transpose", [b.op("Reshape", [qe, per_scene])], perm=[0, 2, 1, 3])
+            attn = b.op("Softmax", [b.op("MatMul", [qt, keys_t])], axis=-1)                   # (B, H, S'*L, 1+n)
+            out = b.op("Reshape", [b.op("Transpose", [b.op("MatMul", [attn, values])], perm=[0, 2, 1, 3]),
+                                   b.shape(-1, nh, dh + nf + 2)])                             # (S*L, H, dh+P+1)
         if nl > 1:
             out = b.op("Reshape", [out, b.shape(-1, nl * nh, dh + nf + 2)])                    # (S, L*H, dh+P+1)
         oe = b.op("MatMul", [out, mo])                                                         # (S, L*H, dh+F+1)
@@ -205,8 +217,8 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
             assert route_st is not None and enc.lead
             sign_gap = None
             if sign_state is not None:
-                sign_gap, sign_state = sign_nodes(b, route_st, lead_raw, sign_state)
-            v0 = curve_speed_nodes(b, route_st, lead_raw) if policy.cfg.curve_prior else None
+                sign_gap, sign_state = sign_nodes(b, route_st, lead_raw, sign_state, ctx)
+            v0 = curve_speed_nodes(b, route_st, lead_raw, ctx) if policy.cfg.curve_prior else None
             base = idm_prior_nodes(b, motion, base, lead_raw, route_st, sign_gap, v0)
         means = b.op("Add", [means, b.op("Reshape", [base, b.shape(-1, 1, ACTION_DIM)])])
     lo, hi = _np(policy.log_scale_min), _np(policy.log_scale_max)

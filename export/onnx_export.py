@@ -13,8 +13,10 @@ split and moves the whole closed loop into the graph:
   values, the per-step agent/light caches and noise are gathered by the loop counter). One ``run`` per request:
   no per-step Python, no per-step copies of the caches in and out of the session. The shipped body is the step
   written as fused ONNX nodes (``export.fused_step``, 160 nodes); the step traced from ``StepGraph`` by
-  torch.export (~340 nodes) is kept as ``step="traced"`` for the cross-check test and the benchmark, where it
-  is ~2x slower inside the Loop (bench/results/export.md).
+  torch.export (~340 nodes) is kept as ``step="traced"`` (``export.loop_model``) for the cross-check test and
+  the benchmark, where it is ~2x slower inside the Loop (bench/results/export.md). What the fused body needs
+  of the request that does not follow the AV (the route's tables, the agents' and stop lines' projections
+  onto the route, ``export.prior_nodes.request_nodes``) is computed once before the Loop.
 
 Shapes: the feature sizes are fixed by the ``FeatureConfig``; the number of samples S and the horizon T are
 dynamic (limits in the manifest: ``MAX_SAMPLES``, ``MAX_HORIZON_STEPS``). Batch = one scene, no batch dim.
@@ -30,7 +32,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import onnx
-import onnx.numpy_helper
 import torch
 from onnx import TensorProto, helper
 from torch import nn
@@ -162,6 +163,7 @@ class ExportedGraphs:
     prepare: onnx.ModelProto
     step: onnx.ModelProto | None    # the traced step graph (step="traced" only)
     model: onnx.ModelProto          # prepare + Loop(step): the whole rollout
+    batched: onnx.ModelProto | None = None   # B scenes in one call (export.batched_export; batched=True only)
 
 
 def _to_onnx(module: nn.Module, args: tuple, input_names: list[str], output_names: list[str],
@@ -232,11 +234,13 @@ def example_inputs(policy: Policy, features: FeatureConfig, num_samples: int = 2
     return x
 
 
-def export_graphs(policy: Policy, features: FeatureConfig, step: str = "fused") -> ExportedGraphs:
+def export_graphs(policy: Policy, features: FeatureConfig, step: str = "fused",
+                  batched: bool = False) -> ExportedGraphs:
     """The prepare graph (traced from the model's own code by torch.export) and the rollout model: prepare +
     ``Loop`` over the step. ``step="fused"`` (shipped): the step written as ONNX nodes with its constants
     folded (``export.fused_step``); ``"traced"``: the step traced by torch.export (``StepGraph``; ~2x the
-    nodes, kept for bench/export.py's comparison and as a cross-check)."""
+    nodes, kept for bench/export.py's comparison and as a cross-check). ``batched`` (fused only): also the
+    rollout of B scenes in one call (``export.batched_export``)."""
     policy = policy.eval().float()
     x = example_inputs(policy, features)
     static_names, dynamic_names = _cache_names(policy)
@@ -250,7 +254,15 @@ def export_graphs(policy: Policy, features: FeatureConfig, step: str = "fused") 
     prep_shapes = {n: ({0: t_dim} if n in STEP_INPUTS else None) for n in names}
     prepare = _to_onnx(prep_module, prep_args, list(names), prepare_out, prep_shapes)
     if step == "fused":
-        return ExportedGraphs(prepare, None, fused_loop_model(prepare, policy, static_names, dynamic_names))
+        model = fused_loop_model(prepare, policy, static_names, dynamic_names)
+        batch = None
+        if batched:
+            from export.batched_export import batched_loop_model
+
+            batch = batched_loop_model(prepare, model, policy, static_names, dynamic_names)
+        return ExportedGraphs(prepare, None, model, batch)
+    if batched:
+        raise ValueError("the batched rollout is built on the fused step only")
     if step != "traced":
         raise ValueError(f"step must be 'fused' or 'traced', got {step!r}")
     with torch.no_grad():
@@ -265,6 +277,8 @@ def export_graphs(policy: Policy, features: FeatureConfig, step: str = "fused") 
                    "gumbel": {0: s_dim}, "normal": {0: s_dim}, "caches": tuple(None for _ in step_caches)}
     step_model = _to_onnx(StepGraph(policy), step_args, [*STEP_IN, *static_names, *dynamic_names],
                           list(STEP_OUT), step_shapes)
+    from export.loop_model import loop_model
+
     return ExportedGraphs(prepare, step_model, loop_model(prepare, step_model, static_names, dynamic_names))
 
 
@@ -288,17 +302,24 @@ def _model_io(prepare: onnx.ModelProto, k: int) -> tuple[list, list]:
     return inputs, outputs
 
 
-def fused_loop_model(prepare: onnx.ModelProto, policy: Policy, static_names: list[str],
-                     dynamic_names: list[str]) -> onnx.ModelProto:
-    """prepare + per-request constants (ego bias, reordered/transposed keys, noise per step) + ``Loop`` over
-    ``fused_step.step_nodes``: ``MODEL_INPUTS`` -> ``MODEL_OUTPUTS``. Carried: pose (S, 1, 3), motion (S, 3), GRU
-    state (S, Hd); scanned: pose, action, log_prob and the GMM."""
-    from export.fused_step import Builder, cache_nodes, ego_bias_nodes, step_nodes
+@dataclass(frozen=True)
+class SceneValues:
+    """What the fused step reads of one request, computed before the ``Loop`` (names in the graph): per block
+    (keys^T, values) (``fused_step.cache_nodes``; the dynamic ones (T + 1, ...)), the ego bias (1, hidden),
+    the route's tables (``prior_nodes.route_table_nodes``, None: the policy reads no route) and the request
+    values of the lead features and priors (``prior_nodes.request_nodes``: static (1, M), per step
+    (T + 1, 1, M))."""
 
+    caches: dict[int, tuple[str, str]]
+    ego_bias: str
+    tables: dict[str, str] | None
+    static: dict[str, str]
+    per_step: dict[str, str]
+
+
+def block_names(policy: Policy, static_names: list[str], dynamic_names: list[str]) -> dict[int, tuple[str, str]]:
+    """block -> the prepare graph's (keys, values) outputs."""
     enc = policy.encoder
-    k = policy.cfg.num_components
-    hd = policy.state_size
-    outer = Builder("pre/")
     blocks = {}
     names = iter([*static_names, *dynamic_names])
     for i, g in enumerate(enc.block_groups):
@@ -307,67 +328,84 @@ def fused_loop_model(prepare: onnx.ModelProto, policy: Policy, static_names: lis
     for i, g in enumerate(enc.block_groups):
         if g not in STATIC_GROUPS:
             blocks[i] = (next(names), next(names))
-    caches = cache_nodes(outer, policy, blocks)
-    ego_bias = ego_bias_nodes(outer, policy, "size")
-    gumbel_t = outer.op("Unsqueeze", [outer.op("Transpose", ["gumbel"], perm=[1, 0, 2]),
-                                      outer.const([3], "ax", np.int64)])                    # (T, S, K, 1)
-    normal_t = outer.op("Unsqueeze", [outer.op("Transpose", ["normal"], perm=[1, 0, 2]),
-                                      outer.const([2], "ax", np.int64)])                    # (T, S, 1, 3)
-    shape = outer.op("Shape", ["normal"])
-    n_samples = outer.op("Gather", [shape, outer.const([0], "i", np.int64)], axis=0)
-    horizon = outer.op("Squeeze", [outer.op("Gather", [shape, outer.const([1], "i", np.int64)], axis=0)])
-    s13 = outer.op("Concat", [n_samples, outer.const([1, 3], "i", np.int64)], axis=0)
-    pose_init = outer.op("Expand", [outer.op("Unsqueeze", ["pose0", outer.const([0], "ax", np.int64)]), s13])
-    motion_init = outer.op("Expand", ["motion0", outer.op("Concat", [n_samples, outer.const([3], "i", np.int64)],
-                                                         axis=0)])
-    state_init = outer.op("Expand", ["state0", outer.op("Concat", [n_samples, outer.const([hd], "i", np.int64)],
-                                                       axis=0)])
+    return blocks
 
+
+def scene_nodes(b, policy: Policy, blocks: dict[int, tuple[str, str]]) -> SceneValues:
+    """The per-request part of the fused rollout after prepare: everything the step needs that does not
+    follow the AV (once per request, outside the ``Loop``)."""
+    from export.fused_step import cache_nodes, ego_bias_nodes
+    from export.prior_nodes import request_nodes, route_table_nodes
+
+    enc = policy.encoder
+    caches = cache_nodes(b, policy, blocks)
+    ego_bias = ego_bias_nodes(b, policy, "size")
+    uses_route = bool(policy.cfg.lane_prior_gain or enc.lead or enc.route_frame)
+    tables = route_table_nodes(b) if uses_route else None
+    static: dict[str, str] = {}
+    per_step: dict[str, str] = {}
+    if enc.lead:        # rollout step k sees the agents at current + k and light_states[k] (as PrepareGraph)
+        assert tables is not None
+        last = b.const([-1], "i", np.int64)
+        roll_agents = b.op("Concat", [b.op("Transpose", [b.op("Gather", ["agents", last], axis=1)], perm=[1, 0, 2]),
+                                      "agents_future"], axis=0)                                  # (T + 1, N, 7)
+        roll_mask = b.op("Concat", [b.op("Transpose", [b.op("Gather", ["agents_mask", last], axis=1)], perm=[1, 0]),
+                                    "agents_future_mask"], axis=0)                               # (T + 1, N)
+        states = b.op("Concat", ["light_states", b.op("Gather", ["light_states", last], axis=0)], axis=0)
+        red = b.op("Greater", [b.op("ReduceSum", [b.op("Slice", [states, b.const([1], "st", np.int64),
+                                                                 b.const([3], "en", np.int64),
+                                                                 b.const([2], "ax", np.int64)]),
+                                                  b.const([2], "ax", np.int64)], keepdims=0),
+                               b.const(0.5)])                                                    # (T + 1, L)
+        static, per_step = request_nodes(b, tables, roll_agents, roll_mask, red, signs=policy.cfg.sign_prior,
+                                         curve=policy.cfg.curve_prior)
+    return SceneValues(caches, ego_bias, tables, static, per_step)
+
+
+def step_loop_body(policy: Policy, sv: SceneValues, gumbel_t: str, normal_t: str,
+                   batch: str | None = None) -> onnx.GraphProto:
+    """The ``Loop`` body: gathers this step's dynamic caches, noise and per-step request values at the loop
+    counter and runs ``fused_step.step_nodes``. Carried: pose, motion, state; scanned: pose, action,
+    log_prob, logits, means, log_scales. ``batch``: see ``fused_step.step_nodes``."""
+    from export.fused_step import Builder, step_nodes
+
+    enc = policy.encoder
     body = Builder("step/")
     step_caches = {}
     for i, g in enumerate(enc.block_groups):
-        keys_t, values = caches[i]
+        keys_t, values = sv.caches[i]
         if g in STATIC_GROUPS:
             step_caches[i] = (keys_t, values)
         else:
             step_caches[i] = (body.op("Gather", [keys_t, "iter"], axis=0), body.op("Gather", [values, "iter"], axis=0))
     gumbel = body.op("Gather", [gumbel_t, "iter"], axis=0)
     normal = body.op("Gather", [normal_t, "iter"], axis=0)
-    context = None
-    if enc.lead:        # rollout step k sees the agents at current + k and light_states[k] (as PrepareGraph)
-        last = outer.const([-1], "i", np.int64)
-        roll_agents = outer.op("Concat", [outer.op("Transpose", [outer.op("Gather", ["agents", last], axis=1)],
-                                                   perm=[1, 0, 2]), "agents_future"], axis=0)       # (T + 1, N, 7)
-        roll_mask = outer.op("Concat", [outer.op("Transpose", [outer.op("Gather", ["agents_mask", last], axis=1)],
-                                                 perm=[1, 0]), "agents_future_mask"], axis=0)      # (T + 1, N)
-        states = outer.op("Concat", ["light_states", outer.op("Gather", ["light_states", last], axis=0)], axis=0)
-        red = outer.op("Greater", [outer.op("ReduceSum", [outer.op("Slice", [states, outer.const([1], "st", np.int64),
-                                                                              outer.const([3], "en", np.int64),
-                                                                              outer.const([2], "ax", np.int64)]),
-                                                          outer.const([2], "ax", np.int64)], keepdims=0),
-                                   outer.const(0.5)])                                                # (T + 1, L)
-        context = tuple(body.op("Gather", [t, "iter"], axis=0) for t in (roll_agents, roll_mask, red))
-    out = step_nodes(body, policy, "pose_in", "motion_in", "state_in", ego_bias, gumbel, normal, step_caches,
-                     context)
+    ctx = None
+    if enc.lead:
+        ctx = {**sv.static, **{k: body.op("Gather", [v, "iter"], axis=0) for k, v in sv.per_step.items()}}
+    out = step_nodes(body, policy, "pose_in", "motion_in", "state_in", sv.ego_bias, gumbel, normal, step_caches,
+                     ctx, sv.tables, batch)
     # body outputs name the producing values directly; a value both carried and scanned (the pose) or a body
     # input (cond) needs one Identity
     body.nodes.append(helper.make_node("Identity", ["cond_in"], ["cond_out"]))
     body.nodes.append(helper.make_node("Identity", [out["new_pose"]], ["scan_new_pose"]))
-    carried = {"cond_out": "cond_out", "pose_out": out["new_pose"], "motion_out": out["new_motion"],
-               "state_out": out["new_state"]}
-    scanned = {"scan_new_pose": "scan_new_pose", **{f"scan_{n}": out[n] for n in ("action", "log_prob", "logits",
-                                                                                    "means", "log_scales")}}
+    carried = [out["new_pose"], out["new_motion"], out["new_state"]]
+    scanned = ["scan_new_pose", *(out[n] for n in ("action", "log_prob", "logits", "means", "log_scales"))]
     f32 = TensorProto.FLOAT
-    body_graph = helper.make_graph(
+    graph = helper.make_graph(
         body.nodes, "rollout_step",
         [helper.make_tensor_value_info("iter", TensorProto.INT64, []),
          helper.make_tensor_value_info("cond_in", TensorProto.BOOL, []),
          *(helper.make_tensor_value_info(n, f32, None) for n in ("pose_in", "motion_in", "state_in"))],
         [helper.make_tensor_value_info("cond_out", TensorProto.BOOL, []),
-         *(helper.make_tensor_value_info(n, f32, None) for n in (*list(carried.values())[1:], *scanned.values()))],
+         *(helper.make_tensor_value_info(n, f32, None) for n in (*carried, *scanned))],
         initializer=body.inits)
+    return graph
 
-    post = Builder("post/")
+
+def loop_nodes(post, body_graph: onnx.GraphProto, horizon: str, pose_init: str, motion_init: str, state_init: str,
+               names: dict[str, str]) -> None:
+    """The ``Loop`` and its sample-major outputs (S, T [+ 1], ...) under ``names[output]``."""
     true = post.const(True, "true", np.bool_)
     loop_out = post.op("Loop", [horizon, true, pose_init, motion_init, state_init], "loop", n_out=9, body=body_graph)
     poses_tsl, actions_tsl, lp_ts1, logits_tsk1, means_tsk, ls_tsk = loop_out[3:]
@@ -382,188 +420,52 @@ def fused_loop_model(prepare: onnx.ModelProto, policy: Policy, static_names: lis
         else:
             post.nodes.append(helper.make_node("Squeeze", [t, post.const([squeeze], "ax", np.int64)], [out_name]))
 
-    to_sample_major(all_poses, 2, "poses")
-    to_sample_major(actions_tsl, 2, "actions")
-    to_sample_major(lp_ts1, 2, "log_probs", rank=3)
-    to_sample_major(logits_tsk1, 3, "logits")
-    to_sample_major(means_tsk, None, "means")
-    to_sample_major(ls_tsk, None, "log_scales")
+    to_sample_major(all_poses, 2, names["poses"])
+    to_sample_major(actions_tsl, 2, names["actions"])
+    to_sample_major(lp_ts1, 2, names["log_probs"], rank=3)
+    to_sample_major(logits_tsk1, 3, names["logits"])
+    to_sample_major(means_tsk, None, names["means"])
+    to_sample_major(ls_tsk, None, names["log_scales"])
 
+
+def noise_per_step(b, gumbel: str, normal: str) -> tuple[str, str]:
+    """gumbel (S, T, K), normal (S, T, 3) -> (T, S, K, 1), (T, S, 1, 3): gathered by the loop counter."""
+    gumbel_t = b.op("Unsqueeze", [b.op("Transpose", [gumbel], perm=[1, 0, 2]), b.const([3], "ax", np.int64)])
+    normal_t = b.op("Unsqueeze", [b.op("Transpose", [normal], perm=[1, 0, 2]), b.const([2], "ax", np.int64)])
+    return gumbel_t, normal_t
+
+
+def fused_loop_model(prepare: onnx.ModelProto, policy: Policy, static_names: list[str],
+                     dynamic_names: list[str]) -> onnx.ModelProto:
+    """prepare + per-request constants (``scene_nodes``: ego bias, reordered/transposed keys, the route's and
+    the lead features' request values; noise per step) + ``Loop`` over ``fused_step.step_nodes``:
+    ``MODEL_INPUTS`` -> ``MODEL_OUTPUTS``. Carried: pose (S, 1, 3), motion (S, 3), GRU state (S, Hd);
+    scanned: pose, action, log_prob and the GMM."""
+    from export.fused_step import Builder
+
+    k = policy.cfg.num_components
+    hd = policy.state_size
+    outer = Builder("pre/")
+    sv = scene_nodes(outer, policy, block_names(policy, static_names, dynamic_names))
+    gumbel_t, normal_t = noise_per_step(outer, "gumbel", "normal")
+    shape = outer.op("Shape", ["normal"])
+    n_samples = outer.op("Gather", [shape, outer.const([0], "i", np.int64)], axis=0)
+    horizon = outer.op("Squeeze", [outer.op("Gather", [shape, outer.const([1], "i", np.int64)], axis=0)])
+    s13 = outer.op("Concat", [n_samples, outer.const([1, 3], "i", np.int64)], axis=0)
+    pose_init = outer.op("Expand", [outer.op("Unsqueeze", ["pose0", outer.const([0], "ax", np.int64)]), s13])
+    motion_init = outer.op("Expand", ["motion0", outer.op("Concat", [n_samples, outer.const([3], "i", np.int64)],
+                                                         axis=0)])
+    state_init = outer.op("Expand", ["state0", outer.op("Concat", [n_samples, outer.const([hd], "i", np.int64)],
+                                                       axis=0)])
+    body_graph = step_loop_body(policy, sv, gumbel_t, normal_t)
+    post = Builder("post/")
+    loop_nodes(post, body_graph, horizon, pose_init, motion_init, state_init, {n: n for n in MODEL_OUTPUTS})
     inputs, outputs = _model_io(prepare, k)
     graph = helper.make_graph([*prepare.graph.node, *outer.nodes, *post.nodes], "policy_rollout", inputs, outputs,
                               initializer=[*prepare.graph.initializer, *outer.inits, *post.inits])
     model = helper.make_model(graph, opset_imports=list(prepare.opset_import), producer_name="mgail-planner-export")
     model.ir_version = prepare.ir_version
     return model
-
-
-def loop_model(prepare: onnx.ModelProto, step: onnx.ModelProto, static_names: list[str],
-               dynamic_names: list[str]) -> onnx.ModelProto:
-    """prepare + ``Loop`` over the step graph, as one model with ``MODEL_INPUTS`` -> ``MODEL_OUTPUTS``.
-
-    The loop body is the step graph with every name prefixed (ONNX forbids shadowing outer names); its
-    static caches and weights are outer-scope values; per iteration it gathers the dynamic caches and the
-    noise at the loop counter. Carried: pose, motion, GRU state; scanned: pose, action, log_prob, GMM."""
-    pg, sg = prepare.graph, step.graph
-    pre = "step/"
-    ren = {}
-    outer_static = set(static_names)
-    for vi in sg.input:
-        ren[vi.name] = vi.name if vi.name in outer_static else pre + vi.name
-    for init in sg.initializer:
-        ren[init.name] = pre + init.name
-    for node in sg.node:
-        for o in node.output:
-            ren[o] = pre + o
-
-    def r(name: str) -> str:
-        return ren.get(name, name) if name else name
-
-    body_nodes = []
-    # per-iteration inputs: gather at the loop counter
-    for n in dynamic_names:
-        body_nodes.append(helper.make_node("Gather", [n, "iter"], [r(n)], axis=0))
-    for n in NOISE_INPUTS:
-        body_nodes.append(helper.make_node("Gather", [f"{n}_tsk", "iter"], [r(n)], axis=0))
-    body_nodes.append(helper.make_node("Identity", ["size"], [r("size")]))
-    for node in sg.node:
-        new = onnx.NodeProto()
-        new.CopyFrom(node)
-        _rename_node(new, ren, pre)
-        body_nodes.append(new)
-    body_nodes += [
-        helper.make_node("Identity", ["cond_in"], ["cond_out"]),
-        helper.make_node("Identity", [r("new_pose")], ["pose_next"]),
-        helper.make_node("Identity", [r("action")], ["motion_next"]),
-        helper.make_node("Identity", [r("new_state")], ["state_next"]),
-        helper.make_node("Identity", [r("new_pose")], ["scan_pose"]),
-        helper.make_node("Identity", [r("action")], ["scan_action"]),
-        helper.make_node("Identity", [r("log_prob")], ["scan_log_prob"]),
-        helper.make_node("Identity", [r("logits")], ["scan_logits"]),
-        helper.make_node("Identity", [r("means")], ["scan_means"]),
-        helper.make_node("Identity", [r("log_scales")], ["scan_log_scales"]),
-    ]
-    f32 = TensorProto.FLOAT
-    body_inputs = [helper.make_tensor_value_info("iter", TensorProto.INT64, []),
-                   helper.make_tensor_value_info("cond_in", TensorProto.BOOL, []),
-                   helper.make_tensor_value_info(r("pose"), f32, None),
-                   helper.make_tensor_value_info(r("motion"), f32, None),
-                   helper.make_tensor_value_info(r("state"), f32, None)]
-    body_outputs = [helper.make_tensor_value_info("cond_out", TensorProto.BOOL, []),
-                    helper.make_tensor_value_info("pose_next", f32, None),
-                    helper.make_tensor_value_info("motion_next", f32, None),
-                    helper.make_tensor_value_info("state_next", f32, None)]
-    body_outputs += [helper.make_tensor_value_info(n, f32, None) for n in
-                     ("scan_pose", "scan_action", "scan_log_prob", "scan_logits", "scan_means", "scan_log_scales")]
-    # the body's weights live in the outer graph (referenced from the body by name); a weight the prepare
-    # graph already holds (the same encoder layers) is stored once
-    by_content = {_tensor_key(t): t.name for t in pg.initializer}
-    outer_inits, alias = [], {}
-    for src in sg.initializer:
-        same = by_content.get(_tensor_key(src))
-        if same is not None:
-            alias[r(src.name)] = same
-            continue
-        dst = onnx.TensorProto()
-        dst.CopyFrom(src)
-        dst.name = r(src.name)
-        outer_inits.append(dst)
-    for node in body_nodes:
-        _rename_uses(node, alias)
-    body = helper.make_graph(body_nodes, "rollout_step", body_inputs, body_outputs)
-
-    main_nodes = list(pg.node)
-    shape = helper.make_node("Shape", ["normal"], ["normal_shape"])
-    main_nodes += [
-        shape,
-        helper.make_node("Gather", ["normal_shape", "idx0"], ["num_samples_1d"], axis=0),
-        helper.make_node("Gather", ["normal_shape", "idx1"], ["horizon_1d"], axis=0),
-        helper.make_node("Squeeze", ["horizon_1d"], ["horizon"]),
-        helper.make_node("Transpose", ["gumbel"], ["gumbel_tsk"], perm=[1, 0, 2]),
-        helper.make_node("Transpose", ["normal"], ["normal_tsk"], perm=[1, 0, 2]),
-        helper.make_node("Concat", ["num_samples_1d", "idx3"], ["s3"], axis=0),
-        helper.make_node("Expand", ["pose0", "s3"], ["pose_init"]),
-        helper.make_node("Expand", ["motion0", "s3"], ["motion_init"]),
-        helper.make_node("Shape", ["state0"], ["state_shape"]),
-        helper.make_node("Slice", ["state_shape", "idx1", "idx2"], ["hd_1d"]),
-        helper.make_node("Concat", ["num_samples_1d", "hd_1d"], ["s_hd"], axis=0),
-        helper.make_node("Expand", ["state0", "s_hd"], ["state_init"]),
-        helper.make_node("Constant", [], ["cond_true"], value=helper.make_tensor("c", TensorProto.BOOL, [], [True])),
-        helper.make_node("Loop", ["horizon", "cond_true", "pose_init", "motion_init", "state_init"],
-                         ["pose_last", "motion_last", "state_last", "poses_tsk", "actions_tsk", "log_probs_ts",
-                          "logits_tsk", "means_tsk", "log_scales_tsk"], body=body),
-        helper.make_node("Unsqueeze", ["pose_init", "idx0"], ["pose_init_1"]),
-        helper.make_node("Concat", ["pose_init_1", "poses_tsk"], ["poses_all"], axis=0),
-        helper.make_node("Transpose", ["poses_all"], ["poses"], perm=[1, 0, 2]),
-        helper.make_node("Transpose", ["actions_tsk"], ["actions"], perm=[1, 0, 2]),
-        helper.make_node("Transpose", ["log_probs_ts"], ["log_probs"], perm=[1, 0]),
-        helper.make_node("Transpose", ["logits_tsk"], ["logits"], perm=[1, 0, 2]),
-        helper.make_node("Transpose", ["means_tsk"], ["means"], perm=[1, 0, 2, 3]),
-        helper.make_node("Transpose", ["log_scales_tsk"], ["log_scales"], perm=[1, 0, 2, 3]),
-    ]
-    consts = [helper.make_tensor(f"idx{i}", TensorProto.INT64, [1], [i]) for i in range(4)]
-    inputs, outputs = _model_io(prepare, _dim(sg, "logits", 1))
-    graph = helper.make_graph(main_nodes, "policy_rollout", inputs, outputs,
-                              initializer=[*pg.initializer, *outer_inits, *consts])
-    model = helper.make_model(graph, opset_imports=list(prepare.opset_import), producer_name="mgail-planner-export")
-    model.ir_version = prepare.ir_version
-    return model
-
-
-def _rename_node(node: onnx.NodeProto, ren: dict[str, str], prefix: str) -> None:
-    """Rename a node's inputs/outputs in place (and, recursively, the names its subgraphs define)."""
-    inputs = [ren.get(i, i) if i else i for i in node.input]
-    del node.input[:]
-    node.input.extend(inputs)
-    for attr in node.attribute:
-        if attr.type == onnx.AttributeProto.GRAPH:
-            _rename_graph(attr.g, dict(ren), prefix)
-    outputs = [ren.get(o, o) if o else o for o in node.output]
-    del node.output[:]
-    node.output.extend(outputs)
-    node.name = prefix + node.name if node.name else ""
-
-
-def _rename_graph(graph: onnx.GraphProto, ren: dict[str, str], prefix: str) -> None:
-    for vi in graph.input:
-        ren[vi.name] = prefix + vi.name
-        vi.name = ren[vi.name]
-    for init in graph.initializer:
-        ren[init.name] = prefix + init.name
-        init.name = ren[init.name]
-    for node in graph.node:
-        for o in node.output:
-            if o:
-                ren[o] = prefix + o
-        _rename_node(node, ren, prefix)
-    for vi in graph.output:
-        vi.name = ren.get(vi.name, vi.name)
-    for vi in graph.value_info:
-        vi.name = ren.get(vi.name, vi.name)
-
-
-def _tensor_key(t: onnx.TensorProto) -> tuple:
-    return (t.data_type, tuple(t.dims), onnx.numpy_helper.to_array(t).tobytes())
-
-
-def _rename_uses(node: onnx.NodeProto, alias: dict[str, str]) -> None:
-    """Point a node's inputs (and its subgraphs' outer-scope uses) at ``alias`` targets."""
-    if not alias:
-        return
-    inputs = [alias.get(i, i) for i in node.input]
-    del node.input[:]
-    node.input.extend(inputs)
-    for attr in node.attribute:
-        if attr.type == onnx.AttributeProto.GRAPH:
-            for sub in attr.g.node:
-                _rename_uses(sub, alias)
-
-
-def _dim(graph: onnx.GraphProto, output: str, axis: int) -> int:
-    for vi in graph.output:
-        if vi.name == output:
-            return vi.type.tensor_type.shape.dim[axis].dim_value
-    raise KeyError(output)
 
 
 def checked_bytes(model: onnx.ModelProto) -> bytes:

@@ -1,7 +1,13 @@
 """The policy's priors and route quantities as ONNX nodes, node for node the torch code they mirror: the route
 state and route-frame features (``training.route_frame``), the lane-keeping prior, the lead features, the
 longitudinal (IDM) prior and its stop-wait-go at signs (``training.lead``). ``export.fused_step`` calls them
-inside the rollout's ``Loop`` body; tests/test_lead.py and tests/test_export.py check them against torch."""
+inside the rollout's ``Loop`` body; tests/test_lead.py and tests/test_export.py check them against torch.
+
+Split by what they depend on: whatever does not depend on the AV's pose, motion or state (the route points'
+tables, ``route_table_nodes``; the agents', stop lines' and signs' projections onto the route and the
+route's curvature table, ``request_nodes``) is emitted once per request in the outer graph, and the ``Loop``
+body reads it as outer-scope values (the per-step ones gathered at the loop counter), as it reads the
+encoder's caches; the body keeps only what follows the AV."""
 
 from __future__ import annotations
 
@@ -36,14 +42,15 @@ from training.lead import (
 from training.route_frame import PRIOR_MAX_CURVATURE, PRIOR_MAX_GAIN, ROUTE_FRAME_FEATURES, ROUTE_OFFSET_SCALE_M
 
 
-def route_frame_nodes(b: Builder, pose: str, curvature: bool = True, st: dict[str, str] | None = None) -> str:
-    """``training.route_frame.route_frame_features`` for pose (S, 1, 3) against the outer-scope model inputs
-    ``route`` (P, 4) and ``route_mask`` (P,): (S, 3). ``st``: ``route_state_nodes`` of the same geometry, if
-    the caller has them."""
-    st = st or route_state_nodes(b, pose, curvature)
+def route_frame_nodes(b: Builder, pose: str, curvature: bool = True, st: dict[str, str] | None = None,
+                      tables: dict[str, str] | None = None) -> str:
+    """``training.route_frame.route_frame_features`` for pose (S, 1, 3) against the route points (``tables``
+    of ``route_table_nodes``; None: the outer-scope model inputs ``route`` (P, 4) and ``route_mask`` (P,)):
+    (S, 3). ``st``: ``route_state_nodes`` of the same geometry, if the caller has them."""
+    st = st or route_state_nodes(b, pose, curvature, tables=tables)
     feats = b.op("Concat", [b.op("Tanh", [b.op("Mul", [st["offset"], b.const(1.0 / ROUTE_OFFSET_SCALE_M)])]),
                             st["sin_err"], b.op("Sub", [st["cos_err"], b.const(1.0)])], axis=2)     # (S, 1, 3)
-    return b.op("Reshape", [b.op("Mul", [feats, st["valid"]]), b.shape(-1, ROUTE_FRAME_FEATURES)])
+    return b.op("Mul", [b.op("Reshape", [feats, b.shape(-1, ROUTE_FRAME_FEATURES)]), st["valid"]])
 
 
 def lane_prior_nodes(b: Builder, motion: str, gain: float, st: dict[str, str], rate: float = 0.0) -> str:
@@ -68,22 +75,43 @@ def lane_prior_nodes(b: Builder, motion: str, gain: float, st: dict[str, str], r
     return b.op("Add", [b.op("Mul", [prior, valid]), b.op("Mul", [motion, b.op("Sub", [b.const(1.0), valid])])])
 
 
-def route_state_nodes(b: Builder, pose: str, curvature: bool = True, cos_sin: bool = False) -> dict[str, str]:
-    """``training.route_frame.route_state`` for pose (S, 1, 3) against the outer-scope model inputs ``route``
-    (P, 4) and ``route_mask`` (P,): offset, sin_err, cos_err (S, 1, 1), kappa and along (S, 1, 1; with
-    ``curvature`` only) and valid (1,). ``cos_sin``: pose is (S, 1, 4) [x, y, cos h, sin h] (agents, stop
-    lines: ONNX has no atan2)."""
+def route_table_nodes(b: Builder, route: str = "route", route_mask: str = "route_mask") -> dict[str, str]:
+    """What ``route_state_nodes`` needs of the route points alone (request-static: emitted once, outside the
+    rollout's ``Loop``): xy, dirs (P, 2), penalty (P,) (1e12 on masked points), valid (1,) and the index of
+    the last valid point ``last`` () int64."""
+    ax1 = b.const([1], "ax", np.int64)
+    maskf = b.op("Cast", [route_mask], to=TensorProto.FLOAT)
+    last = b.op("Max", [b.op("Sub", [b.op("Cast", [b.op("ReduceSum", [maskf], keepdims=0)], to=TensorProto.INT64),
+                                     b.const(1, "one", np.int64)]), b.const(0, "zero", np.int64)])
+    return {"xy": b.op("Slice", [route, b.const([0], "st", np.int64), b.const([2], "en", np.int64), ax1]),
+            "dirs": b.op("Slice", [route, b.const([2], "st", np.int64), b.const([4], "en", np.int64), ax1]),
+            "penalty": b.op("Mul", [b.op("Sub", [b.const(1.0), maskf]), b.const(1e12)]),
+            "valid": b.op("ReduceMax", [maskf, b.const([0], "ax", np.int64)], keepdims=1),
+            "last": last}
+
+
+def route_state_nodes(b: Builder, pose: str, curvature: bool = True, cos_sin: bool = False,
+                      tables: dict[str, str] | None = None) -> dict[str, str]:
+    """``training.route_frame.route_state`` for pose (S, 1, 3) against the route points' ``tables``
+    (``route_table_nodes``; None: built here from the outer-scope model inputs ``route`` (P, 4) and
+    ``route_mask`` (P,)): offset, sin_err, cos_err (S, 1, 1), kappa and along (S, 1, 1; with ``curvature``
+    only) and valid (1,). Per-row tables (``export.batched_export``: each of the S rows its own scene's
+    route): xy, dirs (S, P, 2), penalty (S, P), valid (S, 1), last (S,), with ``xy_flat``, ``dirs_flat``
+    (S P, 2) and ``row_offset`` (S,) = P * row. ``cos_sin``: pose is (S, 1, 4) [x, y, cos h, sin h] (agents,
+    stop lines: ONNX has no atan2)."""
+    tab = tables or route_table_nodes(b)
     ax1, ax2 = b.const([1], "ax", np.int64), b.const([2], "ax", np.int64)
-    xy = b.op("Slice", ["route", b.const([0], "st", np.int64), b.const([2], "en", np.int64), ax1])   # (P, 2)
-    dirs = b.op("Slice", ["route", b.const([2], "st", np.int64), b.const([4], "en", np.int64), ax1])
-    maskf = b.op("Cast", ["route_mask"], to=TensorProto.FLOAT)
-    penalty = b.op("Mul", [b.op("Sub", [b.const(1.0), maskf]), b.const(1e12)])   # (P,)
+    xy, dirs, penalty = tab["xy"], tab["dirs"], tab["penalty"]
     pxy = b.op("Slice", [pose, b.const([0], "st", np.int64), b.const([2], "en", np.int64), ax2])     # (S, 1, 2)
     diff = b.op("Sub", [xy, pxy])                                                  # (S, P, 2)
     d2 = b.op("Add", [b.op("ReduceSum", [b.op("Mul", [diff, diff]), ax2], keepdims=0), penalty])      # (S, P)
     k = b.op("ArgMin", [d2], axis=1, keepdims=0)                                   # (S,)
 
+    flat = {xy: tab.get("xy_flat"), dirs: tab.get("dirs_flat")}
+
     def at(t: str, idx: str) -> str:
+        if "row_offset" in tab:         # per-row tables (R, P, 2): row r's point idx[r] of the flat (R P, 2)
+            t, idx = flat[t], b.op("Add", [idx, tab["row_offset"]])
         return b.op("Unsqueeze", [b.op("Gather", [t, idx], axis=0), ax1])           # (S, 1, 2)
 
     def xy_of(t: str) -> tuple[str, str]:
@@ -105,8 +133,7 @@ def route_state_nodes(b: Builder, pose: str, curvature: bool = True, cos_sin: bo
     offset = cross(e, w)
     if curvature:
         one = b.const(1, "one", np.int64)
-        last = b.op("Max", [b.op("Sub", [b.op("Cast", [b.op("ReduceSum", [maskf], keepdims=0)], to=TensorProto.INT64),
-                                         one]), b.const(0, "zero", np.int64)])
+        last = tab["last"]
         centre = b.op("Where", [b.op("GreaterOrEqual", [last, b.const(2, "two", np.int64)]),
                                 b.op("Max", [b.op("Min", [k, b.op("Sub", [last, one])]), one]), k])
         p = at(xy, centre)
@@ -148,33 +175,92 @@ def route_state_nodes(b: Builder, pose: str, curvature: bool = True, cos_sin: bo
         c, sn = b.op("Cos", [heading]), b.op("Sin", [heading])
     out = {"offset": offset, "sin_err": b.op("Sub", [b.op("Mul", [sn, ex]), b.op("Mul", [c, ey])]),
            "cos_err": b.op("Add", [b.op("Mul", [c, ex]), b.op("Mul", [sn, ey])]),
-           "valid": b.op("ReduceMax", [maskf, b.const([0], "ax", np.int64)], keepdims=1)}  # (1,)
+           "valid": tab["valid"]}                                                  # (1,)
     if curvature:
         out["kappa"], out["along"] = kappa, along
     return out
 
 
-def lead_nodes(b: Builder, av: dict[str, str], motion: str, context: tuple[str, str, str]
-               ) -> tuple[str, dict[str, str]]:
-    """``training.lead.lead_features`` (S, 6) for the AV's route state ``av`` (``route_state_nodes`` with
-    curvature) and previous action ``motion`` (S, 3); context = this step's agents (N, 7), their mask (N,)
-    and red-or-yellow (L,) (bool); the stop lines are the outer-scope input ``lights`` (L, 8) and
-    ``lights_mask``, the AV's size the outer-scope ``size`` (1, 2). Also returns ``training.lead.lead_state``
-    and the AV's speed and length as (S, 1) / (1, 1) names (has, gap, speed, has_red, line, av_speed,
-    av_len) for ``idm_prior_nodes``."""
-    agents, agents_mask, red = context
+def _row(b: Builder, t: str) -> str:                                          # (M, 1, 1) -> (1, M)
+    return b.op("Reshape", [t, b.shape(1, -1)])
+
+
+def _aligned_near(b: Builder, st: dict[str, str], corridor: float, mask: str) -> str:
+    """mask (1, M) and the points of ``st`` (M, 1, 1) within ``corridor`` of the route, facing along it."""
+    out = mask
+    for cond in (b.op("Less", [b.op("Abs", [_row(b, st["offset"])]), b.const(corridor)]),
+                 b.op("Greater", [_row(b, st["cos_err"]), b.const(ALIGNED_COS)]),
+                 b.op("Greater", [st["valid"], b.const(0.5)])):
+        out = b.op("And", [out, cond])
+    return out
+
+
+def request_nodes(b: Builder, tables: dict[str, str], roll_agents: str | None, roll_mask: str | None,
+                  red: str | None, signs: bool = False, curve: bool = False) -> tuple[dict[str, str], dict[str, str]]:
+    """Everything the lead features, the sign and the curve priors need that does not depend on the AV's
+    pose, motion or state, emitted once per request (outside the rollout's ``Loop``; ``tables`` from
+    ``route_table_nodes``): the agents' and stop lines' projections onto the route, which of them are in
+    the corridor and aligned with it, the route's arc lengths and curvature. roll_agents (T + 1, N, 7),
+    roll_mask (T + 1, N) and red (T + 1, L) bool: the agents and red-or-yellow lights at each rollout step
+    (None: no lead features). Returns (static names, per-step names): a per-step value is (T + 1, 1, M), the
+    ``Loop`` body gathers its row at the loop counter and passes it to ``lead_nodes`` (1, M) under the same
+    key as the static ones (``step_context``)."""
     ax1 = b.const([1], "ax", np.int64)
 
-    def cols(t: str, lo: int, hi: int) -> str:
-        return b.op("Slice", [t, b.const([lo], "st", np.int64), b.const([hi], "en", np.int64), ax1])
+    def cols(t: str, lo: int, hi: int, axis: str) -> str:
+        return b.op("Slice", [t, b.const([lo], "st", np.int64), b.const([hi], "en", np.int64), axis])
 
-    def row(t: str) -> str:                                                    # (M, 1, 1) -> (1, M)
-        return b.op("Reshape", [t, b.shape(1, -1)])
+    static = {"av_len": b.op("Slice", ["size", b.const([0, 0], "st", np.int64), b.const([1, 1], "en", np.int64),
+                                       b.const([0, 1], "ax", np.int64)])}                  # (1, 1)
+    static["av_half"] = b.op("Mul", [static["av_len"], b.const(0.5)])
+    per_step: dict[str, str] = {}
+    if roll_agents is not None:
+        assert roll_mask is not None and red is not None
+        ax2 = b.const([2], "ax", np.int64)
+        # the agents of every step on the route at once: (T + 1) N poses [x, y, cos, sin]
+        per_step_shape = b.op("Concat", [b.const([-1, 1], "shape", np.int64),
+                                         b.op("Slice", [b.op("Shape", [roll_mask]), b.const([1], "st", np.int64),
+                                                        b.const([2], "en", np.int64)])], axis=0)  # [-1, 1, N]
+        flat = b.op("Reshape", [roll_agents, b.shape(-1, 1, 7)])                                # (M, 1, 7)
+        on = route_state_nodes(b, cols(flat, 0, 4, ax2), True, cos_sin=True, tables=tables)
 
+        def steps(t: str) -> str:                                                              # -> (T + 1, 1, N)
+            return b.op("Reshape", [t, per_step_shape])
+
+        mask = steps(roll_mask)
+        for cond in (b.op("Less", [b.op("Abs", [steps(on["offset"])]), b.const(CORRIDOR_M)]),
+                     b.op("Greater", [steps(on["cos_err"]), b.const(ALIGNED_COS)]),
+                     b.op("Greater", [on["valid"], b.const(0.5)])):
+            mask = b.op("And", [mask, cond])
+        per_step["agent_ok"] = mask
+        per_step["agent_along"] = steps(on["along"])
+        per_step["agent_half"] = b.op("Mul", [b.op("Add", [steps(cols(flat, 5, 6, ax2)), static["av_len"]]),
+                                               b.const(0.5)])
+        per_step["agent_speed"] = b.op("Mul", [steps(cols(flat, 4, 5, ax2)), steps(on["cos_err"])])
+        # the stop lines on the route (static) and which of them are red at each step
+        l_pose = b.op("Unsqueeze", [cols("lights", 0, 4, ax1), ax1])                           # (L, 1, 4)
+        ls = route_state_nodes(b, l_pose, True, cos_sin=True, tables=tables)
+        static["light_along"] = _row(b, ls["along"])                                            # (1, L)
+        light_ok = _aligned_near(b, ls, STOP_LINE_CORRIDOR_M, _row(b, "lights_mask"))
+        per_step["red_ok"] = b.op("And", [b.op("Unsqueeze", [red, ax1]), light_ok])            # (T + 1, 1, L)
+    if signs:
+        gs = route_state_nodes(b, b.op("Unsqueeze", ["signs", ax1]), True, cos_sin=True, tables=tables)
+        static["sign_along"] = _row(b, gs["along"])                                             # (1, G)
+        static["sign_ok"] = _aligned_near(b, gs, STOP_LINE_CORRIDOR_M, _row(b, "signs_mask"))
+    if curve:
+        static.update(_curve_tables(b))
+    return static, per_step
+
+
+def lead_nodes(b: Builder, av: dict[str, str], motion: str, ctx: dict[str, str]) -> tuple[str, dict[str, str]]:
+    """``training.lead.lead_features`` (S, 6) for the AV's route state ``av`` (``route_state_nodes`` with
+    curvature) and previous action ``motion`` (S, 3); ``ctx``: ``request_nodes``'s values, the per-step ones
+    at this step. Also returns ``training.lead.lead_state`` and the AV's speed and length as (S, 1) / (1, 1)
+    names (has, gap, speed, has_red, line, av_speed, av_len) for ``idm_prior_nodes``."""
+    ax1 = b.const([1], "ax", np.int64)
     av_along = b.op("Reshape", [av["along"], b.shape(-1, 1)])                  # (S, 1)
-    av_speed = b.op("Mul", [cols(motion, 0, 1), b.const(1.0 / DT_S)])          # (S, 1)
-    av_len = b.op("Slice", ["size", b.const([0, 0], "st", np.int64), b.const([1, 1], "en", np.int64),
-                            b.const([0, 1], "ax", np.int64)])                  # (1, 1)
+    av_speed = b.op("Mul", [b.op("Slice", [motion, b.const([0], "st", np.int64), b.const([1], "en", np.int64),
+                                           ax1]), b.const(1.0 / DT_S)])        # (S, 1)
 
     def nearest(cand: str, dist: str) -> tuple[str, str, str]:
         """min over the candidates (S, M) of dist: (has (S, 1) float, value (S, 1), index (S, 1))."""
@@ -186,44 +272,30 @@ def lead_nodes(b: Builder, av: dict[str, str], motion: str, context: tuple[str, 
         scaled = b.op("Tanh", [b.op("Mul", [b.op("Max", [g, b.const(0.0)]), b.const(1.0 / GAP_SCALE_M)])])
         return b.op("Where", [b.op("Greater", [has, b.const(0.5)]), scaled, b.const(1.0)])
 
-    def aligned_near(st: dict[str, str], corridor: float) -> str:
-        return b.op("And", [b.op("Less", [b.op("Abs", [row(st["offset"])]), b.const(corridor)]),
-                            b.op("And", [b.op("Greater", [row(st["cos_err"]), b.const(ALIGNED_COS)]),
-                                         b.op("Greater", [st["valid"], b.const(0.5)])])])
-
     def both(*conds: str) -> str:
         out = conds[0]
         for c in conds[1:]:
             out = b.op("And", [out, c])
         return out
 
-    # the lead: agents as (N, 1, 4) [x, y, cos, sin] on the route
-    ag_pose = b.op("Unsqueeze", [b.op("Concat", [cols(agents, 0, 2), cols(agents, 2, 4)], axis=1), ax1])
-    on = route_state_nodes(b, ag_pose, True, cos_sin=True)
-    ahead = b.op("Sub", [row(on["along"]), av_along])                          # (S, N)
-    half = b.op("Mul", [b.op("Add", [row(cols(agents, 5, 6)), av_len]), b.const(0.5)])
-    gap = b.op("Sub", [ahead, half])
-    cand = both(row(agents_mask), aligned_near(on, CORRIDOR_M), b.op("Greater", [ahead, b.const(0.0)]),
-                b.op("Less", [gap, b.const(RANGE_M)]))
+    # the lead: this step's agents (1, N) on the route
+    ahead = b.op("Sub", [ctx["agent_along"], av_along])                        # (S, N)
+    gap = b.op("Sub", [ahead, ctx["agent_half"]])
+    cand = both(ctx["agent_ok"], b.op("Greater", [ahead, b.const(0.0)]), b.op("Less", [gap, b.const(RANGE_M)]))
     has, g, idx = nearest(cand, gap)
-    speeds = b.op("Mul", [row(cols(agents, 4, 5)), row(on["cos_err"])])        # (1, N)
-    shape = b.op("Shape", [gap])
-    lead_v = b.op("GatherElements", [b.op("Expand", [speeds, shape]), idx], axis=1)          # (S, 1)
+    lead_v = b.op("GatherElements", [b.op("Expand", [ctx["agent_speed"], b.op("Shape", [gap])]), idx],
+                  axis=1)                                                      # (S, 1)
     inv = b.const(1.0 / SPEED_SCALE_MPS)
     feats = [has, gap_feature(has, g), b.op("Mul", [b.op("Mul", [has, lead_v]), inv]),
              b.op("Mul", [b.op("Mul", [has, b.op("Sub", [lead_v, av_speed])]), inv])]
 
     # the next red light's stop line on the route
-    l_pose = b.op("Unsqueeze", [b.op("Slice", ["lights", b.const([0], "st", np.int64), b.const([4], "en", np.int64),
-                                               ax1]), ax1])                    # (L, 1, 4)
-    ls = route_state_nodes(b, l_pose, True, cos_sin=True)
-    to_line = b.op("Sub", [row(ls["along"]), av_along])                        # (S, L)
-    stop = both(row(red), row("lights_mask"), aligned_near(ls, STOP_LINE_CORRIDOR_M),
-                b.op("Greater", [to_line, b.const(-1.0)]), b.op("Less", [to_line, b.const(RANGE_M)]))
+    to_line = b.op("Sub", [ctx["light_along"], av_along])                      # (S, L)
+    stop = both(ctx["red_ok"], b.op("Greater", [to_line, b.const(-1.0)]), b.op("Less", [to_line, b.const(RANGE_M)]))
     has_red, gl, _ = nearest(stop, to_line)
     feats += [has_red, gap_feature(has_red, gl)]
     raw = {"has": has, "gap": g, "speed": b.op("Mul", [has, lead_v]), "has_red": has_red, "line": gl,
-           "av_speed": av_speed, "av_len": av_len}
+           "av_speed": av_speed, "av_len": ctx["av_len"], "av_half": ctx["av_half"]}
     return b.op("Concat", feats, axis=1), raw                                  # (S, 6)
 
 
@@ -247,7 +319,7 @@ def idm_prior_nodes(b: Builder, motion: str, prior: str, lead: dict[str, str], s
         return b.op("Mul", [b.op("Sub", [free, b.op("Mul", [ratio, ratio])]), b.const(IDM_ACCEL_MPS2)])
 
     line_gap = b.op("Where", [b.op("Greater", [lead["has_red"], b.const(0.5)]),
-                              b.op("Add", [b.op("Sub", [lead["line"], b.op("Mul", [lead["av_len"], b.const(0.5)])]),
+                              b.op("Add", [b.op("Sub", [lead["line"], lead["av_half"]]),
                                            b.const(IDM_MIN_GAP_M - 0.5)]), b.const(_FAR)])
     a = b.op("Min", [idm(lead["gap"], b.op("Sub", [v, lead["speed"]])), idm(line_gap, v)])
     if sign_gap is not None:
@@ -263,31 +335,25 @@ def idm_prior_nodes(b: Builder, motion: str, prior: str, lead: dict[str, str], s
     return b.op("Concat", [new_dx, rest], axis=1)
 
 
-def sign_nodes(b: Builder, av: dict[str, str], lead: dict[str, str], state: str) -> tuple[str, str]:
+def sign_nodes(b: Builder, av: dict[str, str], lead: dict[str, str], state: str, ctx: dict[str, str]
+               ) -> tuple[str, str]:
     """``training.lead.sign_lines`` + one step of ``sign_scan`` for the AV's route state ``av`` (with
     curvature), its speed and length from ``lead_nodes``'s raw state, and the sign state (S, 2) [still
-    seconds, route arc of the last sign cleared]; the lines are the outer-scope inputs ``signs`` (G, 4) and
-    ``signs_mask`` (G,). Returns (the bumper gap (S, 1) to the line to stop at, ``_FAR`` without one; the new
-    sign state (S, 2))."""
+    seconds, route arc of the last sign cleared]; the lines' arc on the route and which of them count,
+    ``ctx["sign_along"]``, ``ctx["sign_ok"]`` (1, G), come from ``request_nodes``. Returns (the bumper gap
+    (S, 1) to the line to stop at, ``_FAR`` without one; the new sign state (S, 2))."""
     ax1 = b.const([1], "ax", np.int64)
-
-    def row(t: str) -> str:                                                    # (M, 1, 1) -> (1, M)
-        return b.op("Reshape", [t, b.shape(1, -1)])
 
     def col(t: str, i: int) -> str:
         return b.op("Slice", [t, b.const([i], "st", np.int64), b.const([i + 1], "en", np.int64), ax1])
 
     v, wait, cleared = lead["av_speed"], col(state, 0), col(state, 1)          # (S, 1)
-    ls = route_state_nodes(b, b.op("Unsqueeze", ["signs", ax1]), True, cos_sin=True)     # (G, 1, 1)
-    along = row(ls["along"])                                                   # (1, G)
+    along = ctx["sign_along"]                                                  # (1, G)
     front = b.op("Add", [b.op("Reshape", [av["along"], b.shape(-1, 1)]),
-                         b.op("Add", [b.op("Mul", [lead["av_len"], b.const(0.5)]), b.const(0.5)])])
+                         b.op("Add", [lead["av_half"], b.const(0.5)])])
     gap = b.op("Sub", [along, front])                                          # (S, G)
-    on = row("signs_mask")
-    for cond in (b.op("Less", [b.op("Abs", [row(ls["offset"])]), b.const(STOP_LINE_CORRIDOR_M)]),
-                 b.op("Greater", [row(ls["cos_err"]), b.const(ALIGNED_COS)]),
-                 b.op("Greater", [ls["valid"], b.const(0.5)]),
-                 b.op("Greater", [gap, b.const(-1.0)]), b.op("Less", [gap, b.const(RANGE_M)])):
+    on = ctx["sign_ok"]
+    for cond in (b.op("Greater", [gap, b.const(-1.0)]), b.op("Less", [gap, b.const(RANGE_M)])):
         on = b.op("And", [on, cond])
     wait = b.op("Where", [b.op("Less", [v, b.const(STILL_MPS)]), b.op("Add", [wait, b.const(DT_S)]), b.const(0.0)])
 
@@ -310,9 +376,10 @@ def sign_nodes(b: Builder, av: dict[str, str], lead: dict[str, str], state: str)
     return gap_to_stop, b.op("Concat", [wait, cleared], axis=1)
 
 
-def curve_speed_nodes(b: Builder, av: dict[str, str], lead: dict[str, str]) -> str:
-    """``training.lead.curve_speed`` (S, 1) for the AV's route state ``av`` (with curvature) and its length
-    from ``lead_nodes``'s raw state, against the outer-scope inputs ``route`` (P, 4) and ``route_mask``."""
+def _curve_tables(b: Builder) -> dict[str, str]:
+    """The route's part of ``training.lead.curve_speed`` (request-static), from the outer-scope inputs
+    ``route`` (P, 4) and ``route_mask``: the arc length of the inner points ``curve_s`` (1, P - 2), their
+    a_lat / curvature ``curve_v2`` (1, P - 2) and mask ``curve_mask`` (1, P - 2)."""
     ax0, ax1 = b.const([0], "ax", np.int64), b.const([1], "ax", np.int64)
 
     def rows(t: str, lo: int, hi: int, axis: str = ax0) -> str:
@@ -326,15 +393,23 @@ def curve_speed_nodes(b: Builder, av: dict[str, str], lead: dict[str, str]) -> s
     dot = b.op("ReduceSum", [b.op("Mul", [rows(dirs, 0, -2), rows(dirs, 2, big)]), ax1], keepdims=0)
     turn = b.op("Acos", [b.op("Clip", [dot, b.const(-1.0), b.const(1.0)])])
     kappa = b.op("Div", [turn, b.op("Max", [b.op("Sub", [rows(s, 2, big), rows(s, 0, -2)]), b.const(1e-3)])])
-    ahead = b.op("Sub", [b.op("Reshape", [rows(s, 1, -1), b.shape(1, -1)]),
-                         b.op("Reshape", [av["along"], b.shape(-1, 1)])])                 # (S, P - 2)
-    d = b.op("Max", [b.op("Sub", [ahead, b.op("Mul", [lead["av_len"], b.const(0.5)])]), b.const(0.0)])
-    v2 = b.op("Add", [b.op("Div", [b.const(CURVE_LAT_ACCEL_MPS2), b.op("Max", [kappa, b.const(1e-4)])]),
-                      b.op("Mul", [d, b.const(2.0 * IDM_DECEL_MPS2)])])
     mask = b.op("And", [rows("route_mask", 2, big), rows("route_mask", 0, -2)])
-    cand = b.op("And", [b.op("Reshape", [mask, b.shape(1, -1)]),
-                        b.op("And", [b.op("Greater", [ahead, b.const(-2.0)]),
-                                     b.op("Less", [ahead, b.const(CURVE_PREVIEW_M)])])])
+    return {"curve_s": b.op("Reshape", [rows(s, 1, -1), b.shape(1, -1)]),
+            "curve_v2": b.op("Reshape", [b.op("Div", [b.const(CURVE_LAT_ACCEL_MPS2),
+                                                      b.op("Max", [kappa, b.const(1e-4)])]), b.shape(1, -1)]),
+            "curve_mask": b.op("Reshape", [mask, b.shape(1, -1)])}
+
+
+def curve_speed_nodes(b: Builder, av: dict[str, str], lead: dict[str, str], ctx: dict[str, str]) -> str:
+    """``training.lead.curve_speed`` (S, 1) for the AV's route state ``av`` (with curvature) and its length
+    from ``lead_nodes``'s raw state, against the route's curvature table in ``ctx`` (``request_nodes`` with
+    ``curve``)."""
+    ax1 = b.const([1], "ax", np.int64)
+    ahead = b.op("Sub", [ctx["curve_s"], b.op("Reshape", [av["along"], b.shape(-1, 1)])])      # (S, P - 2)
+    d = b.op("Max", [b.op("Sub", [ahead, lead["av_half"]]), b.const(0.0)])
+    v2 = b.op("Add", [ctx["curve_v2"], b.op("Mul", [d, b.const(2.0 * IDM_DECEL_MPS2)])])
+    cand = b.op("And", [ctx["curve_mask"], b.op("And", [b.op("Greater", [ahead, b.const(-2.0)]),
+                                                        b.op("Less", [ahead, b.const(CURVE_PREVIEW_M)])])])
     top = IDM_DESIRED_SPEED_MPS ** 2
     v = b.op("ReduceMin", [b.op("Where", [cand, v2, b.const(top)]), ax1], keepdims=1)          # (S, 1)
     k_here = b.op("Mul", [b.op("Abs", [b.op("Reshape", [av["kappa"], b.shape(-1, 1)])]), av["valid"]])
