@@ -3,7 +3,9 @@
 Standard library only (``export.runtime`` reads it; neither may import torch). Schema (``FORMAT``):
 
 * name, version, created (UTC ISO 8601), format
-* files: {role: {path, sha256, bytes}} (role "model": the closed-loop rollout graph), sha256 (= the model's)
+* files: {role: {path, sha256, bytes}} (role "model": the closed-loop rollout graph; optional "batched": the
+  same rollout for B scenes in one call, ``export.batched_export``), sha256 (= the model's)
+* batched (with files.batched): {graph, inputs, outputs} of the batched graph, as inputs / outputs below
 * opset, ir_version, producer: the ONNX file's; inputs / outputs: [{name, shape, dtype}] exactly as an
   onnxruntime session reports them (shape entries int or a symbolic name: S samples, T horizon steps)
 * dt_s, history_steps, limits {max_samples, max_horizon_steps}, num_components, uses_route

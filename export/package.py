@@ -11,6 +11,8 @@ import torch
 
 from export.onnx_export import MAX_HORIZON_STEPS, MAX_SAMPLES, OPSET, checked_bytes, export_graphs
 
+BATCHED_FILE = "model_batched.onnx"
+
 
 def export_run(run_dir: str | Path, out_dir: str | Path, name: str | None = None, version: str | None = None,
                eval_report: str | Path | None = None, command: str | None = None) -> dict:
@@ -45,11 +47,15 @@ def export_run(run_dir: str | Path, out_dir: str | Path, name: str | None = None
     evaluation = (evaluation_summary(json.loads(report_path.read_text()), str(report_path))
                   if report_path.is_file() else None)
 
-    graphs = export_graphs(policy, features)
+    graphs = export_graphs(policy, features, batched=True)
     data = checked_bytes(graphs.model)
     session = ort.InferenceSession(data, session_options(1), providers=["CPUExecutionProvider"])
+    assert graphs.batched is not None
+    batched = checked_bytes(graphs.batched)
+    batched_session = ort.InferenceSession(batched, session_options(1), providers=["CPUExecutionProvider"])
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write(out_dir / "model.onnx", lambda f: f.write(data))
+    atomic_write(out_dir / BATCHED_FILE, lambda f: f.write(batched))
     digest = sha256_bytes(data)
 
     def git(*args: str) -> str | None:
@@ -67,7 +73,8 @@ def export_run(run_dir: str | Path, out_dir: str | Path, name: str | None = None
         "name": name or run_dir.name,
         "version": version or f"{run_dir.name}-step{learned.step}-{digest[:8]}",
         "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "files": {"model": {"path": "model.onnx", "sha256": digest, "bytes": len(data)}},
+        "files": {"model": {"path": "model.onnx", "sha256": digest, "bytes": len(data)},
+                  "batched": {"path": BATCHED_FILE, "sha256": sha256_bytes(batched), "bytes": len(batched)}},
         "sha256": digest,
         "opset": OPSET,
         "ir_version": graphs.model.ir_version,
@@ -82,6 +89,10 @@ def export_run(run_dir: str | Path, out_dir: str | Path, name: str | None = None
         "feature_config": dataclasses.asdict(features),
         "rollout": {"graph": "prepare + Loop(step)", "noise": "gumbel (S, T, K) + normal (S, T, 3) inputs",
                     "frame": "scene frame of core.features.pack (the AV's current pose)"},
+        # B scenes x S samples in one call (cross-request batching): the same inputs and outputs with a leading B
+        "batched": {"graph": "Loop(prepare per scene) + Loop(step over B x S rows)",
+                    "inputs": io_spec(batched_session.get_inputs()),
+                    "outputs": io_spec(batched_session.get_outputs())},
         "training": {"run": str(run_dir), "step": learned.step, "checkpoint_file": learned.checkpoint_file,
                      "config": info.get("config"), "features": info.get("features"), "init_from": info.get("init_from"),
                      "model": info.get("model"), "dataset_id": info.get("dataset_id"),

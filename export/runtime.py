@@ -26,7 +26,7 @@ import onnxruntime as ort
 from core.features import PackedFeatures, feature_config_from_dict
 from export.manifest import ModelError, io_spec, read_manifest, sha256_bytes
 
-__all__ = ["ModelError", "PolicyRuntime", "RolloutResult"]
+__all__ = ["ModelError", "PolicyRuntime", "RolloutRequest", "RolloutResult"]
 
 _GUMBEL_EPS = 1e-9          # as training.gmm.gumbel_from_uniform
 
@@ -97,6 +97,32 @@ class PolicyRuntime:
         self.splits = splits
         self._pool = ThreadPoolExecutor(splits - 1, thread_name_prefix="rollout") if splits > 1 else None
         self._input_names = [i["name"] for i in m["inputs"]]
+        self.batched_session = self._load_batched(threads)
+
+    def _load_batched(self, threads: int) -> ort.InferenceSession | None:
+        """The B-scene graph (``export.batched_export``), when the manifest lists one (files.batched), checked
+        as the model is: sha256, I/O spec (``batched.inputs`` / ``outputs``)."""
+        m = self.manifest
+        entry = m["files"].get("batched")
+        if entry is None:
+            return None
+        path = self.model_dir / entry["path"]
+        if not path.is_file():
+            raise ModelError(f"{path}: batched model file missing (listed in {self.model_dir / 'manifest.json'})")
+        data = path.read_bytes()
+        if sha256_bytes(data) != entry["sha256"]:
+            raise ModelError(f"{path}: sha256 {sha256_bytes(data)} does not match the manifest's {entry['sha256']} "
+                             "(corrupt or replaced file)")
+        try:
+            session = ort.InferenceSession(data, session_options(threads), providers=["CPUExecutionProvider"])
+        except Exception as e:                   # onnxruntime raises its own exception types
+            raise ModelError(f"{path}: onnxruntime cannot load it: {e}") from None
+        spec = m.get("batched", {})
+        for kind, actual in (("inputs", io_spec(session.get_inputs())), ("outputs", io_spec(session.get_outputs()))):
+            if actual != spec.get(kind):
+                raise ModelError(f"{path}: batched {kind} {_spec_diff(spec.get(kind) or [], actual)} "
+                                 "(manifest vs session)")
+        return session
 
     @staticmethod
     def noise(seed: int, num_samples: int, horizon: int, num_components: int) -> tuple[np.ndarray, np.ndarray]:
@@ -144,6 +170,59 @@ class PolicyRuntime:
         names = [o["name"] for o in self.manifest["outputs"]]
         return dict(zip(names, self.session.run(names, feeds), strict=True))
 
+    def rollout_batch(self, requests: list[RolloutRequest]) -> list[RolloutResult]:
+        """B scenes in one onnxruntime call of the batched graph (``export.batched_export``), cut into up to
+        ``splits`` groups of scenes run side by side; each result equals ``rollout`` of the same request (same
+        noise). All requests must share samples and horizon (``RolloutRequest.key``). Without a batched graph
+        (older models): one ``rollout`` after the other."""
+        if not requests:
+            return []
+        if len({r.key for r in requests}) != 1:
+            raise ValueError(f"a batch needs one (num_samples, horizon), got {sorted({r.key for r in requests})}")
+        if self.batched_session is None or len(requests) == 1:
+            return [self.rollout(r.packed, r.agents_future, r.agents_future_mask, r.light_states, r.num_samples,
+                                 r.horizon, noise=r.noise, seed=r.seed) for r in requests]
+        t0 = time.perf_counter()
+        feeds = [self.feeds(*self._checked(r)) for r in requests]
+        t1 = time.perf_counter()
+        names = ["poses", "actions", "log_probs"]
+        session = self.batched_session
+
+        def part(idx: np.ndarray) -> list[np.ndarray]:
+            batch = {k: np.stack([feeds[i][k] for i in idx]) for k in feeds[0]}
+            return session.run(names, batch)
+
+        groups = np.array_split(np.arange(len(requests)), min(self.splits, len(requests)))
+        if len(groups) == 1 or self._pool is None:
+            out = part(groups[0])
+        else:
+            futures = [self._pool.submit(part, g) for g in groups[1:]]
+            parts = [part(groups[0])] + [f.result() for f in futures]
+            out = [np.concatenate([p[i] for p in parts]) for i in range(len(names))]
+        t2 = time.perf_counter()
+        timing = {"prepare": (t1 - t0) * 1e3, "rollout": (t2 - t1) * 1e3}
+        return [RolloutResult(out[0][i].astype(np.float64), out[1][i].astype(np.float64),
+                              out[2][i].astype(np.float64), dict(timing)) for i in range(len(requests))]
+
+    def _checked(self, r: RolloutRequest) -> tuple:
+        """``rollout``'s checks of one request; the arguments of ``feeds``."""
+        num_samples, horizon = r.num_samples, r.horizon
+        if not 1 <= num_samples <= self.max_samples:
+            raise ValueError(f"num_samples must be in 1..{self.max_samples}, got {num_samples}")
+        if not 1 <= horizon <= self.max_horizon_steps:
+            raise ValueError(f"horizon must be in 1..{self.max_horizon_steps} steps, got {horizon}")
+        for name, arr in (("agents_future", r.agents_future), ("agents_future_mask", r.agents_future_mask),
+                          ("light_states", r.light_states)):
+            if len(arr) < horizon:
+                raise ValueError(f"{name} has {len(arr)} steps, the horizon needs {horizon}")
+        noise = r.noise if r.noise is not None else self.noise(r.seed, num_samples, horizon, self.num_components)
+        gumbel, normal = noise
+        if gumbel.shape != (num_samples, horizon, self.num_components) or normal.shape != (num_samples, horizon, 3):
+            raise ValueError(f"noise shapes {gumbel.shape}, {normal.shape}; expected "
+                             f"{(num_samples, horizon, self.num_components)}, {(num_samples, horizon, 3)}")
+        return (r.packed, r.agents_future[:horizon], r.agents_future_mask[:horizon], r.light_states[:horizon],
+                gumbel, normal)
+
     def rollout(self, packed: PackedFeatures, agents_future: np.ndarray, agents_future_mask: np.ndarray,
                 light_states: np.ndarray, num_samples: int, horizon: int,
                 noise: tuple[np.ndarray, np.ndarray] | None = None, seed: int = 0) -> RolloutResult:
@@ -155,22 +234,8 @@ class PolicyRuntime:
         and the packed (current) light states. ``noise`` (gumbel (S, T, K), normal (S, T, 3)) or, when
         None, ``noise(seed, ...)``. Equals ``training.model.Policy.rollout`` for the same noise."""
         t0 = time.perf_counter()
-        if not 1 <= num_samples <= self.max_samples:
-            raise ValueError(f"num_samples must be in 1..{self.max_samples}, got {num_samples}")
-        if not 1 <= horizon <= self.max_horizon_steps:
-            raise ValueError(f"horizon must be in 1..{self.max_horizon_steps} steps, got {horizon}")
-        for name, arr in (("agents_future", agents_future), ("agents_future_mask", agents_future_mask),
-                          ("light_states", light_states)):
-            if len(arr) < horizon:
-                raise ValueError(f"{name} has {len(arr)} steps, the horizon needs {horizon}")
-        if noise is None:
-            noise = self.noise(seed, num_samples, horizon, self.num_components)
-        gumbel, normal = noise
-        if gumbel.shape != (num_samples, horizon, self.num_components) or normal.shape != (num_samples, horizon, 3):
-            raise ValueError(f"noise shapes {gumbel.shape}, {normal.shape}; expected "
-                             f"{(num_samples, horizon, self.num_components)}, {(num_samples, horizon, 3)}")
-        feeds = self.feeds(packed, agents_future[:horizon], agents_future_mask[:horizon], light_states[:horizon],
-                           gumbel, normal)
+        feeds = self.feeds(*self._checked(RolloutRequest(packed, agents_future, agents_future_mask, light_states,
+                                                         num_samples, horizon, seed, noise)))
         t1 = time.perf_counter()
         names = ["poses", "actions", "log_probs"]
         groups = np.array_split(np.arange(num_samples), min(self.splits, num_samples))
@@ -186,6 +251,25 @@ class PolicyRuntime:
         t2 = time.perf_counter()
         return RolloutResult(out[0].astype(np.float64), out[1].astype(np.float64), out[2].astype(np.float64),
                              {"prepare": (t1 - t0) * 1e3, "rollout": (t2 - t1) * 1e3})
+
+
+@dataclass(frozen=True)
+class RolloutRequest:
+    """One scene's rollout in a batch (``PolicyRuntime.rollout_batch``): the arguments of ``rollout``."""
+
+    packed: PackedFeatures
+    agents_future: np.ndarray
+    agents_future_mask: np.ndarray
+    light_states: np.ndarray
+    num_samples: int
+    horizon: int
+    seed: int = 0
+    noise: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def key(self) -> tuple[int, int]:
+        """Requests batch together when their samples and horizon agree."""
+        return self.num_samples, self.horizon
 
 
 def _spec_diff(want: list[dict], got: list[dict]) -> str:
