@@ -64,9 +64,10 @@ def maps_to_serve(settings: Settings) -> tuple[str, ...]:
     return settings.maps
 
 
-def warm_up_plan(bundle, runtime) -> None:
+def warm_up_plan(bundle, runtime, batched: bool = False) -> None:
     """One small plan on a long lane of the map: compiles and caches everything the first request needs,
-    and proves the pipeline runs end to end before /readyz says so."""
+    and proves the pipeline runs end to end before /readyz says so. ``batched``: its rollout runs twice in
+    one call of the batched graph (``PLANNER_BATCHING``: that session's first run is slow too)."""
     import numpy as np
 
     from service.api.schemas import Ego, GoalPoint, History, PlanOptions, PlanRequest
@@ -82,8 +83,11 @@ def warm_up_plan(bundle, runtime) -> None:
                       goal=GoalPoint(x=float(xy[1, 0]), y=float(xy[1, 1])),
                       options=PlanOptions(num_samples=min(4, runtime.max_samples), horizon_s=1.0, alternatives=1,
                                           planner="hybrid"))       # both paths: the policy and the rule planner
+    def twice(rt, request):
+        return rt.rollout_batch([request, request])[0]
+
     try:
-        run_plan(req, bundle, runtime)
+        run_plan(req, bundle, runtime, rollout=twice if batched else None)
     except PlannerError as exc:      # a map where the chosen lane cannot be planned on: not fatal
         log.warning("warm-up plan on %s skipped: %s", bundle.road_map.map_id, exc)
 
@@ -108,7 +112,7 @@ def load_maps(state: AppState) -> None:
                 static_context(road_map, step_m)                                   # pack()'s per-map cache
             for name, rt in models.runtimes.items():
                 state.status = f"warming up model {name} on {map_id}"
-                warm_up_plan(bundle, rt)
+                warm_up_plan(bundle, rt, batched=state.batcher is not None)
             state.maps[map_id] = bundle
             log.info("loaded %s in %.1f s", map_id, time.perf_counter() - t0)
         state.ready = True
@@ -144,12 +148,27 @@ async def lifespan(app: FastAPI):
         state.map_ids = maps_to_serve(state.settings)
     except (PlannerError, OSError) as exc:
         refuse(str(exc))
+    settings = state.settings
+    if settings.batching:
+        from service.batching import Batcher
+
+        if settings.max_concurrent_plans < 2:
+            log.warning("PLANNER_BATCHING is on but PLANNER_MAX_CONCURRENT_PLANS=1: one plan computes at a time, "
+                        "so no two rollouts ever meet in a batch")
+        state.batcher = Batcher(settings.batch_window_ms / 1e3, settings.max_batch, state.metrics)
+        await state.batcher.start()
+        log.info("rollout batching on: window %.1f ms, at most %d per batch (and %d plans computing)",
+                 settings.batch_window_ms, settings.max_batch, settings.max_concurrent_plans)
     if getattr(app.state, "foreground_load", False):      # Ray Serve replicas: started = loaded
         await asyncio.to_thread(load_maps, state)
     else:
         thread = threading.Thread(target=load_maps, args=(state,), name="planner-load", daemon=True)
         thread.start()
-    yield
+    try:
+        yield
+    finally:
+        if state.batcher is not None:        # after uvicorn has answered the requests in flight
+            await state.batcher.stop()
 
 
 def create_app(settings: Settings | None = None, foreground_load: bool = False) -> FastAPI:

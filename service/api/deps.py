@@ -27,6 +27,7 @@ class AppState:
     ready: bool = False
     status: str = "starting"
     admission: Any = None                               # service.admission.Admission (the compute slots too)
+    batcher: Any = None                                 # service.batching.Batcher (PLANNER_BATCHING) or None
 
 
 def get_state(request: Request) -> AppState:

@@ -6,6 +6,8 @@
     PLANNER_MAX_BODY_BYTES  PLANNER_MAX_AGENTS  PLANNER_MAX_HISTORY_STEPS  PLANNER_MAX_SAMPLES
     PLANNER_MAX_HORIZON_S  PLANNER_ONNX_THREADS  PLANNER_MAX_CONCURRENT_PLANS  PLANNER_WORKERS
     PLANNER_MAX_ADMITTED_PLANS=16   (plans admitted at once; beyond: 503 + Retry-After, service.admission)
+    PLANNER_BATCHING=true PLANNER_BATCH_WINDOW_MS=4 PLANNER_MAX_BATCH=8   (cross-request batching of the
+        rollouts, service.batching; off by default; a batch holds at most PLANNER_MAX_CONCURRENT_PLANS)
     PLANNER_API_KEYS=team-a:<sha256 hex of the key>[:RPS:BURST],...   (off when unset; `planner api-key`)
     PLANNER_QUOTA_RPS=5 PLANNER_QUOTA_BURST=10   (per key; per client address without keys; off when unset)
     PLANNER_CORS_ORIGINS=http://localhost:5173,...   PLANNER_LOG_FORMAT=json|text  PLANNER_ACCESS_LOG=true
@@ -98,6 +100,11 @@ class Settings(BaseSettings):
     # 16: at ~18 plans/s on 2 cores (bench/results/plan.json, 8 clients) the last admitted plan waits < 1 s
     max_admitted_plans: int = Field(16, ge=1, le=1024, description="plans admitted at once (computing + queued); "
                                     "beyond it POST /plan answers 503 with Retry-After (service.admission)")
+    batching: bool = Field(False, description="run the rollouts of concurrent /plan requests as one onnxruntime "
+                                              "call (service.batching); needs max_concurrent_plans > 1 to batch")
+    batch_window_ms: float = Field(4.0, ge=0.0, le=1000.0, description="how long a rollout waits for others to "
+                                                                       "join its batch")
+    max_batch: int = Field(8, ge=1, le=64, description="rollouts per batched call")
     api_keys: Annotated[tuple[ApiKey, ...], NoDecode] = Field(
         (), description="clients allowed in: NAME:SHA256HEX[:RPS:BURST], comma-separated; empty: no access control")
     quota_rps: float | None = Field(None, gt=0, le=1e6, description="token-bucket refill per key (per client "

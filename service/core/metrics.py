@@ -10,6 +10,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 LATENCY_BUCKETS_S = (0.005, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.08, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0, 5.0)
 STAGE_BUCKETS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.03, 0.05, 0.1, 0.2, 0.5, 1.0)
+BATCH_SIZE_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 64)
 
 
 class Metrics:
@@ -45,6 +46,13 @@ class Metrics:
                                registry=r)
         self.admission_wait = Histogram("planner_admission_wait_seconds", "time an admitted /plan waited for a "
                                         "compute slot", buckets=STAGE_BUCKETS_S, registry=r)
+        # cross-request micro-batching (service.batching)
+        self.batch_size = Histogram("planner_batch_size", "rollouts per batched onnxruntime call (PLANNER_BATCHING)",
+                                    buckets=BATCH_SIZE_BUCKETS, registry=r)
+        self.batch_queue_wait = Histogram("planner_batch_queue_wait_seconds", "time a rollout waited for its "
+                                          "batch to start", buckets=STAGE_BUCKETS_S, registry=r)
+        self.batch_rollout = Histogram("planner_batch_rollout_seconds", "time of one batched rollout call",
+                                       buckets=LATENCY_BUCKETS_S, registry=r)
 
     def observe_plan(self, body: dict) -> None:
         model = body["model"]["id"]

@@ -13,7 +13,7 @@ the HTTP layer answers with 422.
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
@@ -32,6 +32,7 @@ from core.planning.rule import RulePlan
 from core.planning.verify import NO_FAILURE, Verification, concat, has_length, verify
 from core.routing import LaneGraph, Route, Router
 from core.scene import DT_S
+from export.runtime import RolloutRequest
 from service.api.schemas import Goal, GoalLane, PlanRequest
 from service.planning.scene import SceneArrays, agent_boxes, agent_futures, light_one_hot, model_futures, scene_arrays
 
@@ -178,8 +179,11 @@ def _check_current_states(req: PlanRequest) -> None:
             raise PlanRequestError(f"{where}.valid: the last (current) state of a history must be valid")
 
 
-def plan(req: PlanRequest, bundle: MapBundle, runtime: Any) -> dict:
-    """Answer one /plan request (the body of ``PlanResponse``)."""
+def plan(req: PlanRequest, bundle: MapBundle, runtime: Any,
+         rollout: Callable[[Any, RolloutRequest], Any] | None = None) -> dict:
+    """Answer one /plan request (the body of ``PlanResponse``). ``rollout(runtime, request)``: how the policy's
+    rollout runs (``service.batching.Batcher.rollout``: in a batch with other requests'); None:
+    ``runtime.rollout`` alone."""
     timer = Timer()
     t_start = time.perf_counter()
     opts = req.options
@@ -215,7 +219,9 @@ def plan(req: PlanRequest, bundle: MapBundle, runtime: Any) -> dict:
             m_fut, m_mask = model_futures(packed, scene, fut_states, fut_valid)
             lights = light_one_hot(packed, scene, horizon)
         with timer.stage("rollout"):
-            result = runtime.rollout(packed, m_fut, m_mask, lights, opts.num_samples, horizon, seed=opts.seed)
+            rr = RolloutRequest(packed, m_fut, m_mask, lights, opts.num_samples, horizon, seed=opts.seed)
+            result = (runtime.rollout(packed, m_fut, m_mask, lights, opts.num_samples, horizon, seed=opts.seed)
+                      if rollout is None else rollout(runtime, rr))
         with timer.stage("transform"):
             scene_poses = np.asarray(result.poses, dtype=np.float64)                 # (S, T + 1, 3)
             poses = np.concatenate([from_frame(scene_poses[..., :2], packed.frame),

@@ -25,7 +25,7 @@ def plan_endpoint(req: PlanRequest, state: ReadyState, request: Request) -> JSON
     # admitted by service.admission.AdmissionMiddleware (its time: the deadline's origin)
     admitted_s = getattr(request.state, "admitted_s", None) or admission.clock()
     with admission.compute_slot(admitted_s, req.options.deadline_ms):
-        body = plan(req, bundle, runtime)
+        body = plan(req, bundle, runtime, rollout=None if state.batcher is None else state.batcher.rollout)
     body["model"] = {"id": model_id, **body["model"]}
     state.metrics.observe_plan(body)
     request.state.access = {"model": model_id, "model_version": body["model"]["version"],
