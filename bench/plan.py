@@ -1,7 +1,12 @@
 """Benchmark POST /plan end to end against a real uvicorn server, with a naive torch baseline.
 
     python bench/plan.py --out bench/results/plan.json [--duration-s 20] [--concurrency 1 8] [--segments 16]
-        [--planners learned rule hybrid]
+        [--planners learned rule hybrid] [--batching off on] [--data data/full | episodes]
+
+``--batching off on``: the same levels against an unbatched server and then a batched one
+(``PLANNER_BATCHING``, ``--batch-window-ms``, ``--max-batch``, ``--batch-concurrent-plans`` plans computing
+so that rollouts can meet), the ratios batched / unbatched of p50, p99 and plans per second reported.
+``--data episodes``: no dataset, the snapshots of seeded simulated Town03 episodes (``bench/rollout.py``).
 
 Server: ``uvicorn service.main:app`` in a subprocess (``PLANNER_MAPS=carla_Town03``, ``models/default``,
 ``PLANNER_ONNX_THREADS=--onnx-threads``), started and loaded before anything is timed. Requests: real
@@ -61,6 +66,10 @@ def percentiles(x) -> dict:
 
 
 def snapshots(data: str, count: int, samples: int, horizon_s: float) -> list[dict]:
+    if data == "episodes":          # no dataset: seeded simulated Town03 episodes (bench/rollout.py's)
+        from rollout import snapshot_bodies
+
+        return snapshot_bodies(count, samples, horizon_s)
     from core.data import test_sets
     from core.data.reader import DatasetReader
     from service.snapshot import plan_request_from_segment
@@ -76,11 +85,12 @@ def snapshots(data: str, count: int, samples: int, horizon_s: float) -> list[dic
     return bodies
 
 
-def start_server(onnx_threads: int, max_concurrent: int) -> tuple[subprocess.Popen, str, Path]:
+def start_server(onnx_threads: int, max_concurrent: int, extra_env: dict | None = None
+                 ) -> tuple[subprocess.Popen, str, Path]:
     port = free_port()
     log = ROOT / "bench" / "results" / ".plan_server.log"
     env = {**os.environ, "PLANNER_MAPS": "carla_Town03", "PLANNER_ONNX_THREADS": str(onnx_threads),
-           "PLANNER_MAX_CONCURRENT_PLANS": str(max_concurrent)}
+           "PLANNER_MAX_CONCURRENT_PLANS": str(max_concurrent), **(extra_env or {})}
     proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "service.main:app", "--host", "127.0.0.1", "--port",
                              str(port), "--log-level", "warning"], cwd=ROOT, env=env,
                             stdout=log.open("w"), stderr=subprocess.STDOUT)
@@ -246,6 +256,14 @@ def main(argv: list[str] | None = None) -> int:
                    default=["learned", "rule", "hybrid"], help="options.planner, each at every concurrency")
     p.add_argument("--onnx-threads", type=int, default=1)
     p.add_argument("--max-concurrent-plans", type=int, default=2)
+    p.add_argument("--max-admitted-plans", type=int, default=64, help="above the most clients: latency, not "
+                                                                      "load shedding, is measured")
+    p.add_argument("--batching", nargs="+", choices=("off", "on"), default=["off"],
+                   help="PLANNER_BATCHING, each mode its own server in turn (on: the batcher's settings below)")
+    p.add_argument("--batch-window-ms", type=float, default=4.0)
+    p.add_argument("--max-batch", type=int, default=8)
+    p.add_argument("--batch-concurrent-plans", type=int, default=8,
+                   help="PLANNER_MAX_CONCURRENT_PLANS with batching on (a batch holds at most that many)")
     p.add_argument("--torch-threads", type=int, default=1)
     p.add_argument("--baseline-repeats", type=int, default=3)
     p.add_argument("--run", type=Path, help="the torch baseline's run (default: the one models/default was "
@@ -258,18 +276,29 @@ def main(argv: list[str] | None = None) -> int:
 
     machine = _machine.machine_info("onnxruntime", "fastapi", "uvicorn", "torch")
     bodies = snapshots(args.data, args.segments, args.samples, args.horizon_s)
-    proc, url, log = start_server(args.onnx_threads, args.max_concurrent_plans)
-    try:
-        wait_ready(proc, url, log)
-        levels = [load_level(url, bodies, c, args.duration_s, args.warmup, planner)
-                  for planner in args.planners for c in args.concurrency]
-    finally:
-        proc.terminate()
-        proc.wait(30)
-        log.unlink(missing_ok=True)
+    levels = []
+    for batching in args.batching:                 # one server per mode, one after the other, same snapshots
+        env = {"PLANNER_MAX_ADMITTED_PLANS": str(args.max_admitted_plans)}
+        concurrent = args.max_concurrent_plans
+        if batching == "on":
+            env.update(PLANNER_BATCHING="true", PLANNER_BATCH_WINDOW_MS=str(args.batch_window_ms),
+                       PLANNER_MAX_BATCH=str(args.max_batch))
+            concurrent = args.batch_concurrent_plans
+        proc, url, log = start_server(args.onnx_threads, concurrent, env)
+        try:
+            wait_ready(proc, url, log)
+            for planner in args.planners:
+                for c in args.concurrency:
+                    levels.append({"batching": batching, "max_concurrent_plans": concurrent,
+                                   **load_level(url, bodies, c, args.duration_s, args.warmup, planner)})
+        finally:
+            proc.terminate()
+            proc.wait(30)
+            log.unlink(missing_ok=True)
     base = baseline(bodies[0], args.run, args.baseline_repeats, args.torch_threads)
-    one = next((lv for lv in levels if lv["clients"] == 1 and lv["planner"] == args.planners[0]), levels[0])
-    p50 = {lv["planner"]: lv["latency_ms"]["p50"] for lv in levels if lv["clients"] == one["clients"]}
+    first = [lv for lv in levels if lv["batching"] == args.batching[0]]
+    one = next((lv for lv in first if lv["clients"] == 1 and lv["planner"] == args.planners[0]), first[0])
+    p50 = {lv["planner"]: lv["latency_ms"]["p50"] for lv in first if lv["clients"] == one["clients"]}
     out = {
         "command": shlex.join([Path(sys.executable).name, *sys.argv]),
         "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
@@ -286,6 +315,7 @@ def main(argv: list[str] | None = None) -> int:
                    "torch_efficient_over_onnx_rollout": base["torch_efficient_rollout_ms"] / base["onnx_rollout_ms"]},
         "goal": {**GOAL, "met": one["latency_ms"]["p50"] <= GOAL["max_p50_ms"]
                  and one["latency_ms"]["p99"] <= GOAL["max_p99_ms"]},
+        "batched_over_unbatched": batching_ratios(levels),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=2) + "\n")
@@ -295,6 +325,21 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def batching_ratios(levels: list[dict]) -> list[dict]:
+    """Per planner and clients: batched / unbatched p50, p99 and plans per second (same run, same snapshots)."""
+    out = []
+    for on in (lv for lv in levels if lv["batching"] == "on"):
+        off = next((lv for lv in levels if lv["batching"] == "off" and lv["planner"] == on["planner"]
+                    and lv["clients"] == on["clients"]), None)
+        if off is None or not on["requests"] or not off["requests"]:
+            continue
+        out.append({"planner": on["planner"], "clients": on["clients"],
+                    "p50": on["latency_ms"]["p50"] / off["latency_ms"]["p50"],
+                    "p99": on["latency_ms"]["p99"] / off["latency_ms"]["p99"],
+                    "plans_per_s": on["throughput_rps"] / off["throughput_rps"]})
+    return out
+
+
 def render(out: dict) -> str:
     m = out["machine"]
     lines = [f"# /plan benchmark\n\nCommand: `{out['command']}` ({out['created']}); {m['cpu_affinity']} CPU(s), "
@@ -302,22 +347,35 @@ def render(out: dict) -> str:
              f"shared: other processes' load inflates every time here); onnxruntime {m['onnxruntime']}.\n",
              f"Requests: {len(out['requests']['segments'])} Town03 snapshots of the unbiased test set, "
              f"{out['config']['samples']} samples x {out['config']['horizon_s']} s, all candidates returned.\n",
-             "| planner | clients | requests | req/s | p50 ms | p90 ms | p99 ms | p50 / learned p50 | valid % | "
-             "fallback % | errors |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "| batching | planner | clients | requests | req/s | p50 ms | p90 ms | p99 ms | p50 / learned p50 | "
+             "valid % | fallback % | errors |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for lv in out["levels"]:
         q = lv["latency_ms"]
-        base = next((b for b in out["levels"] if b["planner"] == "learned" and b["clients"] == lv["clients"]), None)
+        mode = lv.get("batching", "off")
+        base = next((b for b in out["levels"] if b["planner"] == "learned" and b["clients"] == lv["clients"]
+                     and b.get("batching", "off") == mode), None)
         ratio = f"{q['p50'] / base['latency_ms']['p50']:.2f}" if base else "-"
-        lines.append(f"| {lv.get('planner', 'learned')} | {lv['clients']} | {lv['requests']} | "
+        lines.append(f"| {mode} | {lv.get('planner', 'learned')} | {lv['clients']} | {lv['requests']} | "
                      f"{lv['throughput_rps']:.1f} | {q['p50']:.1f} | {q['p90']:.1f} | {q['p99']:.1f} | {ratio} | "
                      f"{100 * lv['valid_fraction_mean']:.0f} | {100 * lv['fallback_rate']:.0f} | {len(lv['errors'])} |")
-    one = next((lv for lv in out["levels"] if lv["clients"] == 1), out["levels"][0])
+    if out.get("batched_over_unbatched"):
+        c = out["config"]
+        lines += ["", f"Batched / unbatched (PLANNER_BATCHING, window {c['batch_window_ms']} ms, at most "
+                  f"{c['max_batch']} per batch, {c['batch_concurrent_plans']} plans computing; unbatched: "
+                  f"{c['max_concurrent_plans']}), same run and snapshots:", "",
+                  "| planner | clients | p50 ratio | p99 ratio | plans/s ratio |", "|---|---:|---:|---:|---:|"]
+        lines += [f"| {r['planner']} | {r['clients']} | {r['p50']:.2f} | {r['p99']:.2f} | {r['plans_per_s']:.2f} |"
+                  for r in out["batched_over_unbatched"]]
+    first_mode = out["levels"][0].get("batching", "off")
+    one = next((lv for lv in out["levels"] if lv["clients"] == 1 and lv.get("batching", "off") == first_mode),
+               out["levels"][0])
     lines += ["", f"Candidates ({one['planner']}, 1 client): {100 * one['valid_fraction_mean']:.0f} % pass every check "
               f"on average; the fallback is selected in {100 * one['fallback_rate']:.0f} % of the requests.", "",
               f"Per stage, {one['clients']} client (server's timing_ms, p50 / mean ms):", ""]
     per = [lv for lv in out["levels"] if lv["clients"] == one["clients"]]
-    lines += ["| stage | " + " | ".join(lv.get("planner", "learned") for lv in per) + " |",
+    lines += ["| stage | " + " | ".join(f"{lv.get('planner', 'learned')} ({lv.get('batching', 'off')})"
+                                         for lv in per) + " |",
               "|---" + "|---:" * len(per) + "|"]
     for name in sorted({k for lv in per for k in lv["stages_ms"]}):
         cells = [f"{lv['stages_ms'][name]['p50']:.2f} / {lv['stages_ms'][name]['mean']:.2f}"
