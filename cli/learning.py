@@ -119,7 +119,7 @@ def configure_export(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", required=True, type=Path, metavar="runs/NAME",
                    help="trained run directory (config.json + checkpoint.pt of planner train)")
     p.add_argument("--out", required=True, type=Path, metavar="models/NAME",
-                   help="model directory to write (model.onnx + manifest.json)")
+                   help="model directory to write (model.onnx, model_batched.onnx + manifest.json)")
     p.add_argument("--name", help="model name (default: the run directory's name)")
     p.add_argument("--version", help="model version (default: <run>-step<N>-<sha256 prefix>)")
     p.add_argument("--eval-report", type=existing_file, metavar="PATH",

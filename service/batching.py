@@ -127,7 +127,13 @@ class Batcher:
                     break
                 self._wake.clear()
             batch = self._take(oldest.key)
-            await self._loop.run_in_executor(self._executor, self._run, batch)
+            try:
+                await self._loop.run_in_executor(self._executor, self._run, batch)
+            except Exception as exc:             # never leave a plan's thread waiting, nor the collector dead
+                log.exception("rollout batch of %d failed outside the runtime", len(batch))
+                for w in batch:
+                    if not w.future.done():
+                        w.future.set_exception(exc)
             self._wake.set()                     # whatever arrived meanwhile is the next batch
 
     def _count(self, key: tuple) -> int:

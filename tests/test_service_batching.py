@@ -80,4 +80,5 @@ def test_concurrent_plans_share_a_batch_and_equal_their_plans_alone(server):
         assert sorted(got) == sorted(want) == list(range(16))
         for i in want:                     # answers are rounded to 1 mm / 0.1 mrad: equal up to that rounding
             np.testing.assert_allclose(got[i], want[i], atol=1.01e-3, rtol=0)
-    assert np.abs(by_sample(answers[0])[0] - by_sample(answers[1])[0]).max() > 0.01     # seeds differ: samples do
+    first, second = (by_sample(a.json())[0] for a in answers[:2])
+    assert np.abs(first - second).max() > 0.01                                 # seeds differ: samples do
