@@ -107,11 +107,9 @@ def route_state_nodes(b: Builder, pose: str, curvature: bool = True, cos_sin: bo
     d2 = b.op("Add", [b.op("ReduceSum", [b.op("Mul", [diff, diff]), ax2], keepdims=0), penalty])      # (S, P)
     k = b.op("ArgMin", [d2], axis=1, keepdims=0)                                   # (S,)
 
-    flat = {xy: tab.get("xy_flat"), dirs: tab.get("dirs_flat")}
-
     def at(t: str, idx: str) -> str:
         if "row_offset" in tab:         # per-row tables (R, P, 2): row r's point idx[r] of the flat (R P, 2)
-            t, idx = flat[t], b.op("Add", [idx, tab["row_offset"]])
+            t, idx = tab["xy_flat" if t == xy else "dirs_flat"], b.op("Add", [idx, tab["row_offset"]])
         return b.op("Unsqueeze", [b.op("Gather", [t, idx], axis=0), ax1])           # (S, 1, 2)
 
     def xy_of(t: str) -> tuple[str, str]:

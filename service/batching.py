@@ -143,7 +143,8 @@ class Batcher:
     def _take(self, key: tuple) -> list[_Waiting]:
         """Up to ``max_batch`` waiting rollouts of ``key``, oldest first; the others keep their places."""
         with self._lock:
-            batch, rest = [], deque()
+            batch: list[_Waiting] = []
+            rest: deque[_Waiting] = deque()
             for w in self._waiting:
                 (batch if w.key == key and len(batch) < self.max_batch else rest).append(w)
             self._waiting = rest
