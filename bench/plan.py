@@ -3,9 +3,11 @@
     python bench/plan.py --out bench/results/plan.json [--duration-s 20] [--concurrency 1 8] [--segments 16]
         [--planners learned rule hybrid] [--batching off on] [--data data/full | episodes]
 
-``--batching off on``: the same levels against an unbatched server and then a batched one
-(``PLANNER_BATCHING``, ``--batch-window-ms``, ``--max-batch``, ``--batch-concurrent-plans`` plans computing
-so that rollouts can meet), the ratios batched / unbatched of p50, p99 and plans per second reported.
+``--batching off on``: the same levels against an unbatched server and a batched one (``PLANNER_BATCHING``,
+``--batch-window-ms``, ``--max-batch``, ``--batch-concurrent-plans`` plans computing so that rollouts can
+meet), both started first, the modes alternating level by level (off, on; then on, off; ...) so that a
+change in the shared machine's load falls on both; the ratios batched / unbatched of p50, p99 and plans
+per second reported.
 ``--data episodes``: no dataset, the snapshots of seeded simulated Town03 episodes (``bench/rollout.py``).
 
 Server: ``uvicorn service.main:app`` in a subprocess (``PLANNER_MAPS=carla_Town03``, ``models/default``,
@@ -85,10 +87,10 @@ def snapshots(data: str, count: int, samples: int, horizon_s: float) -> list[dic
     return bodies
 
 
-def start_server(onnx_threads: int, max_concurrent: int, extra_env: dict | None = None
+def start_server(onnx_threads: int, max_concurrent: int, extra_env: dict | None = None, tag: str = ""
                  ) -> tuple[subprocess.Popen, str, Path]:
     port = free_port()
-    log = ROOT / "bench" / "results" / ".plan_server.log"
+    log = ROOT / "bench" / "results" / f".plan_server{'_' + tag if tag else ''}.log"
     env = {**os.environ, "PLANNER_MAPS": "carla_Town03", "PLANNER_ONNX_THREADS": str(onnx_threads),
            "PLANNER_MAX_CONCURRENT_PLANS": str(max_concurrent), **(extra_env or {})}
     proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "service.main:app", "--host", "127.0.0.1", "--port",
@@ -277,24 +279,35 @@ def main(argv: list[str] | None = None) -> int:
     machine = _machine.machine_info("onnxruntime", "fastapi", "uvicorn", "torch")
     bodies = snapshots(args.data, args.segments, args.samples, args.horizon_s)
     levels = []
-    for batching in args.batching:                 # one server per mode, one after the other, same snapshots
-        env = {"PLANNER_MAX_ADMITTED_PLANS": str(args.max_admitted_plans)}
-        concurrent = args.max_concurrent_plans
-        if batching == "on":
-            env.update(PLANNER_BATCHING="true", PLANNER_BATCH_WINDOW_MS=str(args.batch_window_ms),
-                       PLANNER_MAX_BATCH=str(args.max_batch))
-            concurrent = args.batch_concurrent_plans
-        proc, url, log = start_server(args.onnx_threads, concurrent, env)
-        try:
+    servers = {}                    # one server per mode, all loaded first; the modes alternate level by level
+    try:                            # (so a change in the machine's load hits both alike)
+        for batching in args.batching:
+            env = {"PLANNER_MAX_ADMITTED_PLANS": str(args.max_admitted_plans)}
+            concurrent = args.max_concurrent_plans
+            if batching == "on":
+                env.update(PLANNER_BATCHING="true", PLANNER_BATCH_WINDOW_MS=str(args.batch_window_ms),
+                           PLANNER_MAX_BATCH=str(args.max_batch))
+                concurrent = args.batch_concurrent_plans
+            servers[batching] = (*start_server(args.onnx_threads, concurrent, env, tag=batching), concurrent)
+        for proc, url, log, _ in servers.values():
             wait_ready(proc, url, log)
-            for planner in args.planners:
-                for c in args.concurrency:
+        k = 0
+        for planner in args.planners:
+            for c in args.concurrency:
+                modes = list(servers) if k % 2 == 0 else list(reversed(servers))
+                k += 1
+                for batching in modes:
+                    _, url, _, concurrent = servers[batching]
                     levels.append({"batching": batching, "max_concurrent_plans": concurrent,
                                    **load_level(url, bodies, c, args.duration_s, args.warmup, planner)})
-        finally:
+    finally:
+        for proc, _, log, _ in servers.values():
             proc.terminate()
             proc.wait(30)
             log.unlink(missing_ok=True)
+    order = {m: i for i, m in enumerate(args.batching)}
+    levels.sort(key=lambda lv: (order[lv["batching"]], args.planners.index(lv["planner"]),
+                                args.concurrency.index(lv["clients"])))
     base = baseline(bodies[0], args.run, args.baseline_repeats, args.torch_threads)
     first = [lv for lv in levels if lv["batching"] == args.batching[0]]
     one = next((lv for lv in first if lv["clients"] == 1 and lv["planner"] == args.planners[0]), first[0])
