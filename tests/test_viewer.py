@@ -214,7 +214,7 @@ def test_clicking_a_candidate_shows_its_checks(page):
     Select(page.find_element("id", "opt-planner")).select_by_value("hybrid")
     assert replan(page)["message"] is None
     cands = page.execute_script("return window.viewerDebug.response.candidates")
-    invalid = [i for i, c in enumerate(cands) if not c["valid"]]
+    invalid = [i for i, c in enumerate(cands) if not c["valid"] and not c["fallback"]]
     assert invalid, "no plan of the example has an invalid candidate to inspect"
     i = invalid[0]
     page.find_elements("css selector", "#cand-table tr")[i + 1].click()
@@ -229,16 +229,25 @@ def test_clicking_a_candidate_shows_its_checks(page):
         screenshot(page)
         page.save_screenshot(os.environ["PLANNER_VIEWER_SCREENSHOT"])
     # On the map: a click at the end of another candidate picks a candidate that passes within a few pixels.
+    # The other one: the sample whose end lies farthest (on screen) from the inspected one's path, so the
+    # pointer meets a different candidate however alike the samples are.
     canvas = page.find_element("id", "map")
     end = page.execute_script(
-        "const c = window.viewerDebug.response.candidates[arguments[0]].trajectory;"
-        "return window.viewerDebug.view.toScreen(c.x.at(-1), c.y.at(-1));", invalid[-1])
+        "const cs = window.viewerDebug.response.candidates, v = window.viewerDebug.view, i = arguments[0];"
+        "const path = cs[i].trajectory.x.map((x, k) => v.toScreen(x, cs[i].trajectory.y[k]));"
+        "let best = null, far = -1;"
+        "for (const k of arguments[1]) { if (k === i) continue;"
+        " const e = v.toScreen(cs[k].trajectory.x.at(-1), cs[k].trajectory.y.at(-1));"
+        " const d = Math.min(...path.map(p => Math.hypot(p[0] - e[0], p[1] - e[1])));"
+        " if (d > far) { far = d; best = e; } }"
+        "return best;", i, invalid)
     size = canvas.size
     ActionChains(page).move_to_element_with_offset(canvas, int(end[0] - size["width"] / 2),
                                                    int(end[1] - size["height"] / 2)).perform()
     st = wait_for(page, "a candidate under the pointer", lambda s: s["hovered"] is not None)
     hovered = cands[st["hovered"]]
-    assert f"rank {hovered['rank']}" in page.find_element("id", "details").text     # hover shows, click pins
+    shown = "fallback" if hovered["fallback"] else f"rank {hovered['rank']}"    # the pointer may meet the stop
+    assert shown in page.find_element("id", "details").text                         # hover shows, click pins
     ActionChains(page).click().perform()
     st = wait_for(page, "a candidate picked on the map", lambda s: s["inspected"] not in (None, i))
     gap_px = page.execute_script(
