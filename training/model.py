@@ -115,7 +115,7 @@ class Policy(nn.Module):
         if cfg.idm_prior and not (cfg.lane_prior_gain and self.encoder.lead):
             raise ValueError("the longitudinal prior needs the lane-keeping prior and the lead features")
         if (cfg.sign_prior or cfg.curve_prior or cfg.yield_prior) and not cfg.idm_prior:
-            raise ValueError("the sign and curve priors are parts of the longitudinal prior (idm_prior)")
+            raise ValueError("the sign, curve and yield priors are parts of the longitudinal prior (idm_prior)")
 
     def l2_penalty(self, weight: float = 0.01) -> torch.Tensor:
         """L2 regularisation of the group dense layers (paper: weight 0.01), to add to the policy loss."""
