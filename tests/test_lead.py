@@ -362,15 +362,28 @@ def test_teacher_forced_sign_prior_equals_stepping_along_the_expert(stop_sign_se
     assert max(waits) >= 0.5                       # the expert stood still at the sign within the horizon
 
 
+def assert_onnx_matches(policy: Policy, feat, inputs: dict, noise, ref) -> None:
+    """The fused ONNX rollout of ``policy`` on ``runtime_inputs`` and noise equals ``ref`` (its torch
+    ``reference_rollout``): poses to 1 mm, actions to 1e-5."""
+    from export.onnx_export import export_graphs, model_inputs, prepare_inputs
+    from tests.test_export import run_onnx
+
+    packed = inputs["packed"]
+    x = {k: torch.as_tensor(getattr(packed, k)) for k in prepare_inputs(policy) if hasattr(packed, k)}
+    x.update({k: torch.as_tensor(inputs[k]) for k in ("agents_future", "agents_future_mask", "light_states")})
+    x.update(gumbel=torch.as_tensor(noise[0]), normal=torch.as_tensor(noise[1]))
+    out = run_onnx(export_graphs(policy, feat, step="fused").model, x, model_inputs(policy))
+    np.testing.assert_allclose(out["poses"], ref.poses[0].numpy(), atol=1e-3, rtol=0)
+    np.testing.assert_allclose(out["actions"], ref.actions[0].numpy(), atol=1e-5, rtol=0)
+
+
 @pytest.mark.maps
 def test_sign_prior_exports_with_parity_on_a_real_stop_sign(stop_sign_segment):
     """Town07, an expert approaching a stop sign 16.6 m ahead at 6.9 m/s (seed 6): the sign prior alone (a
     zero head, no Gaussian noise) stops at the line, stands 1 s and drives on within 8 s, and the fused ONNX
     rollout (the sign state carried in the Loop after the GRU's) equals Policy.rollout's."""
     from core.features import FeatureConfig
-    from export.onnx_export import export_graphs, model_inputs, prepare_inputs
     from export.references import reference_rollout, runtime_inputs
-    from tests.test_export import run_onnx
     from training.lead import STILL_MPS
 
     policy = sign_policy(zero_head=True)
@@ -385,13 +398,7 @@ def test_sign_prior_exports_with_parity_on_a_real_stop_sign(stop_sign_segment):
         still = np.flatnonzero(v < STILL_MPS)
         assert len(still) >= round(1.0 / DT_S), "never stood 1 s at the sign"
         assert v[still[-1]:].max() > 0.5, "did not drive on after the stop"
-    packed = inputs["packed"]
-    x = {k: torch.as_tensor(getattr(packed, k)) for k in prepare_inputs(policy) if hasattr(packed, k)}
-    x.update({k: torch.as_tensor(inputs[k]) for k in ("agents_future", "agents_future_mask", "light_states")})
-    x.update(gumbel=torch.as_tensor(noise[0]), normal=torch.as_tensor(noise[1]))
-    out = run_onnx(export_graphs(policy, feat, step="fused").model, x, model_inputs(policy))
-    np.testing.assert_allclose(out["poses"], ref.poses[0].numpy(), atol=1e-3, rtol=0)
-    np.testing.assert_allclose(out["actions"], ref.actions[0].numpy(), atol=1e-5, rtol=0)
+    assert_onnx_matches(policy, feat, inputs, noise, ref)
 
 
 def _bend_route(radius: float = 15.0, straight: float = 48.0, step: float = 4.0, n: int = 40):

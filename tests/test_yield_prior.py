@@ -145,10 +145,8 @@ def test_yield_prior_exports_with_parity_on_a_real_junction():
     from core.data.episodes import EpisodeConfig, run_episode
     from core.features import FeatureConfig
     from core.maps import load_map
-    from export.onnx_export import export_graphs, model_inputs, prepare_inputs
     from export.references import reference_rollout, runtime_inputs
-    from tests.test_export import run_onnx
-    from tests.test_lead import sign_policy
+    from tests.test_lead import assert_onnx_matches, sign_policy
     from training.batch import segment_example
     from training.model import Policy
 
@@ -163,10 +161,4 @@ def test_yield_prior_exports_with_parity_on_a_real_junction():
     noise = (rng.gumbel(size=(samples, horizon, 8)).astype(np.float32), np.zeros((samples, horizon, 3), np.float32))
     ref = reference_rollout(policy, **inputs, noise=noise)
     assert (ref.poses - reference_rollout(without, **inputs, noise=noise).poses).abs().max() > 0.5
-    packed = inputs["packed"]
-    x = {k: torch.as_tensor(getattr(packed, k)) for k in prepare_inputs(policy) if hasattr(packed, k)}
-    x.update({k: torch.as_tensor(inputs[k]) for k in ("agents_future", "agents_future_mask", "light_states")})
-    x.update(gumbel=torch.as_tensor(noise[0]), normal=torch.as_tensor(noise[1]))
-    out = run_onnx(export_graphs(policy, feat, step="fused").model, x, model_inputs(policy))
-    np.testing.assert_allclose(out["poses"], ref.poses[0].numpy(), atol=1e-3, rtol=0)
-    np.testing.assert_allclose(out["actions"], ref.actions[0].numpy(), atol=1e-5, rtol=0)
+    assert_onnx_matches(policy, feat, inputs, noise, ref)
