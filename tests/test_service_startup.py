@@ -103,7 +103,11 @@ def test_healthz_answers_while_loading():
     statuses, plans_refused = [], 0
     try:
         with httpx.Client(timeout=5.0) as client:
-            for _ in range(600):
+            # bounded by time, not by a count of polls: a fast poll loop used to give up before a slow load ended
+            deadline = time.monotonic() + 600.0
+            while time.monotonic() < deadline:
+                if srv.proc.poll() is not None:
+                    pytest.fail(f"server exited with {srv.proc.returncode}:\n{srv.output()}")
                 try:
                     h = client.get(srv.url + "/healthz")
                     r = client.get(srv.url + "/readyz")
@@ -122,6 +126,7 @@ def test_healthz_answers_while_loading():
                 if client.get(srv.url + "/readyz").status_code == 503:
                     assert p.status_code == 503 and p.json()["error"]["code"] == "not_ready"
                     plans_refused += 1
+                time.sleep(0.02)
         assert (200, 503) in statuses and statuses[-1] == (200, 200) and plans_refused >= 1
     finally:
         srv.stop()
