@@ -92,6 +92,9 @@ def configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--yield-prior", action="store_true",
                    help="with --idm-prior: the prior also yields at conflicts with crossing and merging traffic "
                         "(whoever reaches the shared spot later waits), as the expert does")
+    p.add_argument("--light-dilemma", action="store_true",
+                   help="with --idm-prior: the prior stops for a yellow or red light only when it can (at most 3.25 / "
+                        "5 m/s^2), else drives through, as the expert does")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the rollout step (faster closed-loop steps after ~1-2 min of compiling)")
     p.add_argument("--init-from", type=Path, metavar="runs/NAME",
@@ -111,7 +114,7 @@ def run_train(args: argparse.Namespace) -> int:
                       residual_actions=args.residual_actions, route_frame=args.route_frame, compile=args.compile,
                       lane_prior=args.lane_prior, lead_features=args.lead_features, idm_prior=args.idm_prior,
                       sign_prior=args.sign_prior, lane_prior_rate=args.lane_prior_rate, curve_prior=args.curve_prior,
-                      yield_prior=args.yield_prior, disc_warmup=args.disc_warmup,
+                      yield_prior=args.yield_prior, light_dilemma=args.light_dilemma, disc_warmup=args.disc_warmup,
                       relative_mgail=args.relative_mgail, init_from=str(args.init_from) if args.init_from else None)
     last = train(cfg, ["planner", *sys.argv[1:]])
     if os.environ.get("RANK", "0") != "0":                          # under torchrun, rank 0 speaks

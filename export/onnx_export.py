@@ -37,7 +37,7 @@ from onnx import TensorProto, helper
 from torch import nn
 
 from core.features import FeatureConfig
-from core.scene import CURRENT_STEP, SEGMENT_STEPS
+from core.scene import CURRENT_STEP, LIGHT_YELLOW, SEGMENT_STEPS
 from training.encoder import STATIC_GROUPS, DynamicCache, GroupCache, StaticCache
 from training.inputs import StaticInputs, StepInputs, av_track_from_packed, delta_step
 from training.model import Policy
@@ -357,8 +357,10 @@ def scene_nodes(b, policy: Policy, blocks: dict[int, tuple[str, str]]) -> SceneV
                                                                  b.const([2], "ax", np.int64)]),
                                                   b.const([2], "ax", np.int64)], keepdims=0),
                                b.const(0.5)])                                                    # (T + 1, L)
+        yellow = (b.op("Greater", [b.op("Gather", [states, b.const(LIGHT_YELLOW, "i", np.int64)], axis=2),
+                                   b.const(0.5)]) if policy.cfg.light_dilemma else None)      # (T + 1, L)
         static, per_step = request_nodes(b, tables, roll_agents, roll_mask, red, signs=policy.cfg.sign_prior,
-                                         curve=policy.cfg.curve_prior)
+                                         curve=policy.cfg.curve_prior, yellow=yellow)
         if policy.cfg.yield_prior:
             from export.yield_nodes import yield_request_nodes
             per_step.update(yield_request_nodes(b, tables, roll_agents, roll_mask, per_step["agent_ok"]))

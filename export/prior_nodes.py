@@ -32,6 +32,8 @@ from training.lead import (
     IDM_DESIRED_SPEED_MPS,
     IDM_HEADWAY_S,
     IDM_MIN_GAP_M,
+    LIGHT_RED_DECEL_MPS2,
+    LIGHT_YELLOW_DECEL_MPS2,
     RANGE_M,
     SIGN_CLEAR_GAP_M,
     SIGN_CLEAR_MPS,
@@ -194,15 +196,17 @@ def _aligned_near(b: Builder, st: dict[str, str], corridor: float, mask: str) ->
 
 
 def request_nodes(b: Builder, tables: dict[str, str], roll_agents: str | None, roll_mask: str | None,
-                  red: str | None, signs: bool = False, curve: bool = False) -> tuple[dict[str, str], dict[str, str]]:
+                  red: str | None, signs: bool = False, curve: bool = False, yellow: str | None = None
+                  ) -> tuple[dict[str, str], dict[str, str]]:
     """Everything the lead features, the sign and the curve priors need that does not depend on the AV's
     pose, motion or state, emitted once per request (outside the rollout's ``Loop``; ``tables`` from
     ``route_table_nodes``): the agents' and stop lines' projections onto the route, which of them are in
     the corridor and aligned with it, the route's arc lengths and curvature. roll_agents (T + 1, N, 7),
     roll_mask (T + 1, N) and red (T + 1, L) bool: the agents and red-or-yellow lights at each rollout step
-    (None: no lead features). Returns (static names, per-step names): a per-step value is (T + 1, 1, M), the
-    ``Loop`` body gathers its row at the loop counter and passes it to ``lead_nodes`` (1, M) under the same
-    key as the static ones (``step_context``)."""
+    (None: no lead features); yellow (T + 1, L) bool: the yellow ones (the dilemma-zone rule's policies).
+    Returns (static names, per-step names): a per-step value is (T + 1, 1, M), the ``Loop`` body gathers
+    its row at the loop counter and passes it to ``lead_nodes`` (1, M) under the same key as the static
+    ones (``step_context``)."""
     ax1 = b.const([1], "ax", np.int64)
 
     def cols(t: str, lo: int, hi: int, axis: str) -> str:
@@ -241,6 +245,8 @@ def request_nodes(b: Builder, tables: dict[str, str], roll_agents: str | None, r
         static["light_along"] = _row(b, ls["along"])                                            # (1, L)
         light_ok = _aligned_near(b, ls, STOP_LINE_CORRIDOR_M, _row(b, "lights_mask"))
         per_step["red_ok"] = b.op("And", [b.op("Unsqueeze", [red, ax1]), light_ok])            # (T + 1, 1, L)
+        if yellow is not None:
+            per_step["yellow_ok"] = b.op("Unsqueeze", [yellow, ax1])
     if signs:
         gs = route_state_nodes(b, b.op("Unsqueeze", ["signs", ax1]), True, cos_sin=True, tables=tables)
         static["sign_along"] = _row(b, gs["along"])                                             # (1, G)
@@ -254,7 +260,7 @@ def lead_nodes(b: Builder, av: dict[str, str], motion: str, ctx: dict[str, str])
     """``training.lead.lead_features`` (S, 6) for the AV's route state ``av`` (``route_state_nodes`` with
     curvature) and previous action ``motion`` (S, 3); ``ctx``: ``request_nodes``'s values, the per-step ones
     at this step. Also returns ``training.lead.lead_state`` and the AV's speed and length as (S, 1) / (1, 1)
-    names (has, gap, speed, has_red, line, av_speed, av_len) for ``idm_prior_nodes``."""
+    names (has, gap, speed, has_red, line, has_stop, stop_line, av_speed, av_len) for ``idm_prior_nodes``."""
     ax1 = b.const([1], "ax", np.int64)
     av_along = b.op("Reshape", [av["along"], b.shape(-1, 1)])                  # (S, 1)
     av_speed = b.op("Mul", [b.op("Slice", [motion, b.const([0], "st", np.int64), b.const([1], "en", np.int64),
@@ -292,7 +298,19 @@ def lead_nodes(b: Builder, av: dict[str, str], motion: str, ctx: dict[str, str])
     stop = both(ctx["red_ok"], b.op("Greater", [to_line, b.const(-1.0)]), b.op("Less", [to_line, b.const(RANGE_M)]))
     has_red, gl, _ = nearest(stop, to_line)
     feats += [has_red, gap_feature(has_red, gl)]
+    has_stop, sl = has_red, gl
+    if "yellow_ok" in ctx:            # the lines it stops at: the dilemma-zone rule of ``training.lead.lead_state``
+        bumper = b.op("Sub", [b.op("Sub", [to_line, ctx["av_half"]]), b.const(0.5)])     # (S, L)
+        v = b.op("Max", [av_speed, b.const(0.0)])
+        need = b.op("Div", [b.op("Mul", [v, v]), b.op("Mul", [b.op("Max", [bumper, b.const(0.1)]), b.const(2.0)])])
+        ahead = b.op("Greater", [bumper, b.const(0.0)])
+        on_yellow = both(ahead, b.op("Not", [b.op("Greater", [need, b.const(LIGHT_YELLOW_DECEL_MPS2)])]))
+        on_red = b.op("Or", [both(ahead, b.op("Not", [b.op("Greater", [need, b.const(LIGHT_RED_DECEL_MPS2)])])),
+                             both(b.op("Greater", [bumper, b.const(-0.5)]), b.op("Less", [av_speed, b.const(1.0)]))])
+        rule = b.op("Or", [both(ctx["yellow_ok"], on_yellow), both(b.op("Not", [ctx["yellow_ok"]]), on_red)])
+        has_stop, sl, _ = nearest(both(stop, rule), to_line)          # (onnxruntime has no bool Where)
     raw = {"has": has, "gap": g, "speed": b.op("Mul", [has, lead_v]), "has_red": has_red, "line": gl,
+           "has_stop": has_stop, "stop_line": sl,
            "av_speed": av_speed, "av_len": ctx["av_len"], "av_half": ctx["av_half"]}
     return b.op("Concat", feats, axis=1), raw                                  # (S, 6)
 
@@ -316,8 +334,8 @@ def idm_prior_nodes(b: Builder, motion: str, prior: str, lead: dict[str, str], s
         free = b.op("Sub", [b.const(1.0), b.op("Mul", [vr2, vr2])])
         return b.op("Mul", [b.op("Sub", [free, b.op("Mul", [ratio, ratio])]), b.const(IDM_ACCEL_MPS2)])
 
-    line_gap = b.op("Where", [b.op("Greater", [lead["has_red"], b.const(0.5)]),
-                              b.op("Add", [b.op("Sub", [lead["line"], lead["av_half"]]),
+    line_gap = b.op("Where", [b.op("Greater", [lead["has_stop"], b.const(0.5)]),
+                              b.op("Add", [b.op("Sub", [lead["stop_line"], lead["av_half"]]),
                                            b.const(IDM_MIN_GAP_M - 0.5)]), b.const(_FAR)])
     a = b.op("Min", [idm(lead["gap"], b.op("Sub", [v, lead["speed"]])), idm(line_gap, v)])
     if sign_gap is not None:

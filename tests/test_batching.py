@@ -23,13 +23,15 @@ HORIZON, SAMPLES = 30, 4
 
 def prior_policy() -> Policy:
     """The shipped model's parameterisation at a tiny size: residual actions on the lane prior, route-frame
-    and lead features, the IDM prior with its sign, curve and yield parts (every request-static value is batched)."""
+    and lead features, the IDM prior with its sign, curve and yield parts and the light rule (every
+    request-static value is batched)."""
     from tests.test_export import TINY_POLICY
     from tests.test_lane_prior import prior_config
 
     cfg = prior_config(TINY_POLICY)
     cfg = dataclasses.replace(cfg, idm_prior=True, sign_prior=True, curve_prior=True, yield_prior=True,
-                              lane_prior_rate=1.5, encoder=dataclasses.replace(cfg.encoder, lead_features=True))
+                              light_dilemma=True, lane_prior_rate=1.5,
+                              encoder=dataclasses.replace(cfg.encoder, lead_features=True))
     torch.manual_seed(5)
     policy = Policy(cfg).eval()
     with torch.no_grad():

@@ -325,8 +325,9 @@ class DynamicCache:
 
     groups: dict[str, GroupCache]
     num_steps: int
-    # lead features: the raw agents (B, 1, T', N, 7), their mask (B, 1, T', N) and red-or-yellow (B, 1, T', L)
-    context: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+    # lead features: the raw agents (B, 1, T', N, 7), their mask (B, 1, T', N), red-or-yellow and yellow
+    # (B, 1, T', L)
+    context: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None
 
     def steps(self, start: int, stop: int) -> DynamicCache:
         if not 0 <= start < stop <= self.num_steps:
@@ -454,17 +455,20 @@ class SceneEncoder(nn.Module):
         context = None
         if self.lead:
             red = (steps.light_states[..., LIGHT_RED] + steps.light_states[..., LIGHT_YELLOW]) > 0.5
-            context = (steps.agents.unsqueeze(1), steps.agents_mask.unsqueeze(1), red.unsqueeze(1))
+            yellow = steps.light_states[..., LIGHT_YELLOW] > 0.5
+            context = (steps.agents.unsqueeze(1), steps.agents_mask.unsqueeze(1), red.unsqueeze(1),
+                       yellow.unsqueeze(1))
         return DynamicCache(groups, steps.agents.shape[1], context)
 
-    def lead_state(self, cache: StaticCache, dynamic: DynamicCache, av: RouteState, size: torch.Tensor
-                   ) -> LeadState:
+    def lead_state(self, cache: StaticCache, dynamic: DynamicCache, av: RouteState, size: torch.Tensor,
+                   speed: torch.Tensor | None = None) -> LeadState:
         """``training.lead.lead_state`` for the AV's route state (curvature geometry) at the steps of
-        ``dynamic``; size (B, 2)."""
+        ``dynamic``; size (B, 2); ``speed`` (B, S, T): the lines it stops at follow the dilemma-zone rule."""
         assert cache.route_points is not None and dynamic.context is not None
-        agents, agents_mask, red = dynamic.context
+        agents, agents_mask, red, yellow = dynamic.context
         lights = torch.cat([cache.light_xy * self.cfg.pos_scale_m, cache.light_dirs[..., 0, :]], -1)
-        return lead_state(av, size[:, 0], cache.route_points, agents, agents_mask, lights, cache.lights_mask, red)
+        return lead_state(av, size[:, 0], cache.route_points, agents, agents_mask, lights, cache.lights_mask, red,
+                          None if speed is None else yellow, speed)
 
     # -- encoding ------------------------------------------------------------------------------------
     def ego_features(self, motion: torch.Tensor, size: torch.Tensor) -> torch.Tensor:

@@ -52,6 +52,10 @@ SIGN_STATE = 2             # the carried state: [seconds standing still, route a
 # curves, as the expert takes them: its desired speed is capped by sqrt(a_lat / curvature) of the path ahead,
 # reachable with comfortable braking (a_lat the middle of its [1.8, 2.8] m/s^2, the braking IDM's b)
 CURVE_LAT_ACCEL_MPS2, CURVE_PREVIEW_M = 2.3, 60.0
+# lights, as the expert obeys them (``core.sim.world``): it stops for a yellow line only when that takes at most
+# its yellow deceleration (the middle of its [2.5, 4.0] m/s^2), for a red one up to 5 m/s^2 (or when it stands
+# at the line), and otherwise drives through
+LIGHT_YELLOW_DECEL_MPS2, LIGHT_RED_DECEL_MPS2 = 3.25, 5.0
 NO_SIGN_CLEARED = -_FAR
 # conflicts with crossing and merging traffic, as the expert yields (``core.sim.world._yield_gaps``): each
 # agent's path ahead, here its constant-velocity extrapolation (the expert reads the true paths of the cars it
@@ -69,19 +73,23 @@ def _on_route(xy: torch.Tensor, dirs: torch.Tensor, mask: torch.Tensor, pose: to
 class LeadState(NamedTuple):
     """What a car-following model reads, all (B, S, T): has a lead (bool), its bumper gap along the route (m;
     ``_FAR`` without one), its speed along the route (m/s; 0 without), has a red or yellow stop line ahead
-    (bool) and the AV centre's distance to it along the route (m; ``_FAR`` without)."""
+    (bool) and the AV centre's distance to it along the route (m; ``_FAR`` without); the same two for the
+    nearest such line the AV stops at (``lead_state``'s dilemma-zone rule; without it, every one)."""
 
     has: torch.Tensor
     gap: torch.Tensor
     speed: torch.Tensor
     has_red: torch.Tensor
     line: torch.Tensor
+    has_stop: torch.Tensor
+    stop_line: torch.Tensor
 
 
 def lead_state(av: RouteState, av_length: torch.Tensor,
                route: tuple[torch.Tensor, torch.Tensor, torch.Tensor], agents: torch.Tensor,
                agents_mask: torch.Tensor, lights: torch.Tensor, lights_mask: torch.Tensor,
-               red: torch.Tensor) -> LeadState:
+               red: torch.Tensor, yellow: torch.Tensor | None = None, av_speed: torch.Tensor | None = None
+               ) -> LeadState:
     """The lead and the red light of the AV (B, S, T).
 
     av: the AV's ``route_state`` (curvature geometry) (B, S, T); av_length (B,);
@@ -92,7 +100,17 @@ def lead_state(av: RouteState, av_length: torch.Tensor,
     A lead: a valid agent whose centre is within 1.75 m of the route, heading within 45 deg of it, ahead
     of the AV along the route (centre to centre), bumper gap below 60 m; the nearest such. A red light: a
     red or yellow stop line within 1.5 m of the route, facing along it, from 1 m behind the AV's centre to
-    60 m ahead."""
+    60 m ahead.
+
+    With ``yellow`` (B, 1, T, L) (the yellow ones of ``red``) and the AV's speed ``av_speed`` (B, S, T) m/s,
+    the line it stops at follows the expert's dilemma-zone rule, without its memory of a decision: a yellow
+    line when stopping before it takes at most ``LIGHT_YELLOW_DECEL_MPS2`` (v^2 / 2 gap, the bumper gap as
+    the expert measures it: line - front - 0.5 m), a red one up to ``LIGHT_RED_DECEL_MPS2`` or when the AV
+    stands (< 1 m/s) at most 0.5 m past it; the others it drives through.
+
+    Why: the prior stopped at every red or yellow line, where the expert, too close to stop, drove on; a
+    follower on its log then ran into the AV (``planner diagnose``'s "not its fault, slower than the log":
+    3 of the 7 such collisions in 512 validation segments had the light as the binding term)."""
     xy, dirs, mask = route
     heading = torch.atan2(agents[..., 3], agents[..., 2])
     on = _on_route(xy, dirs, mask, torch.cat([agents[..., :2], heading[..., None]], -1))      # (B, 1, T, N)
@@ -110,7 +128,16 @@ def lead_state(av: RouteState, av_length: torch.Tensor,
     stop = (red & lights_mask & (ls.offset.abs() < STOP_LINE_CORRIDOR_M) & (ls.cos_err > ALIGNED_COS)
             & (ls.valid > 0) & (to_line > -1.0) & (to_line < RANGE_M))
     gl = torch.where(stop, to_line, torch.full_like(to_line, _FAR)).min(-1).values
-    return LeadState(has, g, lead_v * has.to(g.dtype), stop.any(-1), gl)
+    obey, gs = stop.any(-1), gl
+    if yellow is not None and av_speed is not None:
+        bumper = to_line - 0.5 * av_length.view(-1, 1, 1, 1) - 0.5
+        need = av_speed.clamp(min=0.0)[..., None] ** 2 / (2.0 * bumper.clamp(min=0.1))
+        stops = stop & torch.where(yellow, (bumper > 0.0) & (need <= LIGHT_YELLOW_DECEL_MPS2),
+                                   ((bumper > 0.0) & (need <= LIGHT_RED_DECEL_MPS2))
+                                   | ((bumper > -0.5) & (av_speed[..., None] < 1.0)))
+        obey = stops.any(-1)
+        gs = torch.where(stops, to_line, torch.full_like(to_line, _FAR)).min(-1).values
+    return LeadState(has, g, lead_v * has.to(g.dtype), stop.any(-1), gl, obey, gs)
 
 
 def lead_features(lead: LeadState, av_speed: torch.Tensor) -> torch.Tensor:
@@ -203,7 +230,8 @@ def idm_prior_accel(lead: LeadState, av_speed: torch.Tensor, av_length: torch.Te
     lateral actions and no learned speed change at all, took the same segments from 87.9 to 93.4 % success
     and 31 to 17 collisions (README, "Longitudinal prior")."""
     half = 0.5 * av_length.view(-1, *([1] * (av_speed.dim() - 1)))
-    line_gap = torch.where(lead.has_red, lead.line - half - 0.5 + IDM_MIN_GAP_M, torch.full_like(lead.line, _FAR))
+    line_gap = torch.where(lead.has_stop, lead.stop_line - half - 0.5 + IDM_MIN_GAP_M,
+                           torch.full_like(lead.line, _FAR))
     v0_ = IDM_DESIRED_SPEED_MPS if v0 is None else v0
     a = torch.minimum(idm_accel(av_speed, lead.gap, av_speed - lead.speed, v0_),
                       idm_accel(av_speed, line_gap, av_speed, v0_))

@@ -76,6 +76,9 @@ class PolicyConfig:
     # ... and yields at conflicts with crossing and merging traffic as the expert does (``training.lead.
     # yield_gap``: whoever reaches the shared spot later waits)
     yield_prior: bool = False
+    # ... and drives through a yellow or red light it is too close to stop for, as the expert does
+    # (``training.lead.lead_state``'s dilemma-zone rule; off: it stops at every one)
+    light_dilemma: bool = False
 
 
 @dataclass
@@ -114,8 +117,9 @@ class Policy(nn.Module):
             raise ValueError("the lane-keeping prior needs residual actions and route-frame features")
         if cfg.idm_prior and not (cfg.lane_prior_gain and self.encoder.lead):
             raise ValueError("the longitudinal prior needs the lane-keeping prior and the lead features")
-        if (cfg.sign_prior or cfg.curve_prior or cfg.yield_prior) and not cfg.idm_prior:
-            raise ValueError("the sign, curve and yield priors are parts of the longitudinal prior (idm_prior)")
+        if (cfg.sign_prior or cfg.curve_prior or cfg.yield_prior or cfg.light_dilemma) and not cfg.idm_prior:
+            raise ValueError("the sign, curve and yield priors and the light rule are parts of the longitudinal prior "
+                             "(idm_prior)")
 
     def l2_penalty(self, weight: float = 0.01) -> torch.Tensor:
         """L2 regularisation of the group dense layers (paper: weight 0.01), to add to the policy loss."""
@@ -149,7 +153,9 @@ class Policy(nn.Module):
             return self.encoder(cache, dynamic, pose, motion, size), motion, None
         assert cache.route_points is not None
         st = route_state(pose, *cache.route_points)
-        lead = self.encoder.lead_state(cache, dynamic, st, size) if self.encoder.lead else None
+        lead = (self.encoder.lead_state(cache, dynamic, st, size,
+                                        motion[..., 0] / DT_S if self.cfg.light_dilemma else None)
+                if self.encoder.lead else None)
         prior = lane_prior_action(motion, st, self.cfg.lane_prior_gain, self.cfg.lane_prior_rate)
         if self.cfg.idm_prior:
             assert lead is not None

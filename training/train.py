@@ -203,7 +203,7 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
     base = PolicyConfig(residual_actions=cfg.residual_actions, lane_prior_gain=cfg.lane_prior,
                         lane_prior_rate=cfg.lane_prior_rate,
                         idm_prior=cfg.idm_prior, sign_prior=cfg.sign_prior, curve_prior=cfg.curve_prior,
-                        yield_prior=cfg.yield_prior)
+                        yield_prior=cfg.yield_prior, light_dilemma=cfg.light_dilemma)
     base = dataclasses.replace(base, encoder=dataclasses.replace(base.encoder, route_frame=cfg.route_frame,
                                                                  lead_features=cfg.lead_features))
     policy = Policy(with_route(base, cfg.route))

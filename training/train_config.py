@@ -63,6 +63,7 @@ class TrainConfig:
     #                                      PolicyConfig.sign_prior, FeatureConfig.max_signs = SIGN_SLOTS)
     curve_prior: bool = False            # ... and slows for curves ahead (PolicyConfig.curve_prior)
     yield_prior: bool = False            # ... and yields at conflicts with crossing traffic (PolicyConfig.yield_prior)
+    light_dilemma: bool = False          # ... and drives through lights it cannot stop for (PolicyConfig.light_dilemma)
     compile: bool = False                # torch.compile the rollout step (~1.35x on CPU after ~90 s compiling)
     init_from: str | None = None         # a fresh run starts from this policy: a run dir (best.pt, else
     #                                      checkpoint.pt) or a checkpoint file
@@ -107,8 +108,8 @@ class TrainConfig:
             raise PlannerError("idm_prior needs lane_prior and lead_features")
         if self.lane_prior_rate < 0 or (self.lane_prior_rate and not self.lane_prior):
             raise PlannerError("lane_prior_rate must be >= 0 and needs lane_prior (its floor)")
-        if (self.sign_prior or self.curve_prior or self.yield_prior) and not self.idm_prior:
-            raise PlannerError("sign_prior, curve_prior and yield_prior need idm_prior")
+        if (self.sign_prior or self.curve_prior or self.yield_prior or self.light_dilemma) and not self.idm_prior:
+            raise PlannerError("sign_prior, curve_prior, yield_prior and light_dilemma need idm_prior")
 
     @property
     def route(self) -> bool:
