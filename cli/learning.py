@@ -16,7 +16,7 @@ TRAIN_VARIANTS = ("bc", "bc_route", "mgail", "mgail_route", "mgail_bc", "mgail_b
                   "mgail_bc_traj_route")
 TRAIN_DEFAULTS = {"steps": 1000, "batch_size": 8, "horizon": 30, "seed": 0, "eval_every": 100, "workers": 0,
                   "disc_warmup": 0, "lr": 3e-4, "perturb": 0.0, "dart": 0.0, "curriculum_steps": 0, "val_closed_loop": 0,
-                  "lane_prior": 0.0, "lane_prior_rate": 0.0}
+                  "lane_prior": 0.0, "lane_prior_rate": 0.0, "agent_corridor": 0.0}
 
 
 def configure_train(p: argparse.ArgumentParser) -> None:
@@ -92,6 +92,9 @@ def configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--yield-prior", action="store_true",
                    help="with --idm-prior: the prior also yields at conflicts with crossing and merging traffic "
                         "(whoever reaches the shared spot later waits), as the expert does")
+    p.add_argument("--agent-corridor", type=float, default=d["agent_corridor"], metavar="M",
+                   help="route variants: up to a quarter of the agent slots for cars within M m of the route ahead "
+                        "that the nearest-first packing leaves out (0: nearest only)")
     p.add_argument("--light-dilemma", action="store_true",
                    help="with --idm-prior: the prior stops for a yellow or red light only when it can (at most 3.25 / "
                         "5 m/s^2), else drives through, as the expert does")
@@ -115,6 +118,7 @@ def run_train(args: argparse.Namespace) -> int:
                       lane_prior=args.lane_prior, lead_features=args.lead_features, idm_prior=args.idm_prior,
                       sign_prior=args.sign_prior, lane_prior_rate=args.lane_prior_rate, curve_prior=args.curve_prior,
                       yield_prior=args.yield_prior, light_dilemma=args.light_dilemma, disc_warmup=args.disc_warmup,
+                      agent_corridor=args.agent_corridor,
                       relative_mgail=args.relative_mgail, init_from=str(args.init_from) if args.init_from else None)
     last = train(cfg, ["planner", *sys.argv[1:]])
     if os.environ.get("RANK", "0") != "0":                          # under torchrun, rank 0 speaks

@@ -7,7 +7,12 @@ current frame at every rollout step, so training and serving cannot disagree on 
 
 Groups (F = feature width):
 * ego (H, 7): AV history, oldest first, current last: [x, y, cos h, sin h, speed, length, width].
-* agents (N, H, 7): the N nearest other road users at the packing step, same features.
+* agents (N, H, 7): the N nearest other road users within ``agent_radius_m`` at the packing step, same
+  features; with ``agent_corridor_m`` > 0, up to N / 4 of the slots go instead to the road users within that
+  distance of the route ahead (as far as the route group reaches, nearest along the route first) that the
+  nearest-first rule leaves out, so a car the AV will reach within the horizon is seen from the start (with
+  the radius alone, 16 of the 20 collisions the AV caused on 2,000 validation segments were with a car
+  not packed at the start, mostly 60-95 m down the route, standing or slow, that the AV then ran into).
 * roadgraph (R, 7): [x, y, dx, dy, is_centerline, is_boundary, is_stop_line]; (dx, dy) the unit direction
   of travel (along the boundary for boundaries); coincident bounds of neighbouring lanes once. Which R
   points: with ``roadgraph_corridor_m`` > 0 (the default) half of them are the points nearest the AV
@@ -58,6 +63,8 @@ class FeatureConfig:
     route_points: int = 40
     route_step_m: float = 4.0          # 160 m of route ahead: more than a 9 s horizon at 15 m/s
     max_signs: int = 0                 # stop/yield-sign stop lines within light_radius_m (0: none, legacy)
+    agent_corridor_m: float = 0.0      # > 0: up to a quarter of the agent slots for cars this close to the
+    #                                    route ahead that the nearest-first rule leaves out (0: legacy)
 
 
 # What a feature config recorded before a field existed meant: packing made before the route corridor was
@@ -202,7 +209,9 @@ def pack(road_map: RoadMap, ego_hist: np.ndarray, others_hist: np.ndarray, other
         oh, ov = others_hist[:, -H:], others_valid[:, -H:]
         d = np.where(ov[:, -1], np.hypot(oh[:, -1, 0] - cur[0], oh[:, -1, 1] - cur[1]), np.inf)
         near = np.argsort(d, kind="stable")
-        near = near[np.isfinite(d[near]) & (d[near] <= config.agent_radius_m)][: config.max_agents]
+        near = near[np.isfinite(d[near]) & (d[near] <= config.agent_radius_m)]
+        near = _agent_selection(near, oh[:, -1, :2], ov[:, -1], cur, np.asarray(route_polyline, dtype=np.float64),
+                                config)
         k = oh.shape[1]
         for slot, a in enumerate(near):
             agents[slot, H - k:] = _states(oh[a, :, 0], oh[a, :, 1], oh[a, :, 2], oh[a, :, 3], oh[a, :, 4],
@@ -326,6 +335,30 @@ def _sign_selection(ctx: StaticContext, cur: np.ndarray, frame: np.ndarray, rout
         on = (np.abs(off) < 1.5) & (s > s_av - 2.0)
         cand = np.concatenate([cand[on][np.argsort(s[on], kind="stable")], cand[~on]])
     return cand[: config.max_signs]
+
+
+def _agent_selection(near: np.ndarray, xy: np.ndarray, valid: np.ndarray, cur: np.ndarray,
+                     route_polyline: np.ndarray, config: FeatureConfig) -> np.ndarray:
+    """The packed agents' rows in slot order: ``near`` (the rows within the radius, nearest first) cut to
+    ``max_agents``, or with a corridor, the nearest ``max_agents - k`` of them, then up to k = max_agents // 4
+    rows on the route ahead (within ``agent_corridor_m`` of it, from the AV to the route group's reach,
+    ordered by arc) not among those, then the next nearest."""
+    budget = config.max_agents
+    if config.agent_corridor_m <= 0 or len(route_polyline) < 2 or budget < 4:
+        return near[:budget]
+    arc = polyline_arclength(route_polyline)
+    s0 = float(project_to_polyline(cur[None, :2], route_polyline)[0][0])
+    rows = np.flatnonzero(valid)
+    if not len(rows):
+        return near[:budget]
+    s, off = project_to_polyline(xy[rows], route_polyline)
+    reach = min(arc[-1], s0 + config.route_points * config.route_step_m)
+    ahead = (np.abs(off) <= config.agent_corridor_m) & (s > s0) & (s <= reach) & (s < arc[-1] - 1e-6)
+    corridor = rows[ahead][np.argsort(s[ahead], kind="stable")]
+    first = near[:budget - budget // 4]
+    extra = [r for r in corridor.tolist() if r not in set(first.tolist())][: budget // 4]
+    rest = [r for r in near[len(first):].tolist() if r not in set(extra)]
+    return np.array(first.tolist() + extra + rest, dtype=np.int64)[:budget]
 
 
 def _nearest_first(d: np.ndarray, local_xy: np.ndarray) -> np.ndarray:

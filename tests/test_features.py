@@ -135,3 +135,43 @@ def test_stored_configs_without_the_corridor_field_mean_the_legacy_packing():
     assert feature_config_from_dict(legacy).roadgraph_corridor_m == 0.0       # models/runs made before it
     assert feature_config_from_dict(dataclasses.asdict(FeatureConfig())) == FeatureConfig()
     assert feature_config_from_dict({**legacy, "unknown_future_field": 1}).roadgraph_points == 512
+
+
+def test_agent_corridor_packs_the_cars_down_the_route_the_radius_misses():
+    """20 cars within 30 m of the AV and three beyond the 60 m radius: 90 m and 130 m down the route (in its
+    lane) and 90 m ahead but 6 m beside it. With ``agent_corridor_m`` 2.5 the 12 nearest keep their slots,
+    the 4 after them go to the cars within 2.5 m of the route ahead that those leave out (shapely distance,
+    nearest along the route first) and the rest to the next nearest; with 0, the 16 nearest."""
+    from shapely.geometry import LineString, Point
+
+    from core.features import pack
+
+    rng = np.random.default_rng(3)
+    near = np.stack([rng.uniform(-30, 30, 20), rng.choice([-8.0, 8.0], 20) + rng.uniform(-1, 1, 20)], -1)
+    far = np.array([[130.0, 0.3], [90.0, -0.5], [90.0, 6.0], [-80.0, 0.0]])
+    xy = np.concatenate([near, far])
+    n = len(xy)
+    others = np.zeros((n, 11, 6))
+    others[:, :, 0], others[:, :, 1], others[:, :, 3], others[:, :, 4], others[:, :, 5] = (
+        xy[:, None, 0], xy[:, None, 1], 5.0, 4.5, 1.9)
+    ego = np.zeros((11, 7))
+    ego[:, 3], ego[:, 4], ego[:, 5], ego[:, 6] = 5.0, 4.5, 1.9, 1.0
+    route = np.stack([np.linspace(-10, 200, 50), np.zeros(50)], -1)
+    ids = np.arange(100, 100 + n)
+    road_map = load_map("synthetic_grid")
+
+    def packed(corridor_m):
+        cfg = FeatureConfig(agent_corridor_m=corridor_m)
+        f = pack(road_map, ego, others, np.ones((n, 11), bool), ids, np.zeros(0, np.int64), np.zeros(0, np.int64),
+                 route, cfg)
+        return f.agent_ids[f.agents_mask[:, -1]].tolist()
+
+    order = np.argsort(np.hypot(xy[:, 0], xy[:, 1]), kind="stable")
+    nearest = [int(ids[i]) for i in order if np.hypot(*xy[i]) <= 60.0]
+    assert packed(0.0) == nearest[:16]
+    ahead = LineString(route[route[:, 0] >= 0])
+    corridor = sorted((i for i in range(n) if xy[i, 0] > 0 and ahead.distance(Point(xy[i])) <= 2.5),
+                      key=lambda i: xy[i, 0])
+    extra = [int(ids[i]) for i in corridor if int(ids[i]) not in nearest[:12]][:4]
+    assert int(ids[20]) in extra and int(ids[21]) in extra and int(ids[22]) not in extra   # the far ones in lane
+    assert packed(2.5) == (nearest[:12] + extra + [a for a in nearest[12:] if a not in extra])[:16]

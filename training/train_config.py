@@ -64,6 +64,7 @@ class TrainConfig:
     curve_prior: bool = False            # ... and slows for curves ahead (PolicyConfig.curve_prior)
     yield_prior: bool = False            # ... and yields at conflicts with crossing traffic (PolicyConfig.yield_prior)
     light_dilemma: bool = False          # ... and drives through lights it cannot stop for (PolicyConfig.light_dilemma)
+    agent_corridor: float = 0.0          # route variants: FeatureConfig.agent_corridor_m (0: the nearest agents only)
     compile: bool = False                # torch.compile the rollout step (~1.35x on CPU after ~90 s compiling)
     init_from: str | None = None         # a fresh run starts from this policy: a run dir (best.pt, else
     #                                      checkpoint.pt) or a checkpoint file
@@ -98,6 +99,8 @@ class TrainConfig:
             raise PlannerError("relative_mgail must be in (0, 1) and needs an mgail_bc* variant")
         if not 0.0 <= self.ema < 1.0:
             raise PlannerError(f"ema must be in [0, 1), got {self.ema}")
+        if self.agent_corridor < 0 or (self.agent_corridor and not self.route):
+            raise PlannerError("agent_corridor must be >= 0 and needs a route variant (it packs along the route)")
         if self.lead_features and not (self.route_frame and self.route):
             raise PlannerError("lead_features needs route-frame features and a route variant")
         if self.lane_prior < 0 or (self.lane_prior and not (self.residual_actions and self.route_frame
@@ -129,7 +132,7 @@ class TrainConfig:
         not even through which roadgraph points are packed."""
         if not self.route:
             return FeatureConfig(roadgraph_corridor_m=0.0)
-        return FeatureConfig(max_signs=SIGN_SLOTS if self.sign_prior else 0)
+        return FeatureConfig(max_signs=SIGN_SLOTS if self.sign_prior else 0, agent_corridor_m=self.agent_corridor)
 
     def rollout_steps(self, step: int) -> int:
         """Rollout length at 0-based ``step``: the curriculum's multiple of 15 steps (1 s), up to horizon."""
