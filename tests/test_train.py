@@ -329,8 +329,29 @@ def test_diagnose_reports_every_probe(dataset, tmp_path):
         assert c["not_at_fault_behind_log_pct"] <= c["not_at_fault_pct"]
         assert c["not_at_fault_slower_than_log_pct"] <= c["not_at_fault_pct"]
         assert c["at_fault_faster_than_log_pct"] <= c["at_fault_pct"]
+        assert c["at_fault_unseen_pct"] <= c["at_fault_pct"]
     json_path, md_path = diagnose.write(report, tmp_path / "diagnosis_bc", "planner diagnose ...")
     assert "Recovery" in md_path.read_text() and json.loads(json_path.read_text())["n_segments"] == 6
+
+
+def test_first_collision_says_whether_the_policy_was_given_the_car():
+    """The AV at 10 m/s into a car standing 30 m ahead (its fault), second of two other agents: the car's
+    id among the packed ones or not decides ``packed``; without ids there is no such key."""
+    from core.metrics.closed_loop import SegmentChecks
+    from training.diagnose import first_collision
+
+    t = 60
+    x = 10.0 * np.arange(t) / 15.0
+    ego = np.stack([x, np.zeros(t), np.full(t, 4.5), np.full(t, 1.9), np.zeros(t)], -1)
+    parked = np.tile([30.0, 0.0, 4.5, 1.9, 0.0], (t, 1))
+    away = np.tile([0.0, 50.0, 4.5, 1.9, 0.0], (t, 1))
+    checks = SegmentChecks(ego, ego, np.stack([away, parked]), np.ones((2, t), bool), np.zeros((2, 2)),
+                           frozenset(), None)
+    ids = np.array([11, 12])
+    hit = first_collision(checks, ids, np.array([12, -1]))
+    assert hit is not None and hit["at_fault"] and hit["packed"] and hit["step"] == int(np.ceil((30 - 4.5) * 1.5))
+    assert not first_collision(checks, ids, np.array([11, -1]))["packed"]
+    assert "packed" not in first_collision(checks)
 
 
 def test_path_distance_matches_shapely():

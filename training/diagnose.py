@@ -127,10 +127,12 @@ LAG_M = 2.0
 GAP_MPS = 2.0
 
 
-def first_collision(checks: SegmentChecks) -> dict[str, Any] | None:
+def first_collision(checks: SegmentChecks, other_ids: np.ndarray | None = None,
+                    packed_ids: np.ndarray | None = None) -> dict[str, Any] | None:
     """The first collision of a rollout: its step, whether the AV caused it, the AV's lag behind its
     logged position along the logged heading then (m; negative: ahead) and how much faster the log drove
-    then (m/s; negative: the AV was faster)."""
+    then (m/s; negative: the AV was faster); with the ids of ``checks``'s other agents and of the agents the
+    policy was given (``PackedFeatures.agent_ids``), whether the one it hit was among them."""
     hit = checks.collision_agents[None]                                   # (1, A, T)
     if not hit.any():
         return None
@@ -145,8 +147,10 @@ def first_collision(checks: SegmentChecks) -> dict[str, Any] | None:
     logged = checks.logged_ego_boxes[None]
     log_speed = speeds_from_boxes(logged, np.ones(logged.shape[:2], bool))[0, step]
     av_speed = speeds_from_boxes(ego, np.ones(ego.shape[:2], bool))[0, step]
-    return {"step": step, "at_fault": bool(fault[0, agent]), "lag_m": lag,
-            "speed_gap_mps": float(log_speed - av_speed)}
+    out = {"step": step, "at_fault": bool(fault[0, agent]), "lag_m": lag, "speed_gap_mps": float(log_speed - av_speed)}
+    if other_ids is not None and packed_ids is not None:
+        out["packed"] = int(other_ids[agent]) in set(packed_ids.tolist())
+    return out
 
 
 def _collision_breakdown(found: list[dict[str, Any] | None]) -> dict[str, float]:
@@ -163,7 +167,9 @@ def _collision_breakdown(found: list[dict[str, Any] | None]) -> dict[str, float]
             # the speed behind the position error: too slow (did not start or speed up with the log) when
             # hit, too fast (did not slow down with the log) when it hit something
             "not_at_fault_slower_than_log_pct": pct(lambda c: not c["at_fault"] and c["speed_gap_mps"] > GAP_MPS),
-            "at_fault_faster_than_log_pct": pct(lambda c: c["at_fault"] and c["speed_gap_mps"] < -GAP_MPS)}
+            "at_fault_faster_than_log_pct": pct(lambda c: c["at_fault"] and c["speed_gap_mps"] < -GAP_MPS),
+            # a car the policy never saw (not among the packed agents): the context ran out
+            "at_fault_unseen_pct": pct(lambda c: c["at_fault"] and not c.get("packed", True))}
 
 
 def closed_loop_timeline(policy, reader: DatasetReader, cases, examples: list[SceneExample], mode: bool,
@@ -180,7 +186,8 @@ def closed_loop_timeline(policy, reader: DatasetReader, cases, examples: list[Sc
             rolled = _with_av_future(seg, ex.packed.frame, p)
             checks = segment_checks(rolled, seg, graph, index, route=seg.logged_route)
             rows.append(evaluate_checks(checks, ["success", "route_progress_ratio"]))
-            collided.append(first_collision(checks))
+            others = np.delete(seg.agent_ids, seg.ego_index)          # checks' other agents, in order
+            collided.append(first_collision(checks, others, ex.packed.agent_ids))
             steps = {"offroad": checks.offroad_steps, "collision": checks.collision_steps,
                      "route_failure": checks.route_failure_steps}
             steps["any"] = steps["offroad"] | steps["collision"] | steps["route_failure"]
@@ -323,7 +330,8 @@ def markdown(report: dict[str, Any], command: str) -> str:
             lines += ["", f"Collisions (% of segments, first contact, nuPlan's at-fault rules): any {c['any_pct']}; "
                       f"caused by the AV {c['at_fault_pct']} (of which ahead of its log by > {LAG_M:g} m "
                       f"{c['at_fault_ahead_of_log_pct']}, faster than the log by > {GAP_MPS:g} m/s "
-                      f"{c.get('at_fault_faster_than_log_pct', '-')}); not its fault {c['not_at_fault_pct']} (of which "
+                      f"{c.get('at_fault_faster_than_log_pct', '-')}, with a car it was never given "
+                      f"{c.get('at_fault_unseen_pct', '-')}); not its fault {c['not_at_fault_pct']} (of which "
                       f"behind its log by > {LAG_M:g} m {c['not_at_fault_behind_log_pct']}, slower than the log by "
                       f"> {GAP_MPS:g} m/s {c.get('not_at_fault_slower_than_log_pct', '-')})."]
         lines.append("")
