@@ -221,7 +221,10 @@ def step_nodes(b: Builder, policy: Policy, pose: str, motion: str, state: str, e
             if sign_state is not None:
                 sign_gap, sign_state = sign_nodes(b, route_st, lead_raw, sign_state, ctx)
             v0 = curve_speed_nodes(b, route_st, lead_raw, ctx) if policy.cfg.curve_prior else None
-            conflict = yield_nodes(b, route_st, lead_raw, ctx) if policy.cfg.yield_prior else None
+            conflict = None
+            if policy.cfg.yield_prior:
+                with b.scope("yield"):
+                    conflict = yield_nodes(b, route_st, lead_raw, ctx)
             base = idm_prior_nodes(b, motion, base, lead_raw, route_st, sign_gap, v0, conflict)
         means = b.op("Add", [means, b.op("Reshape", [base, b.shape(-1, 1, ACTION_DIM)])])
     lo, hi = _np(policy.log_scale_min), _np(policy.log_scale_max)

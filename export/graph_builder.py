@@ -3,6 +3,9 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 import numpy as np
 import torch
 from onnx import NodeProto, TensorProto, helper, numpy_helper
@@ -19,6 +22,16 @@ class Builder:
     def name(self, hint: str) -> str:
         self._n += 1
         return f"{self.prefix}{hint}_{self._n}"
+
+    @contextlib.contextmanager
+    def scope(self, name: str) -> Iterator[None]:
+        """Names made inside carry ``name/`` after the prefix (an onnxruntime profile groups nodes by it)."""
+        outer = self.prefix
+        self.prefix = f"{outer}{name}/"
+        try:
+            yield
+        finally:
+            self.prefix = outer
 
     def const(self, value, hint: str = "c", dtype=np.float32) -> str:
         name = self.name(hint)

@@ -335,7 +335,7 @@ def scene_nodes(b, policy: Policy, blocks: dict[int, tuple[str, str]]) -> SceneV
     """The per-request part of the fused rollout after prepare: everything the step needs that does not
     follow the AV (once per request, outside the ``Loop``)."""
     from export.fused_step import cache_nodes, ego_bias_nodes
-    from export.prior_nodes import request_nodes, route_table_nodes
+    from export.prior_nodes import request_nodes, route_chord_nodes, route_table_nodes
 
     enc = policy.encoder
     caches = cache_nodes(b, policy, blocks)
@@ -357,11 +357,13 @@ def scene_nodes(b, policy: Policy, blocks: dict[int, tuple[str, str]]) -> SceneV
                                                                  b.const([2], "ax", np.int64)]),
                                                   b.const([2], "ax", np.int64)], keepdims=0),
                                b.const(0.5)])                                                    # (T + 1, L)
+        chord = route_chord_nodes(b) if policy.cfg.curve_prior or policy.cfg.yield_prior else None
         static, per_step = request_nodes(b, tables, roll_agents, roll_mask, red, signs=policy.cfg.sign_prior,
-                                         curve=policy.cfg.curve_prior)
+                                         curve=policy.cfg.curve_prior, chord=chord)
         if policy.cfg.yield_prior:
             from export.yield_nodes import yield_request_nodes
-            per_step.update(yield_request_nodes(b, tables, roll_agents, roll_mask, per_step["agent_ok"]))
+            with b.scope("yield"):
+                per_step.update(yield_request_nodes(b, tables, roll_agents, roll_mask, per_step["agent_ok"], chord))
     return SceneValues(caches, ego_bias, tables, static, per_step)
 
 

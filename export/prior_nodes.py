@@ -194,7 +194,8 @@ def _aligned_near(b: Builder, st: dict[str, str], corridor: float, mask: str) ->
 
 
 def request_nodes(b: Builder, tables: dict[str, str], roll_agents: str | None, roll_mask: str | None,
-                  red: str | None, signs: bool = False, curve: bool = False) -> tuple[dict[str, str], dict[str, str]]:
+                  red: str | None, signs: bool = False, curve: bool = False, chord: str | None = None
+                  ) -> tuple[dict[str, str], dict[str, str]]:
     """Everything the lead features, the sign and the curve priors need that does not depend on the AV's
     pose, motion or state, emitted once per request (outside the rollout's ``Loop``; ``tables`` from
     ``route_table_nodes``): the agents' and stop lines' projections onto the route, which of them are in
@@ -202,7 +203,8 @@ def request_nodes(b: Builder, tables: dict[str, str], roll_agents: str | None, r
     roll_mask (T + 1, N) and red (T + 1, L) bool: the agents and red-or-yellow lights at each rollout step
     (None: no lead features). Returns (static names, per-step names): a per-step value is (T + 1, 1, M), the
     ``Loop`` body gathers its row at the loop counter and passes it to ``lead_nodes`` (1, M) under the same
-    key as the static ones (``step_context``)."""
+    key as the static ones (``step_context``). ``chord``: ``route_chord_nodes``, if the caller has it (the
+    curve prior reads it)."""
     ax1 = b.const([1], "ax", np.int64)
 
     def cols(t: str, lo: int, hi: int, axis: str) -> str:
@@ -246,7 +248,7 @@ def request_nodes(b: Builder, tables: dict[str, str], roll_agents: str | None, r
         static["sign_along"] = _row(b, gs["along"])                                             # (1, G)
         static["sign_ok"] = _aligned_near(b, gs, STOP_LINE_CORRIDOR_M, _row(b, "signs_mask"))
     if curve:
-        static.update(_curve_tables(b))
+        static.update(_curve_tables(b, chord))
     return static, per_step
 
 
@@ -376,19 +378,33 @@ def sign_nodes(b: Builder, av: dict[str, str], lead: dict[str, str], state: str,
     return gap_to_stop, b.op("Concat", [wait, cleared], axis=1)
 
 
-def _curve_tables(b: Builder) -> dict[str, str]:
-    """The route's part of ``training.lead.curve_speed`` (request-static), from the outer-scope inputs
-    ``route`` (P, 4) and ``route_mask``: the arc length of the inner points ``curve_s`` (1, P - 2), their
-    a_lat / curvature ``curve_v2`` (1, P - 2) and mask ``curve_mask`` (1, P - 2)."""
+def route_chord_nodes(b: Builder) -> str:
+    """The lengths of the chords between consecutive route points (P - 1,), masked or not, from the
+    outer-scope input ``route`` (P, 4): ``_curve_tables`` and ``export.yield_nodes`` (the route's end) both
+    read them."""
     ax0, ax1 = b.const([0], "ax", np.int64), b.const([1], "ax", np.int64)
 
     def rows(t: str, lo: int, hi: int, axis: str = ax0) -> str:
         return b.op("Slice", [t, b.const([lo], "st", np.int64), b.const([hi], "en", np.int64), axis])
 
-    xy, dirs = rows("route", 0, 2, ax1), rows("route", 2, 4, ax1)                         # (P, 2)
+    xy = rows("route", 0, 2, ax1)                                                          # (P, 2)
+    diff = b.op("Sub", [rows(xy, 1, 1 << 30), rows(xy, 0, -1)])
+    return b.op("Sqrt", [b.op("ReduceSum", [b.op("Mul", [diff, diff]), ax1], keepdims=0)])
+
+
+def _curve_tables(b: Builder, chord: str | None = None) -> dict[str, str]:
+    """The route's part of ``training.lead.curve_speed`` (request-static), from the outer-scope inputs
+    ``route`` (P, 4) and ``route_mask``: the arc length of the inner points ``curve_s`` (1, P - 2), their
+    a_lat / curvature ``curve_v2`` (1, P - 2) and mask ``curve_mask`` (1, P - 2). ``chord``:
+    ``route_chord_nodes``, if the caller has it."""
+    ax0, ax1 = b.const([0], "ax", np.int64), b.const([1], "ax", np.int64)
+
+    def rows(t: str, lo: int, hi: int, axis: str = ax0) -> str:
+        return b.op("Slice", [t, b.const([lo], "st", np.int64), b.const([hi], "en", np.int64), axis])
+
+    dirs = rows("route", 2, 4, ax1)                                                        # (P, 2)
     big = 1 << 30
-    diff = b.op("Sub", [rows(xy, 1, big), rows(xy, 0, -1)])
-    chord = b.op("Sqrt", [b.op("ReduceSum", [b.op("Mul", [diff, diff]), ax1], keepdims=0)])          # (P - 1,)
+    chord = chord or route_chord_nodes(b)                                                  # (P - 1,)
     s = b.op("Concat", [b.const([0.0]), b.op("CumSum", [chord, b.const(0, "ax", np.int64)])], axis=0)  # (P,)
     dot = b.op("ReduceSum", [b.op("Mul", [rows(dirs, 0, -2), rows(dirs, 2, big)]), ax1], keepdims=0)
     turn = b.op("Acos", [b.op("Clip", [dot, b.const(-1.0), b.const(1.0)])])

@@ -10,7 +10,6 @@ from onnx import TensorProto
 
 from core.sim.world import CONFLICT_HORIZON_S, CONFLICT_MARGIN_M, WINDOW_M, YIELD_BUFFER_M
 from export.graph_builder import Builder
-from export.prior_nodes import route_state_nodes
 from training.lead import _FAR, YIELD_MIN_REACH_M, YIELD_POINTS, YIELD_TIE_S
 
 
@@ -19,14 +18,98 @@ def _sl(b: Builder, t: str, lo: int, hi: int, axis: int) -> str:
                           b.const([axis], "ax", np.int64)])
 
 
-def yield_request_nodes(b: Builder, tables: dict[str, str], roll_agents: str, roll_mask: str, agent_ok: str
-                        ) -> dict[str, str]:
+def route_point_tables(b: Builder, tables: dict[str, str]) -> str:
+    """What ``route_arc_offset_nodes`` reads of the route, per route point k as the nearest point (P, F):
+    everything of ``training.route_frame.route_state`` (curvature) and its ``_polygon_offset`` that depends on
+    k alone (the triple's centre c, its chords a -> p and p -> c3, their squared lengths clamped, their lengths,
+    the degenerate-chord penalty, the circle's tangent and c * span / 2), computed once per request on P
+    points instead of on every path point: the same float operations on the same operands as
+    ``prior_nodes.route_state_nodes``, so the same values. Columns: ``_COLUMNS``."""
+    ax1 = b.const([1], "ax", np.int64)
+    one, zero = b.const(1, "one", np.int64), b.const(0, "zero", np.int64)
+    xy, last = tables["xy"], tables["last"]
+    n_pts = b.op("Squeeze", [_sl(b, b.op("Shape", [xy]), 0, 1, 0)])
+    k = b.op("Range", [zero, n_pts, one])                                                 # (P,)
+    centre = b.op("Where", [b.op("GreaterOrEqual", [last, b.const(2, "two", np.int64)]),
+                            b.op("Max", [b.op("Min", [k, b.op("Sub", [last, one])]), one]), k])
+    p = b.op("Gather", [xy, centre], axis=0)                                              # (P, 2)
+    a = b.op("Gather", [xy, b.op("Max", [b.op("Sub", [centre, one]), zero])], axis=0)
+    c3 = b.op("Gather", [xy, b.op("Min", [b.op("Add", [centre, one]), last])], axis=0)
+
+    def dot(u: str, v: str) -> str:
+        return b.op("ReduceSum", [b.op("Mul", [u, v]), ax1], keepdims=1)                 # (P, 1)
+
+    cols = {"a": a, "p": p}
+    for name, (p0, p1) in (("1", (a, p)), ("2", (p, c3))):
+        d = b.op("Sub", [p1, p0])
+        n2 = dot(d, d)
+        den = b.op("Max", [n2, b.const(1e-9)])
+        cols.update({"d" + name: d, "den" + name: den, "sq" + name: b.op("Sqrt", [den]),
+                     "big" + name: b.op("Mul", [b.op("Cast", [b.op("Less", [n2, b.const(1e-6)])],
+                                                     to=TensorProto.FLOAT), b.const(1e9)])})
+    chord_ac = b.op("Sub", [c3, a])
+    span = b.op("Sqrt", [dot(chord_ac, chord_ac)])
+    cols["e"] = b.op("Where", [b.op("Greater", [span, b.const(1e-3)]),
+                               b.op("Div", [chord_ac, b.op("Max", [span, b.const(1e-3)])]),
+                               b.op("Gather", [tables["dirs"], k], axis=0)])
+    index = b.op("Unsqueeze", [b.op("Cast", [centre], to=TensorProto.FLOAT), ax1])       # (P, 1)
+    cols["base"] = b.op("Mul", [b.op("Mul", [index, span]), b.const(0.5)])
+    return b.op("Concat", [cols[c] for c in _BLOCKS], axis=1)                             # (P, F)
+
+
+_BLOCKS = ("a", "p", "d1", "den1", "sq1", "big1", "d2", "den2", "sq2", "big2", "e", "base")
+_COLUMNS = ("ax", "ay", "px", "py", "d1x", "d1y", "den1", "sq1", "big1", "d2x", "d2y", "den2", "sq2", "big2",
+            "ex", "ey", "base")
+
+
+def route_arc_offset_nodes(b: Builder, qx: str, qy: str, tables: dict[str, str]) -> tuple[str, str]:
+    """``training.route_frame.route_state``'s offset and along (curvature geometry), nothing else, for the
+    points (qx, qy) (M, 1) against the route's ``tables`` (``prior_nodes.route_table_nodes``, one scene):
+    (offset, along) (M, 1), the values ``prior_nodes.route_state_nodes`` gives.
+
+    The nearest route point: squared distances in x and y apart, laid out (P, M) (P = 40 route points, M the
+    points: a (1, M) row broadcast against a (P, 1) column is onnxruntime's fast case; the (M, 1, 2) - (P, 2)
+    Sub and the ReduceSum over its axis of 2 cost 7x as much), the same sums as torch's, so the same argmin;
+    then one Gather of the route's per-point table (``route_point_tables``) and the two chords' offsets."""
+    xy = tables["xy"]
+    rx, ry = (b.op("Slice", [xy, b.const([i], "st", np.int64), b.const([i + 1], "en", np.int64),
+                             b.const([1], "ax", np.int64)]) for i in (0, 1))                # (P, 1)
+    row = b.shape(1, -1)
+    dx, dy = b.op("Sub", [rx, b.op("Reshape", [qx, row])]), b.op("Sub", [ry, b.op("Reshape", [qy, row])])
+    d2 = b.op("Add", [b.op("Add", [b.op("Mul", [dx, dx]), b.op("Mul", [dy, dy])]),
+                      b.op("Reshape", [tables["penalty"], b.shape(-1, 1)])])               # (P, M)
+    k = b.op("ArgMin", [d2], axis=0, keepdims=0)                                         # (M,)
+    at = b.op("Gather", [route_point_tables(b, tables), k], axis=0)                      # (M, F)
+    c = dict(zip(_COLUMNS, b.op("Split", [at, b.const([1] * len(_COLUMNS), "split", np.int64)], "col",
+                                n_out=len(_COLUMNS), axis=1), strict=True))             # (M, 1) each
+
+    def chord(i: str, rx_: str, ry_: str) -> tuple[str, str]:
+        """``_polygon_offset``'s chord: (distance to the chord, signed distance to its line)."""
+        ux, uy = c["d" + i + "x"], c["d" + i + "y"]
+        t = b.op("Clip", [b.op("Div", [b.op("Add", [b.op("Mul", [rx_, ux]), b.op("Mul", [ry_, uy])]), c["den" + i]]),
+                          b.const(0.0), b.const(1.0)])
+        fx, fy = b.op("Sub", [rx_, b.op("Mul", [t, ux])]), b.op("Sub", [ry_, b.op("Mul", [t, uy])])
+        dist = b.op("Add", [b.op("Sqrt", [b.op("Add", [b.op("Mul", [fx, fx]), b.op("Mul", [fy, fy])])]),
+                            c["big" + i]])
+        return dist, b.op("Div", [b.op("Sub", [b.op("Mul", [ux, ry_]), b.op("Mul", [uy, rx_])]), c["sq" + i]])
+
+    wx, wy = b.op("Sub", [qx, c["px"]]), b.op("Sub", [qy, c["py"]])
+    (d1, v1), (d2_, v2) = chord("1", b.op("Sub", [qx, c["ax"]]), b.op("Sub", [qy, c["ay"]])), chord("2", wx, wy)
+    offset = b.op("Where", [b.op("LessOrEqual", [d1, d2_]), v1, v2])
+    along = b.op("Add", [c["base"], b.op("Add", [b.op("Mul", [c["ex"], wx]), b.op("Mul", [c["ey"], wy])])])
+    return offset, along
+
+
+def yield_request_nodes(b: Builder, tables: dict[str, str], roll_agents: str, roll_mask: str, agent_ok: str,
+                        chord: str | None = None) -> dict[str, str]:
     """Per-step values (T + 1, 1, M) for ``yield_nodes`` from the agents at each rollout step, roll_agents
     (T + 1, N, 7) and roll_mask (T + 1, N), and ``agent_ok`` (T + 1, 1, N): the agents in the AV's lane heading
     along the route (``prior_nodes.request_nodes``: car following, no conflict). M = N K for the path points
     (their route arc ``yield_along``; ``yield_ok``, bool as the batched graph types a value by its key: within
     half the widths + 0.4 m of the route before its end, of an agent that may claim a conflict;
-    ``yield_dist``: the distance along the agent's path), M = N for the agents (``yield_vj``: speed floored at 1 m/s; ``yield_half``: half the width + the buffer)."""
+    ``yield_dist``: the distance along the agent's path), M = N for the agents (``yield_vj``: speed floored at
+    1 m/s; ``yield_half``: half the width + the buffer). ``chord``: the route's chord lengths (P - 1,)
+    (``prior_nodes.route_chord_nodes``), if the caller has them."""
     n_pts = YIELD_POINTS
     v_j, len_j, wid_j = (_sl(b, roll_agents, i, i + 1, 2) for i in (4, 5, 6))                # (T + 1, N, 1)
     reach = b.op("Min", [b.op("Add", [b.op("Max", [b.op("Mul", [b.op("Max", [v_j, b.const(0.0)]),
@@ -36,31 +119,29 @@ def yield_request_nodes(b: Builder, tables: dict[str, str], roll_agents: str, ro
     c, s = _sl(b, roll_agents, 2, 3, 2), _sl(b, roll_agents, 3, 4, 2)
     px = b.op("Add", [_sl(b, roll_agents, 0, 1, 2), b.op("Mul", [dist, c])])
     py = b.op("Add", [_sl(b, roll_agents, 1, 2, 2), b.op("Mul", [dist, s])])
+    col = b.shape(-1, 1)
+    offset, along = route_arc_offset_nodes(b, b.op("Reshape", [px, col]), b.op("Reshape", [py, col]), tables)
     shape = b.op("Shape", [px])
-    ax3 = b.const([3], "ax", np.int64)
-    pts = b.op("Concat", [b.op("Unsqueeze", [t, ax3]) for t in
-                          (px, py, b.op("Expand", [c, shape]), b.op("Expand", [s, shape]))], axis=3)  # (T+1, N, K, 4)
-    on = route_state_nodes(b, b.op("Reshape", [pts, b.shape(-1, 1, 4)]), True, cos_sin=True, tables=tables)
     flat = b.shape(0, 1, -1)
 
-    def per_step(t: str, like: str = px) -> str:                            # (T + 1) N K values -> (T + 1, 1, N K)
-        return b.op("Reshape", [b.op("Reshape", [t, b.op("Shape", [like])]), flat])
+    def per_step(t: str) -> str:                                            # (T + 1) N K values -> (T + 1, 1, N K)
+        return b.op("Reshape", [b.op("Reshape", [t, shape]), flat])
 
-    xy = _sl(b, "route", 0, 2, 1)
-    diff = b.op("Sub", [_sl(b, xy, 1, 1 << 30, 0), _sl(b, xy, 0, -1, 0)])
+    if chord is None:
+        from export.prior_nodes import route_chord_nodes
+        chord = route_chord_nodes(b)
     pair = b.op("Cast", [b.op("And", [_sl(b, "route_mask", 1, 1 << 30, 0), _sl(b, "route_mask", 0, -1, 0)])],
                 to=TensorProto.FLOAT)
-    chord = b.op("Sqrt", [b.op("ReduceSum", [b.op("Mul", [diff, diff]), b.const([1], "ax", np.int64)], keepdims=0)])
     route_end = b.op("ReduceSum", [b.op("Mul", [chord, pair]), b.const([0], "ax", np.int64)], keepdims=1)  # (1,)
     av_wid = b.op("Slice", ["size", b.const([0, 1], "st", np.int64), b.const([1, 2], "en", np.int64),
                             b.const([0, 1], "ax", np.int64)])                                  # (1, 1)
     thr = b.op("Add", [b.op("Mul", [b.op("Add", [av_wid, wid_j]), b.const(0.5)]), b.const(CONFLICT_MARGIN_M)])
     who = b.op("And", [b.op("Unsqueeze", [roll_mask, b.const([2], "ax", np.int64)]),
                        b.op("Not", [b.op("Transpose", [agent_ok], perm=[0, 2, 1])])])       # (T + 1, N, 1)
-    along = per_step(on["along"])
-    close = b.op("And", [b.op("Less", [b.op("Abs", [b.op("Reshape", [on["offset"], shape])]), thr]), who])
+    along = per_step(along)
+    close = b.op("And", [b.op("Less", [b.op("Abs", [b.op("Reshape", [offset, shape])]), thr]), who])
     close = b.op("And", [b.op("Reshape", [close, flat]),
-                         b.op("And", [b.op("Greater", [on["valid"], b.const(0.5)]),
+                         b.op("And", [b.op("Greater", [tables["valid"], b.const(0.5)]),
                                       b.op("Less", [along, route_end])])])
     per_agent = b.shape(0, 1, -1)
     return {"yield_along": along, "yield_ok": close, "yield_dist": b.op("Reshape", [dist, flat]),
