@@ -9,8 +9,9 @@ one warm-up call per snapshot, then ``--repeats`` calls per snapshot; the profil
 time" of each node, the ``Loop`` body's nodes included, each once per step) summed per node and per op type,
 divided by the number of timed calls: microseconds per rollout (the ``Loop`` node itself left out: its body's
 nodes are counted), also per builder scope (``pre/yield``: ``export.yield_nodes.yield_request_nodes``,
-``step/yield``: ``yield_nodes`` in the body; models exported before the scopes show none). Nodes inside the ``Loop`` body are marked
-``loop`` (their names carry the body builder's ``step/`` prefix); the rest run once per call. The profiler
+``step/yield``: ``yield_nodes`` in the body; models exported before the scopes show none). Nodes inside the
+``Loop`` body are marked ``loop`` (their names carry the body builder's ``step/`` prefix); the rest run once
+per call. The profiler
 adds its own overhead per node event, so read the shares, not the totals, against ``bench/rollout.py``.
 
 Writes the JSON to ``--out`` and a markdown summary next to it (``.md``).
@@ -161,8 +162,9 @@ def render(out: dict, top: int) -> str:
              "steps), else once per call.\n"]
     for r in out["models"]:
         lines += [f"## {r['model_dir']} ({r['sha256'][:12]})\n",
-                  f"model_run {r['run_us_per_call'] / 1e3:.1f} ms per call; node kernels {r['node_us_per_call'] / 1e3:.1f}"
-                  f" ms: outside the Loop {r['outside_loop_us_per_call'] / 1e3:.1f} ms, in it "
+                  f"model_run {r['run_us_per_call'] / 1e3:.1f} ms per call; node kernels "
+                  f"{r['node_us_per_call'] / 1e3:.1f} ms: outside the Loop "
+                  f"{r['outside_loop_us_per_call'] / 1e3:.1f} ms, in it "
                   f"{r['loop_us_per_call'] / 1e3:.1f} ms.\n",
                   "| scope | us / call | share |", "|---|---:|---:|"]
         lines += [f"| {g['scope']} | {g['us_per_call']:.0f} | {100 * g['share']:.1f} % |" for g in r["scopes"]]
