@@ -331,9 +331,10 @@ def block_names(policy: Policy, static_names: list[str], dynamic_names: list[str
     return blocks
 
 
-def scene_nodes(b, policy: Policy, blocks: dict[int, tuple[str, str]]) -> SceneValues:
+def scene_nodes(b, policy: Policy, blocks: dict[int, tuple[str, str]], compact: bool = False) -> SceneValues:
     """The per-request part of the fused rollout after prepare: everything the step needs that does not
-    follow the AV (once per request, outside the ``Loop``)."""
+    follow the AV (once per request, outside the ``Loop``). ``compact``: a per-step value may have a size of
+    its own (``yield_nodes.yield_request_nodes``; the one-scene graph: the batched one stacks the scenes')."""
     from export.fused_step import cache_nodes, ego_bias_nodes
     from export.prior_nodes import request_nodes, route_chord_nodes, route_table_nodes
 
@@ -363,7 +364,8 @@ def scene_nodes(b, policy: Policy, blocks: dict[int, tuple[str, str]]) -> SceneV
         if policy.cfg.yield_prior:
             from export.yield_nodes import yield_request_nodes
             with b.scope("yield"):
-                per_step.update(yield_request_nodes(b, tables, roll_agents, roll_mask, per_step["agent_ok"], chord))
+                per_step.update(yield_request_nodes(b, tables, roll_agents, roll_mask, per_step["agent_ok"], chord,
+                                                    compact=compact))
     return SceneValues(caches, ego_bias, tables, static, per_step)
 
 
@@ -451,7 +453,7 @@ def fused_loop_model(prepare: onnx.ModelProto, policy: Policy, static_names: lis
     k = policy.cfg.num_components
     hd = policy.state_size
     outer = Builder("pre/")
-    sv = scene_nodes(outer, policy, block_names(policy, static_names, dynamic_names))
+    sv = scene_nodes(outer, policy, block_names(policy, static_names, dynamic_names), compact=True)
     gumbel_t, normal_t = noise_per_step(outer, "gumbel", "normal")
     shape = outer.op("Shape", ["normal"])
     n_samples = outer.op("Gather", [shape, outer.const([0], "i", np.int64)], axis=0)

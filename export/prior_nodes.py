@@ -91,21 +91,29 @@ def route_table_nodes(b: Builder, route: str = "route", route_mask: str = "route
 
 
 def route_state_nodes(b: Builder, pose: str, curvature: bool = True, cos_sin: bool = False,
-                      tables: dict[str, str] | None = None) -> dict[str, str]:
+                      tables: dict[str, str] | None = None, many: bool = False) -> dict[str, str]:
     """``training.route_frame.route_state`` for pose (S, 1, 3) against the route points' ``tables``
     (``route_table_nodes``; None: built here from the outer-scope model inputs ``route`` (P, 4) and
     ``route_mask`` (P,)): offset, sin_err, cos_err (S, 1, 1), kappa and along (S, 1, 1; with ``curvature``
     only) and valid (1,). Per-row tables (``export.batched_export``: each of the S rows its own scene's
     route): xy, dirs (S, P, 2), penalty (S, P), valid (S, 1), last (S,), with ``xy_flat``, ``dirs_flat``
     (S P, 2) and ``row_offset`` (S,) = P * row. ``cos_sin``: pose is (S, 1, 4) [x, y, cos h, sin h] (agents,
-    stop lines: ONNX has no atan2)."""
+    stop lines: ONNX has no atan2). ``many`` (one scene's tables, many poses: the request's agents): the
+    nearest point by ``export.yield_nodes.nearest_route_point``, the same index at a fraction of the cost."""
     tab = tables or route_table_nodes(b)
     ax1, ax2 = b.const([1], "ax", np.int64), b.const([2], "ax", np.int64)
     xy, dirs, penalty = tab["xy"], tab["dirs"], tab["penalty"]
     pxy = b.op("Slice", [pose, b.const([0], "st", np.int64), b.const([2], "en", np.int64), ax2])     # (S, 1, 2)
-    diff = b.op("Sub", [xy, pxy])                                                  # (S, P, 2)
-    d2 = b.op("Add", [b.op("ReduceSum", [b.op("Mul", [diff, diff]), ax2], keepdims=0), penalty])      # (S, P)
-    k = b.op("ArgMin", [d2], axis=1, keepdims=0)                                   # (S,)
+    if many:
+        from export.yield_nodes import nearest_route_point
+
+        assert "row_offset" not in tab, "many: one scene's tables"
+        k = nearest_route_point(b, *(b.op("Slice", [pose, b.const([i], "st", np.int64),
+                                                    b.const([i + 1], "en", np.int64), ax2]) for i in (0, 1)), tab)
+    else:
+        diff = b.op("Sub", [xy, pxy])                                              # (S, P, 2)
+        d2 = b.op("Add", [b.op("ReduceSum", [b.op("Mul", [diff, diff]), ax2], keepdims=0), penalty])  # (S, P)
+        k = b.op("ArgMin", [d2], axis=1, keepdims=0)                               # (S,)
 
     def at(t: str, idx: str) -> str:
         if "row_offset" in tab:         # per-row tables (R, P, 2): row r's point idx[r] of the flat (R P, 2)
@@ -222,7 +230,7 @@ def request_nodes(b: Builder, tables: dict[str, str], roll_agents: str | None, r
                                          b.op("Slice", [b.op("Shape", [roll_mask]), b.const([1], "st", np.int64),
                                                         b.const([2], "en", np.int64)])], axis=0)  # [-1, 1, N]
         flat = b.op("Reshape", [roll_agents, b.shape(-1, 1, 7)])                                # (M, 1, 7)
-        on = route_state_nodes(b, cols(flat, 0, 4, ax2), True, cos_sin=True, tables=tables)
+        on = route_state_nodes(b, cols(flat, 0, 4, ax2), True, cos_sin=True, tables=tables, many=True)
 
         def steps(t: str) -> str:                                                              # -> (T + 1, 1, N)
             return b.op("Reshape", [t, per_step_shape])

@@ -6,11 +6,15 @@ once per request before the rollout's ``Loop`` (``yield_request_nodes``), the AV
 from __future__ import annotations
 
 import numpy as np
-from onnx import TensorProto
+from onnx import TensorProto, numpy_helper
 
 from core.sim.world import CONFLICT_HORIZON_S, CONFLICT_MARGIN_M, WINDOW_M, YIELD_BUFFER_M
 from export.graph_builder import Builder
 from training.lead import _FAR, YIELD_MIN_REACH_M, YIELD_POINTS, YIELD_TIE_S
+
+# the route arc of a path point that may not claim a conflict: minus the AV's arc it stays beyond any reach
+_NONE = 1e30
+assert WINDOW_M < _FAR          # yield_nodes: a conflict's path distance (<= WINDOW_M) tells it has one
 
 
 def _sl(b: Builder, t: str, lo: int, hi: int, axis: int) -> str:
@@ -62,6 +66,19 @@ _COLUMNS = ("ax", "ay", "px", "py", "d1x", "d1y", "den1", "sq1", "big1", "d2x", 
             "ex", "ey", "base")
 
 
+def nearest_route_point(b: Builder, qx: str, qy: str, tables: dict[str, str]) -> str:
+    """The index (M,) int64 of the route point nearest each point (qx, qy) (M, 1) or (1, M) (masked points
+    never, unless all are): ``training.route_frame.route_state``'s argmin of the same squared distances."""
+    xy = tables["xy"]
+    rx, ry = (b.op("Slice", [xy, b.const([i], "st", np.int64), b.const([i + 1], "en", np.int64),
+                             b.const([1], "ax", np.int64)]) for i in (0, 1))                # (P, 1)
+    row = b.shape(1, -1)
+    dx, dy = b.op("Sub", [rx, b.op("Reshape", [qx, row])]), b.op("Sub", [ry, b.op("Reshape", [qy, row])])
+    d2 = b.op("Add", [b.op("Add", [b.op("Mul", [dx, dx]), b.op("Mul", [dy, dy])]),
+                      b.op("Reshape", [tables["penalty"], b.shape(-1, 1)])])               # (P, M)
+    return b.op("ArgMin", [d2], axis=0, keepdims=0)
+
+
 def route_arc_offset_nodes(b: Builder, qx: str, qy: str, tables: dict[str, str]) -> tuple[str, str]:
     """``training.route_frame.route_state``'s offset and along (curvature geometry), nothing else, for the
     points (qx, qy) (M, 1) against the route's ``tables`` (``prior_nodes.route_table_nodes``, one scene):
@@ -71,14 +88,7 @@ def route_arc_offset_nodes(b: Builder, qx: str, qy: str, tables: dict[str, str])
     points: a (1, M) row broadcast against a (P, 1) column is onnxruntime's fast case; the (M, 1, 2) - (P, 2)
     Sub and the ReduceSum over its axis of 2 cost 7x as much), the same sums as torch's, so the same argmin;
     then one Gather of the route's per-point table (``route_point_tables``) and the two chords' offsets."""
-    xy = tables["xy"]
-    rx, ry = (b.op("Slice", [xy, b.const([i], "st", np.int64), b.const([i + 1], "en", np.int64),
-                             b.const([1], "ax", np.int64)]) for i in (0, 1))                # (P, 1)
-    row = b.shape(1, -1)
-    dx, dy = b.op("Sub", [rx, b.op("Reshape", [qx, row])]), b.op("Sub", [ry, b.op("Reshape", [qy, row])])
-    d2 = b.op("Add", [b.op("Add", [b.op("Mul", [dx, dx]), b.op("Mul", [dy, dy])]),
-                      b.op("Reshape", [tables["penalty"], b.shape(-1, 1)])])               # (P, M)
-    k = b.op("ArgMin", [d2], axis=0, keepdims=0)                                         # (M,)
+    k = nearest_route_point(b, qx, qy, tables)                                           # (M,)
     at = b.op("Gather", [route_point_tables(b, tables), k], axis=0)                      # (M, F)
     c = dict(zip(_COLUMNS, b.op("Split", [at, b.const([1] * len(_COLUMNS), "split", np.int64)], "col",
                                 n_out=len(_COLUMNS), axis=1), strict=True))             # (M, 1) each
@@ -101,32 +111,41 @@ def route_arc_offset_nodes(b: Builder, qx: str, qy: str, tables: dict[str, str])
 
 
 def yield_request_nodes(b: Builder, tables: dict[str, str], roll_agents: str, roll_mask: str, agent_ok: str,
-                        chord: str | None = None) -> dict[str, str]:
+                        chord: str | None = None, compact: bool = False) -> dict[str, str]:
     """Per-step values (T + 1, 1, M) for ``yield_nodes`` from the agents at each rollout step, roll_agents
     (T + 1, N, 7) and roll_mask (T + 1, N), and ``agent_ok`` (T + 1, 1, N): the agents in the AV's lane heading
     along the route (``prior_nodes.request_nodes``: car following, no conflict). M = N K for the path points
-    (their route arc ``yield_along``; ``yield_ok``, bool as the batched graph types a value by its key: within
-    half the widths + 0.4 m of the route before its end, of an agent that may claim a conflict;
+    (``yield_along``: their route arc where they may claim a conflict, within half the widths + 0.4 m of the
+    route before its end, of an agent that is neither padding nor car following, ``_NONE`` where not;
     ``yield_dist``: the distance along the agent's path), M = N for the agents (``yield_vj``: speed floored at
     1 m/s; ``yield_half``: half the width + the buffer). ``chord``: the route's chord lengths (P - 1,)
-    (``prior_nodes.route_chord_nodes``), if the caller has them."""
+    (``prior_nodes.route_chord_nodes``), if the caller has them.
+
+    ``compact`` (the one-scene graph; the batched one stacks every scene's values, so they keep N): at each
+    step the agents with a point that may claim a conflict first and only as many agents as the most of
+    them at any step (at least one; M = N' K, N'), so the ``Loop`` body reads 3 agents, not 16 (the bench
+    snapshots: 3 to 7 of 16 packed agents are real, at most 3 at a step come near the route). The others
+    have no conflict, and an agent without one adds ``_FAR`` to ``yield_nodes``'s min: the same gap."""
     n_pts = YIELD_POINTS
     v_j, len_j, wid_j = (_sl(b, roll_agents, i, i + 1, 2) for i in (4, 5, 6))                # (T + 1, N, 1)
     reach = b.op("Min", [b.op("Add", [b.op("Max", [b.op("Mul", [b.op("Max", [v_j, b.const(0.0)]),
                                                                  b.const(CONFLICT_HORIZON_S)]),
                                                    b.const(YIELD_MIN_REACH_M)]), len_j]), b.const(WINDOW_M)])
     dist = b.op("Mul", [reach, b.const(np.linspace(0.0, 1.0, n_pts).reshape(1, 1, -1))])       # (T + 1, N, K)
-    c, s = _sl(b, roll_agents, 2, 3, 2), _sl(b, roll_agents, 3, 4, 2)
-    px = b.op("Add", [_sl(b, roll_agents, 0, 1, 2), b.op("Mul", [dist, c])])
-    py = b.op("Add", [_sl(b, roll_agents, 1, 2, 2), b.op("Mul", [dist, s])])
+    shape = b.op("Shape", [dist])
+    who = b.op("And", [b.op("Unsqueeze", [roll_mask, b.const([2], "ax", np.int64)]),
+                       b.op("Not", [b.op("Transpose", [agent_ok], perm=[0, 2, 1])])])       # (T + 1, N, 1)
+    # only the agents that may claim a conflict (not padding, not car following) are projected: A of the
+    # (T + 1) N (the bench snapshots: 3 to 7 of 16 packed agents are real)
+    rows = b.op("Reshape", [b.op("NonZero", [b.op("Reshape", [who, b.shape(-1)])]), b.shape(-1)])      # (A,)
+    agents = b.op("Gather", [b.op("Reshape", [roll_agents, b.shape(-1, 7)]), rows], axis=0)          # (A, 7)
+    flat_dist = b.op("Reshape", [dist, b.shape(-1, n_pts)])                                          # ((T + 1) N, K)
+    d = b.op("Gather", [flat_dist, rows], axis=0)                                                    # (A, K)
+    px = b.op("Add", [_sl(b, agents, 0, 1, 1), b.op("Mul", [d, _sl(b, agents, 2, 3, 1)])])
+    py = b.op("Add", [_sl(b, agents, 1, 2, 1), b.op("Mul", [d, _sl(b, agents, 3, 4, 1)])])
     col = b.shape(-1, 1)
     offset, along = route_arc_offset_nodes(b, b.op("Reshape", [px, col]), b.op("Reshape", [py, col]), tables)
-    shape = b.op("Shape", [px])
-    flat = b.shape(0, 1, -1)
-
-    def per_step(t: str) -> str:                                            # (T + 1) N K values -> (T + 1, 1, N K)
-        return b.op("Reshape", [b.op("Reshape", [t, shape]), flat])
-
+    flat = b.shape(0, 1, -1)                                                # (T + 1, N, K) -> (T + 1, 1, N K)
     if chord is None:
         from export.prior_nodes import route_chord_nodes
         chord = route_chord_nodes(b)
@@ -135,39 +154,58 @@ def yield_request_nodes(b: Builder, tables: dict[str, str], roll_agents: str, ro
     route_end = b.op("ReduceSum", [b.op("Mul", [chord, pair]), b.const([0], "ax", np.int64)], keepdims=1)  # (1,)
     av_wid = b.op("Slice", ["size", b.const([0, 1], "st", np.int64), b.const([1, 2], "en", np.int64),
                             b.const([0, 1], "ax", np.int64)])                                  # (1, 1)
-    thr = b.op("Add", [b.op("Mul", [b.op("Add", [av_wid, wid_j]), b.const(0.5)]), b.const(CONFLICT_MARGIN_M)])
-    who = b.op("And", [b.op("Unsqueeze", [roll_mask, b.const([2], "ax", np.int64)]),
-                       b.op("Not", [b.op("Transpose", [agent_ok], perm=[0, 2, 1])])])       # (T + 1, N, 1)
-    along = per_step(along)
-    close = b.op("And", [b.op("Less", [b.op("Abs", [b.op("Reshape", [offset, shape])]), thr]), who])
-    close = b.op("And", [b.op("Reshape", [close, flat]),
+    thr = b.op("Add", [b.op("Mul", [b.op("Add", [av_wid, _sl(b, agents, 6, 7, 1)]), b.const(0.5)]),
+                       b.const(CONFLICT_MARGIN_M)])                                              # (A, 1)
+    by_agent = b.op("Shape", [d])
+    along = b.op("Reshape", [along, by_agent])                                                  # (A, K)
+    close = b.op("And", [b.op("Less", [b.op("Abs", [b.op("Reshape", [offset, by_agent])]), thr]),
                          b.op("And", [b.op("Greater", [tables["valid"], b.const(0.5)]),
                                       b.op("Less", [along, route_end])])])
+    none = b.op("ConstantOfShape", [b.op("Shape", [flat_dist])],
+                value=numpy_helper.from_array(np.array([_NONE], np.float32)))
+    along = b.op("Reshape", [b.op("ScatterND", [none, b.op("Unsqueeze", [rows, b.const([1], "ax", np.int64)]),
+                                                b.op("Where", [close, along, b.const(_NONE)])]),
+                             shape])                                                            # (T + 1, N, K)
+    v_j, half_j = b.op("Max", [v_j, b.const(1.0)]), b.op("Add", [b.op("Mul", [wid_j, b.const(0.5)]),
+                                                                  b.const(YIELD_BUFFER_M)])   # (T + 1, N, 1)
+    if compact:
+        ax1, ax2 = b.const([1], "ax", np.int64), b.const([2], "ax", np.int64)
+        near = b.op("Cast", [b.op("Less", [b.op("ReduceMin", [along, ax2], keepdims=0), b.const(_NONE)])],
+                    to=TensorProto.FLOAT)                                                      # (T + 1, N)
+        most = b.op("ReduceMax", [b.op("ReduceSum", [near, ax1], keepdims=0)], keepdims=1)          # (1,)
+        keep = b.op("Max", [b.op("Cast", [most], to=TensorProto.INT64), b.const([1], "one", np.int64)])
+        _, order = b.op("TopK", [near, keep], n_out=2, axis=1, largest=1, sorted=1)      # (T + 1, N')
+        order = b.op("Unsqueeze", [order, ax2])                                          # (T + 1, N', 1)
+        by_point = b.op("Expand", [order, b.op("Concat", [b.op("Slice", [b.op("Shape", [order]),
+                                                                         b.const([0], "st", np.int64),
+                                                                         b.const([2], "en", np.int64)]),
+                                                          b.const([n_pts], "k", np.int64)], axis=0)])
+        along, dist = (b.op("GatherElements", [t, by_point], axis=1) for t in (along, dist))   # (T + 1, N', K)
+        v_j, half_j = (b.op("GatherElements", [t, order], axis=1) for t in (v_j, half_j))     # (T + 1, N', 1)
     per_agent = b.shape(0, 1, -1)
-    return {"yield_along": along, "yield_ok": close, "yield_dist": b.op("Reshape", [dist, flat]),
-            "yield_vj": b.op("Reshape", [b.op("Max", [v_j, b.const(1.0)]), per_agent]),
-            "yield_half": b.op("Reshape", [b.op("Add", [b.op("Mul", [wid_j, b.const(0.5)]),
-                                                        b.const(YIELD_BUFFER_M)]), per_agent])}
+    return {"yield_along": b.op("Reshape", [along, flat]), "yield_dist": b.op("Reshape", [dist, flat]),
+            "yield_vj": b.op("Reshape", [v_j, per_agent]), "yield_half": b.op("Reshape", [half_j, per_agent])}
 
 
 def yield_nodes(b: Builder, av: dict[str, str], lead: dict[str, str], ctx: dict[str, str]) -> str:
     """The bumper gap (S, 1) to the conflict the AV yields at (``_FAR``: none) for its route state ``av`` (with
     curvature), its speed and half length from ``lead_nodes``'s raw state, and this step's values of
-    ``yield_request_nodes`` in ``ctx`` ((X, M), X = 1 or one row per sample)."""
+    ``yield_request_nodes`` in ``ctx`` ((X, M), X = 1 or one row per sample).
+
+    A point that may not claim a conflict reads ``_NONE`` as its route arc, so d_i is beyond any reach there;
+    ``has`` is first_j < ``_FAR``: a conflict's path distance is at most ``WINDOW_M``."""
     ax2 = b.const([2], "ax", np.int64)
     by_agent = b.shape(0, -1, YIELD_POINTS)                                                # (X, N K) -> (X, N, K)
     v_av = lead["av_speed"]                                                                # (S, 1)
     d_i = b.op("Sub", [ctx["yield_along"], b.op("Reshape", [av["along"], b.shape(-1, 1)])])  # (S, N K)
     reach_av = b.op("Add", [b.op("Max", [b.op("Mul", [b.op("Max", [v_av, b.const(0.0)]), b.const(CONFLICT_HORIZON_S)]),
                                          b.const(YIELD_MIN_REACH_M)]), lead["av_len"]])   # (S, 1)
-    conflict = b.op("And", [ctx["yield_ok"], b.op("And", [b.op("Greater", [d_i, b.const(0.0)]),
-                                                             b.op("Less", [d_i, reach_av])])])
+    conflict = b.op("And", [b.op("Greater", [d_i, b.const(0.0)]), b.op("Less", [d_i, reach_av])])
     conflict, d_i = b.op("Reshape", [conflict, by_agent]), b.op("Reshape", [d_i, by_agent])   # (S, N, K)
     first_i = b.op("ReduceMin", [b.op("Where", [conflict, d_i, b.const(_FAR)]), ax2], keepdims=0)   # (S, N)
     first_j = b.op("ReduceMin", [b.op("Where", [conflict, b.op("Reshape", [ctx["yield_dist"], by_agent]),
                                                 b.const(_FAR)]), ax2], keepdims=0)
-    has = b.op("Greater", [b.op("ReduceMax", [b.op("Cast", [conflict], to=TensorProto.FLOAT), ax2], keepdims=0),
-                           b.const(0.5)])
+    has = b.op("Less", [first_j, b.const(_FAR)])
     t_i = b.op("Div", [first_i, b.op("Max", [v_av, b.const(1.0)])])
     t_j = b.op("Div", [first_j, ctx["yield_vj"]])
     yields = b.op("And", [has, b.op("Greater", [t_i, b.op("Add", [t_j, b.const(YIELD_TIE_S)])])])

@@ -1,7 +1,8 @@
 """``export.yield_nodes.route_arc_offset_nodes``, the yield prior's projection of the agents' path points onto
 the route: the values of ``export.prior_nodes.route_state_nodes`` (bit for bit: the same float operations,
 the route-static ones done per route point) and of torch's ``training.route_frame.route_state``, on a bend,
-a route with masked points, one of two points and one of one point."""
+a route with masked points, one of two points and one of one point; and ``route_state_nodes(many=True)``
+(the same nearest-point search) all of ``route_state_nodes``'s values."""
 
 from __future__ import annotations
 
@@ -43,7 +44,11 @@ def _both(route: np.ndarray, mask: np.ndarray, q: np.ndarray) -> tuple[np.ndarra
     new_off, new_along = route_arc_offset_nodes(b, qx, qy, tables)
     old = route_state_nodes(b, b.op("Unsqueeze", ["q", b.const([1], "ax", np.int64)]), True, cos_sin=True,
                             tables=tables)
-    outs = {"new_off": new_off, "new_along": new_along, "old_off": old["offset"], "old_along": old["along"]}
+    many = route_state_nodes(b, b.op("Unsqueeze", ["q", b.const([1], "ax", np.int64)]), True, cos_sin=True,
+                             tables=tables, many=True)
+    outs = {"new_off": new_off, "new_along": new_along, "old_off": old["offset"], "old_along": old["along"],
+            **{f"many_{k}": many[k] for k in ("offset", "along", "sin_err", "cos_err", "kappa")},
+            **{f"old_{k}": old[k] for k in ("sin_err", "cos_err", "kappa")}}
     nodes = b.nodes + [helper.make_node("Reshape", [v, b.const([-1], "shape", np.int64)], [k]) for k, v in outs.items()]
     graph = helper.make_graph(nodes, "t", [helper.make_tensor_value_info("route", TensorProto.FLOAT, [None, 4]),
                                            helper.make_tensor_value_info("route_mask", TensorProto.BOOL, [None]),
@@ -56,6 +61,10 @@ def _both(route: np.ndarray, mask: np.ndarray, q: np.ndarray) -> tuple[np.ndarra
 
     session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
     res = dict(zip(outs, session.run(list(outs), {"route": route, "route_mask": mask, "q": q}), strict=True))
+    for k in ("sin_err", "cos_err", "kappa"):           # route_state_nodes(many=True): the same values
+        np.testing.assert_array_equal(res[f"many_{k}"], res[f"old_{k}"])
+    np.testing.assert_array_equal(res["many_offset"], res["old_off"])
+    np.testing.assert_array_equal(res["many_along"], res["old_along"])
     return res["new_off"], res["new_along"], res["old_off"], res["old_along"]
 
 
