@@ -93,21 +93,29 @@ def route_table_nodes(b: Builder, route: str = "route", route_mask: str = "route
 
 
 def route_state_nodes(b: Builder, pose: str, curvature: bool = True, cos_sin: bool = False,
-                      tables: dict[str, str] | None = None) -> dict[str, str]:
+                      tables: dict[str, str] | None = None, many: bool = False) -> dict[str, str]:
     """``training.route_frame.route_state`` for pose (S, 1, 3) against the route points' ``tables``
     (``route_table_nodes``; None: built here from the outer-scope model inputs ``route`` (P, 4) and
     ``route_mask`` (P,)): offset, sin_err, cos_err (S, 1, 1), kappa and along (S, 1, 1; with ``curvature``
     only) and valid (1,). Per-row tables (``export.batched_export``: each of the S rows its own scene's
     route): xy, dirs (S, P, 2), penalty (S, P), valid (S, 1), last (S,), with ``xy_flat``, ``dirs_flat``
     (S P, 2) and ``row_offset`` (S,) = P * row. ``cos_sin``: pose is (S, 1, 4) [x, y, cos h, sin h] (agents,
-    stop lines: ONNX has no atan2)."""
+    stop lines: ONNX has no atan2). ``many`` (one scene's tables, many poses: the request's agents): the
+    nearest point by ``export.yield_nodes.nearest_route_point``, the same index at a fraction of the cost."""
     tab = tables or route_table_nodes(b)
     ax1, ax2 = b.const([1], "ax", np.int64), b.const([2], "ax", np.int64)
     xy, dirs, penalty = tab["xy"], tab["dirs"], tab["penalty"]
     pxy = b.op("Slice", [pose, b.const([0], "st", np.int64), b.const([2], "en", np.int64), ax2])     # (S, 1, 2)
-    diff = b.op("Sub", [xy, pxy])                                                  # (S, P, 2)
-    d2 = b.op("Add", [b.op("ReduceSum", [b.op("Mul", [diff, diff]), ax2], keepdims=0), penalty])      # (S, P)
-    k = b.op("ArgMin", [d2], axis=1, keepdims=0)                                   # (S,)
+    if many:
+        from export.yield_nodes import nearest_route_point
+
+        assert "row_offset" not in tab, "many: one scene's tables"
+        k = nearest_route_point(b, *(b.op("Slice", [pose, b.const([i], "st", np.int64),
+                                                    b.const([i + 1], "en", np.int64), ax2]) for i in (0, 1)), tab)
+    else:
+        diff = b.op("Sub", [xy, pxy])                                              # (S, P, 2)
+        d2 = b.op("Add", [b.op("ReduceSum", [b.op("Mul", [diff, diff]), ax2], keepdims=0), penalty])  # (S, P)
+        k = b.op("ArgMin", [d2], axis=1, keepdims=0)                               # (S,)
 
     def at(t: str, idx: str) -> str:
         if "row_offset" in tab:         # per-row tables (R, P, 2): row r's point idx[r] of the flat (R P, 2)
@@ -196,7 +204,8 @@ def _aligned_near(b: Builder, st: dict[str, str], corridor: float, mask: str) ->
 
 
 def request_nodes(b: Builder, tables: dict[str, str], roll_agents: str | None, roll_mask: str | None,
-                  red: str | None, signs: bool = False, curve: bool = False, yellow: str | None = None
+                  red: str | None, signs: bool = False, curve: bool = False, chord: str | None = None,
+                  yellow: str | None = None
                   ) -> tuple[dict[str, str], dict[str, str]]:
     """Everything the lead features, the sign and the curve priors need that does not depend on the AV's
     pose, motion or state, emitted once per request (outside the rollout's ``Loop``; ``tables`` from
@@ -206,7 +215,8 @@ def request_nodes(b: Builder, tables: dict[str, str], roll_agents: str | None, r
     (None: no lead features); yellow (T + 1, L) bool: the yellow ones (the dilemma-zone rule's policies).
     Returns (static names, per-step names): a per-step value is (T + 1, 1, M), the ``Loop`` body gathers
     its row at the loop counter and passes it to ``lead_nodes`` (1, M) under the same key as the static
-    ones (``step_context``)."""
+    ones (``step_context``). ``chord``: ``route_chord_nodes``, if the caller has it (the curve prior reads
+    it)."""
     ax1 = b.const([1], "ax", np.int64)
 
     def cols(t: str, lo: int, hi: int, axis: str) -> str:
@@ -224,7 +234,7 @@ def request_nodes(b: Builder, tables: dict[str, str], roll_agents: str | None, r
                                          b.op("Slice", [b.op("Shape", [roll_mask]), b.const([1], "st", np.int64),
                                                         b.const([2], "en", np.int64)])], axis=0)  # [-1, 1, N]
         flat = b.op("Reshape", [roll_agents, b.shape(-1, 1, 7)])                                # (M, 1, 7)
-        on = route_state_nodes(b, cols(flat, 0, 4, ax2), True, cos_sin=True, tables=tables)
+        on = route_state_nodes(b, cols(flat, 0, 4, ax2), True, cos_sin=True, tables=tables, many=True)
 
         def steps(t: str) -> str:                                                              # -> (T + 1, 1, N)
             return b.op("Reshape", [t, per_step_shape])
@@ -252,7 +262,7 @@ def request_nodes(b: Builder, tables: dict[str, str], roll_agents: str | None, r
         static["sign_along"] = _row(b, gs["along"])                                             # (1, G)
         static["sign_ok"] = _aligned_near(b, gs, STOP_LINE_CORRIDOR_M, _row(b, "signs_mask"))
     if curve:
-        static.update(_curve_tables(b))
+        static.update(_curve_tables(b, chord))
     return static, per_step
 
 
@@ -394,19 +404,33 @@ def sign_nodes(b: Builder, av: dict[str, str], lead: dict[str, str], state: str,
     return gap_to_stop, b.op("Concat", [wait, cleared], axis=1)
 
 
-def _curve_tables(b: Builder) -> dict[str, str]:
-    """The route's part of ``training.lead.curve_speed`` (request-static), from the outer-scope inputs
-    ``route`` (P, 4) and ``route_mask``: the arc length of the inner points ``curve_s`` (1, P - 2), their
-    a_lat / curvature ``curve_v2`` (1, P - 2) and mask ``curve_mask`` (1, P - 2)."""
+def route_chord_nodes(b: Builder) -> str:
+    """The lengths of the chords between consecutive route points (P - 1,), masked or not, from the
+    outer-scope input ``route`` (P, 4): ``_curve_tables`` and ``export.yield_nodes`` (the route's end) both
+    read them."""
     ax0, ax1 = b.const([0], "ax", np.int64), b.const([1], "ax", np.int64)
 
     def rows(t: str, lo: int, hi: int, axis: str = ax0) -> str:
         return b.op("Slice", [t, b.const([lo], "st", np.int64), b.const([hi], "en", np.int64), axis])
 
-    xy, dirs = rows("route", 0, 2, ax1), rows("route", 2, 4, ax1)                         # (P, 2)
+    xy = rows("route", 0, 2, ax1)                                                          # (P, 2)
+    diff = b.op("Sub", [rows(xy, 1, 1 << 30), rows(xy, 0, -1)])
+    return b.op("Sqrt", [b.op("ReduceSum", [b.op("Mul", [diff, diff]), ax1], keepdims=0)])
+
+
+def _curve_tables(b: Builder, chord: str | None = None) -> dict[str, str]:
+    """The route's part of ``training.lead.curve_speed`` (request-static), from the outer-scope inputs
+    ``route`` (P, 4) and ``route_mask``: the arc length of the inner points ``curve_s`` (1, P - 2), their
+    a_lat / curvature ``curve_v2`` (1, P - 2) and mask ``curve_mask`` (1, P - 2). ``chord``:
+    ``route_chord_nodes``, if the caller has it."""
+    ax0, ax1 = b.const([0], "ax", np.int64), b.const([1], "ax", np.int64)
+
+    def rows(t: str, lo: int, hi: int, axis: str = ax0) -> str:
+        return b.op("Slice", [t, b.const([lo], "st", np.int64), b.const([hi], "en", np.int64), axis])
+
+    dirs = rows("route", 2, 4, ax1)                                                        # (P, 2)
     big = 1 << 30
-    diff = b.op("Sub", [rows(xy, 1, big), rows(xy, 0, -1)])
-    chord = b.op("Sqrt", [b.op("ReduceSum", [b.op("Mul", [diff, diff]), ax1], keepdims=0)])          # (P - 1,)
+    chord = chord or route_chord_nodes(b)                                                  # (P - 1,)
     s = b.op("Concat", [b.const([0.0]), b.op("CumSum", [chord, b.const(0, "ax", np.int64)])], axis=0)  # (P,)
     dot = b.op("ReduceSum", [b.op("Mul", [rows(dirs, 0, -2), rows(dirs, 2, big)]), ax1], keepdims=0)
     turn = b.op("Acos", [b.op("Clip", [dot, b.const(-1.0), b.const(1.0)])])
