@@ -66,6 +66,9 @@ def main() -> int:
     p.add_argument("--epochs", type=int, default=30)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ego-motion", choices=("speed", "full"), default="speed",
+                   help="the fresh discriminator's ego motion input: speed (the model's, as in the paper) or "
+                        "full ([vx, vy, yaw rate])")
     p.add_argument("--out", required=True, type=Path)
     args = p.parse_args()
 
@@ -123,7 +126,11 @@ def main() -> int:
         disc = Discriminator(with_route(DiscriminatorConfig(), True))
         disc.load_state_dict(ckpt["discriminator"])
         rows["the run's discriminator"] = summary(*d_scores(disc.eval(), "val"))
-    fresh = Discriminator(with_route(DiscriminatorConfig(), True))
+    import dataclasses
+
+    base = DiscriminatorConfig()
+    fresh = Discriminator(with_route(dataclasses.replace(
+        base, encoder=dataclasses.replace(base.encoder, ego_motion=args.ego_motion)), True))
     opt = torch.optim.Adam(fresh.parameters(), lr=args.lr)
     curve = []
     for epoch in range(args.epochs):
@@ -140,8 +147,8 @@ def main() -> int:
         curve.append({"epoch": epoch + 1, "train_loss": round(float(np.mean(losses)), 4),
                       "train": summary(*d_scores(fresh, "train")), "val": summary(*d_scores(fresh, "val"))})
         print(curve[-1], flush=True)
-    rows[f"a fresh discriminator, {args.epochs} epochs at lr {args.lr:g}"] = curve[-1]["val"] | {
-        "train_auc_all": curve[-1]["train"]["auc_all"]}
+    name = f"a fresh discriminator ({args.ego_motion} ego motion), {args.epochs} epochs at lr {args.lr:g}"
+    rows[name] = curve[-1]["val"] | {"train_auc_all": curve[-1]["train"]["auc_all"]}
 
     # hand features of each state and of a 1 s window: what any discriminator could use at most, cheaply
     def features(split: str, window: int) -> tuple[torch.Tensor, torch.Tensor]:
