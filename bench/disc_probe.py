@@ -14,6 +14,7 @@ acceleration, yaw rate, jerk) and (4) on a 1 s window of them. AUC over every st
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shlex
 import sys
@@ -66,9 +67,9 @@ def main() -> int:
     p.add_argument("--epochs", type=int, default=30)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--ego-motion", choices=("speed", "full"), default="speed",
+    p.add_argument("--ego-motion", choices=("speed", "full", "dynamics"), default="speed",
                    help="the fresh discriminator's ego motion input: speed (the model's, as in the paper) or "
-                        "full ([vx, vy, yaw rate])")
+                        "full ([vx, vy, yaw rate]) or dynamics (full + acceleration, yaw acceleration, jerk)")
     p.add_argument("--out", required=True, type=Path)
     args = p.parse_args()
 
@@ -123,11 +124,12 @@ def main() -> int:
     rows: dict[str, dict] = {}
     ckpt = load_checkpoint(args.run / "checkpoint.pt")
     if ckpt.get("discriminator"):
-        disc = Discriminator(with_route(DiscriminatorConfig(), True))
+        own = json.loads((args.run / "config.json").read_text())["model"]["discriminator"]["encoder"]["ego_motion"]
+        base = DiscriminatorConfig()
+        disc = Discriminator(with_route(dataclasses.replace(
+            base, encoder=dataclasses.replace(base.encoder, ego_motion=own)), True))
         disc.load_state_dict(ckpt["discriminator"])
         rows["the run's discriminator"] = summary(*d_scores(disc.eval(), "val"))
-    import dataclasses
-
     base = DiscriminatorConfig()
     fresh = Discriminator(with_route(dataclasses.replace(
         base, encoder=dataclasses.replace(base.encoder, ego_motion=args.ego_motion)), True))

@@ -95,6 +95,9 @@ def configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--agent-corridor", type=float, default=d["agent_corridor"], metavar="M",
                    help="route variants: up to a quarter of the agent slots for cars within M m of the route ahead "
                         "that the nearest-first packing leaves out (0: nearest only)")
+    p.add_argument("--disc-dynamics", action="store_true",
+                   help="mgail* variants: the discriminator also sees the AV's acceleration, yaw acceleration and "
+                        "jerk over the rollout (the paper's D(s) sees pose and speed)")
     p.add_argument("--light-dilemma", action="store_true",
                    help="with --idm-prior: the prior stops for a yellow or red light only when it can (at most 3.25 / "
                         "5 m/s^2), else drives through, as the expert does")
@@ -118,7 +121,7 @@ def run_train(args: argparse.Namespace) -> int:
                       lane_prior=args.lane_prior, lead_features=args.lead_features, idm_prior=args.idm_prior,
                       sign_prior=args.sign_prior, lane_prior_rate=args.lane_prior_rate, curve_prior=args.curve_prior,
                       yield_prior=args.yield_prior, light_dilemma=args.light_dilemma, disc_warmup=args.disc_warmup,
-                      agent_corridor=args.agent_corridor,
+                      agent_corridor=args.agent_corridor, disc_dynamics=args.disc_dynamics,
                       relative_mgail=args.relative_mgail, init_from=str(args.init_from) if args.init_from else None)
     last = train(cfg, ["planner", *sys.argv[1:]])
     if os.environ.get("RANK", "0") != "0":                          # under torchrun, rank 0 speaks

@@ -131,6 +131,10 @@ def frame_matrix(pose: torch.Tensor, num_dirs: int = 2) -> torch.Tensor:
 # Modules
 
 
+EGO_MOTION_FEATURES = {"full": 3, "speed": 1, "dynamics": 6}
+ACCEL_SCALE_MPS2, JERK_SCALE_MPS3 = 3.0, 20.0
+
+
 @dataclass(frozen=True)
 class EncoderConfig:
     embed_dim: int = 32                 # common group embedding width E (paper: dense layers (32, 32))
@@ -142,7 +146,9 @@ class EncoderConfig:
     group_order: tuple[str, ...] = ("roadgraph", "route", "lights", "agents")
     num_repeats: int = 1                # the group stack is applied this many times
     use_route: bool = True              # False: the without-route variants (route group dropped)
-    ego_motion: str = "full"            # "full": [vx, vy, yaw rate]; "speed": [vx] (the discriminator)
+    ego_motion: str = "full"            # "full": [vx, vy, yaw rate]; "speed": [vx] (the discriminator);
+    #                                     "dynamics": full + [ax, yaw acceleration, jerk] over the T steps given
+    #                                     (a discriminator that sees how the AV moves, bench/disc_probe.py)
     route_frame: bool = False           # the AV's state relative to the route (route_frame_features) joins
     #                                     the ego group (route variants only)
     route_frame_curvature: bool = True  # measured against the route's local arc, not the vertex tangent
@@ -353,7 +359,7 @@ class SceneEncoder(nn.Module):
         self.block_groups = cfg.blocks()
         self.groups = nn.ModuleDict({g: GroupEncoder(*_GROUP_SPEC[g], cfg) for g in GROUPS
                                      if g in self.block_groups})
-        ego_in = ((3 if cfg.ego_motion == "full" else 1) + 2 + (ROUTE_FRAME_FEATURES if self.route_frame else 0)
+        ego_in = (EGO_MOTION_FEATURES[cfg.ego_motion] + 2 + (ROUTE_FRAME_FEATURES if self.route_frame else 0)
                   + (LEAD_FEATURES if self.lead else 0))
         self.ego = GroupEncoder(ego_in, None, cfg)
         self.ego_to_latent = nn.Linear(cfg.embed_dim, cfg.latent_dim)
@@ -476,10 +482,15 @@ class SceneEncoder(nn.Module):
         cfg = self.cfg
         v = motion / DT_S
         size = (size / cfg.size_scale_m)[:, None, None, :].expand(*motion.shape[:-1], 2)
-        if cfg.ego_motion == "full":
+        if cfg.ego_motion in ("full", "dynamics"):
             kin = torch.stack([v[..., 0] / cfg.speed_scale_mps, v[..., 1] / cfg.speed_scale_mps, v[..., 2]], -1)
         else:
             kin = v[..., :1] / cfg.speed_scale_mps
+        if cfg.ego_motion == "dynamics":          # differences along the T steps (the first repeats: zero)
+            acc = torch.diff(v, dim=-2, prepend=v[..., :1, :]) / DT_S
+            jerk = torch.diff(acc[..., 0], dim=-1, prepend=acc[..., :1, 0]) / DT_S
+            kin = torch.cat([kin, torch.stack([acc[..., 0] / ACCEL_SCALE_MPS2, acc[..., 2],
+                                               jerk / JERK_SCALE_MPS3], -1)], -1)
         return torch.cat([kin, size], dim=-1)
 
     def forward(self, cache: StaticCache, dynamic: DynamicCache, pose: torch.Tensor, motion: torch.Tensor,

@@ -207,7 +207,10 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
     base = dataclasses.replace(base, encoder=dataclasses.replace(base.encoder, route_frame=cfg.route_frame,
                                                                  lead_features=cfg.lead_features))
     policy = Policy(with_route(base, cfg.route))
-    disc = Discriminator(with_route(DiscriminatorConfig(), cfg.route)) if cfg.adversarial else None
+    disc_cfg = DiscriminatorConfig()
+    if cfg.disc_dynamics:
+        disc_cfg = dataclasses.replace(disc_cfg, encoder=dataclasses.replace(disc_cfg.encoder, ego_motion="dynamics"))
+    disc = Discriminator(with_route(disc_cfg, cfg.route)) if cfg.adversarial else None
     if cfg.compile:                      # the step is called T times per rollout with the same shapes
         policy.step = torch.compile(policy.step, dynamic=False)  # type: ignore[method-assign]
     opt_policy = torch.optim.Adam(policy.parameters(), lr=cfg.lr)

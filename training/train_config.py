@@ -65,6 +65,7 @@ class TrainConfig:
     yield_prior: bool = False            # ... and yields at conflicts with crossing traffic (PolicyConfig.yield_prior)
     light_dilemma: bool = False          # ... and drives through lights it cannot stop for (PolicyConfig.light_dilemma)
     agent_corridor: float = 0.0          # route variants: FeatureConfig.agent_corridor_m (0: the nearest agents only)
+    disc_dynamics: bool = False          # the discriminator sees [ax, yaw acceleration, jerk] too (EncoderConfig)
     compile: bool = False                # torch.compile the rollout step (~1.35x on CPU after ~90 s compiling)
     init_from: str | None = None         # a fresh run starts from this policy: a run dir (best.pt, else
     #                                      checkpoint.pt) or a checkpoint file
@@ -99,6 +100,8 @@ class TrainConfig:
             raise PlannerError("relative_mgail must be in (0, 1) and needs an mgail_bc* variant")
         if not 0.0 <= self.ema < 1.0:
             raise PlannerError(f"ema must be in [0, 1), got {self.ema}")
+        if self.disc_dynamics and not self.adversarial:
+            raise PlannerError("disc_dynamics needs an adversarial (mgail*) variant")
         if self.agent_corridor < 0 or (self.agent_corridor and not self.route):
             raise PlannerError("agent_corridor must be >= 0 and needs a route variant (it packs along the route)")
         if self.lead_features and not (self.route_frame and self.route):
