@@ -67,6 +67,9 @@ def main() -> int:
     p.add_argument("--epochs", type=int, default=30)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--actions", choices=("sample", "mode"), default="sample",
+                   help="the policy's rollouts with sampled actions (as evaluated and trained) or the mode (no "
+                        "sampling noise)")
     p.add_argument("--ego-motion", choices=("speed", "full", "dynamics"), default="speed",
                    help="the fresh discriminator's ego motion input: speed (the model's, as in the paper) or "
                         "full ([vx, vy, yaw rate]) or dynamics (full + acceleration, yaw acceleration, jerk)")
@@ -103,7 +106,7 @@ def main() -> int:
             batch = collate([source[int(i)] for i in idx[k:k + 8]])
             noise = draw_noise((len(batch.segment_ids), 1, args.horizon), learned.policy.cfg.num_components, gen)
             with torch.no_grad():
-                roll = policy_rollout(learned.policy, batch, noise)
+                roll = policy_rollout(learned.policy, batch, noise, mode=args.actions == "mode")
             h = batch.history
             expert = (batch.expert.pose[:, None, h:h + args.horizon], batch.expert.motion[:, None, h:h + args.horizon])
             data[split].append((batch, expert, (roll.poses[:, :, 1:], roll.motions[:, :, 1:])))
@@ -180,7 +183,8 @@ def main() -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1) + "\n")
     lines = [f"# Discriminator probe: {args.run.name}", "", f"Command: `{out['command']}`  ",
-             f"Sampled {args.horizon}-step rollouts of the policy; {len(pools['train'])} train and "
+             f"{'Sampled' if args.actions == 'sample' else 'Mode'} {args.horizon}-step rollouts of the policy; "
+             f"{len(pools['train'])} train and "
              f"{len(pools['val'])} held-out validation segments of dataset `{reader.dataset_id}`; ROC AUC of expert "
              "(positive) against policy states on the held-out ones (0.5: inseparable).", "",
              "| classifier | AUC, every step | AUC, after 3 s |", "|---|---:|---:|"]
