@@ -503,3 +503,29 @@ def route_frame_of(policy, cache, pose):
     from training.route_frame import route_frame_features
 
     return route_frame_features(pose.unsqueeze(1), *cache.route_points)
+
+
+def test_dynamics_ego_motion_is_the_acceleration_and_jerk_of_the_motions():
+    """``ego_motion="dynamics"`` (the discriminator of ``--disc-dynamics``): [vx, vy, yaw rate] as "full", then
+    the finite-difference acceleration, yaw acceleration and jerk along the T steps (zero at the first), scaled;
+    a constant acceleration of 1.5 m/s^2 reads 1.5 / ACCEL_SCALE_MPS2 with no jerk after the second step."""
+    import dataclasses
+
+    from core.scene import DT_S
+    from training.encoder import ACCEL_SCALE_MPS2, EncoderConfig, SceneEncoder
+
+    t = 12
+    v = 5.0 + 1.5 * DT_S * torch.arange(t, dtype=torch.float32)                 # m/s, +1.5 m/s^2
+    yaw = 0.02 * torch.arange(t, dtype=torch.float32)                            # rad/s, +0.3 rad/s^2 per s
+    motion = torch.stack([v * DT_S, torch.zeros(t), yaw * DT_S], -1).view(1, 1, t, 3)
+    size = torch.tensor([[4.5, 1.9]])
+    cfg = EncoderConfig()
+    full = SceneEncoder(cfg).ego_features(motion, size)
+    dyn = SceneEncoder(dataclasses.replace(cfg, ego_motion="dynamics")).ego_features(motion, size)
+    assert dyn.shape[-1] == full.shape[-1] + 3
+    torch.testing.assert_close(dyn[..., :3], full[..., :3])
+    acc, yaw_acc, jerk = dyn[0, 0, :, 3], dyn[0, 0, :, 4], dyn[0, 0, :, 5]
+    assert float(acc[0]) == 0.0
+    torch.testing.assert_close(acc[1:], torch.full((t - 1,), 1.5 / ACCEL_SCALE_MPS2), atol=1e-4, rtol=0)
+    torch.testing.assert_close(yaw_acc[1:], torch.full((t - 1,), 0.02 / DT_S), atol=1e-3, rtol=0)
+    torch.testing.assert_close(jerk[2:], torch.zeros(t - 2), atol=1e-2, rtol=0)
