@@ -356,8 +356,10 @@ def _agent_selection(near: np.ndarray, xy: np.ndarray, valid: np.ndarray, cur: n
     ahead = (np.abs(off) <= config.agent_corridor_m) & (s > s0) & (s <= reach) & (s < arc[-1] - 1e-6)
     corridor = rows[ahead][np.argsort(s[ahead], kind="stable")]
     first = near[:budget - budget // 4]
-    extra = [r for r in corridor.tolist() if r not in set(first.tolist())][: budget // 4]
-    rest = [r for r in near[len(first):].tolist() if r not in set(extra)]
+    taken = set(first.tolist())
+    extra = [r for r in corridor.tolist() if r not in taken][: budget // 4]
+    taken.update(extra)
+    rest = [r for r in near[len(first):].tolist() if r not in taken]
     return np.array(first.tolist() + extra + rest, dtype=np.int64)[:budget]
 
 
