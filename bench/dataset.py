@@ -1,16 +1,24 @@
 """Benchmark the dataset store: the format-1 .npy store (before issue 15) vs the Parquet store, same segments.
 
-    nice -n 10 python bench/dataset.py --source /work/main/data/full --shards 12 --out bench/results/dataset.json
+    nice -n 19 python bench/dataset.py --source /work/main/data/full --shards 12 --batches 24 \
+        --out bench/results/dataset.json
 
-The source is a format-1 root (finalized or still being generated: only complete shard directories are read);
-``--shards`` of them, evenly spread over the sorted shard names (so over the towns), are the corpus. The old
+The source is a format-1 root or a Parquet root (finalized or still being generated: only complete shards are
+read, a format-1 shard directory with its ``shard.json``, a Parquet shard under ``shards/``, which is complete
+by construction); ``--shards`` of them, evenly spread over the sorted shard names (so over the towns), are the
+corpus. The old
 store is today's ``core/data/storage.py`` at ``--old-rev`` (git show; it is deleted from the tree), loaded as a
 module, so both stores run in this one process on the same segments in memory:
 
 * bytes per 10k segments: each store's bytes on disk for the corpus, scaled;
 * write segments/s: ``write_shard`` of every corpus shard into a fresh temporary root (+ finalize), wall time;
-* training read segments/s: the batches ``planner train`` builds (``training.data.SegmentExamples.batch`` over
-  ``epoch_indices`` of the train pool: read, feature packing, collate; caches off), and the raw reads alone;
+* training read segments/s: the batches ``planner train`` builds (``training.data.SegmentExamples.batch``: read,
+  feature packing, collate; example cache off), and the raw reads alone, in both orders of ``training.data``:
+  ``uniform`` (``epoch_indices``, what training used before) and ``grouped`` (``GroupedSampler``, what
+  ``StepBatches`` uses now; the new store's reader then keeps ``cache_groups`` decoded row groups). The
+  headline ratio is new store + grouped order over old store + uniform order (training now vs before);
+  ``--batches`` should cover a window (``WINDOW_GROUPS`` row groups = 512 segments = 16 batches of 32) so the
+  grouped order reaches its steady state;
 * random access by segment id: ``reader[index_of[id]]`` for ``--random`` ids drawn uniformly, p50 / p90 ms.
 Both roots are read right after writing (page cache warm for both). ``--variants`` also writes the Parquet store
 with other zstd levels / row-group sizes (size and random-access p50 only).
@@ -50,9 +58,12 @@ def old_storage(rev: str) -> types.ModuleType:
 
 
 def corpus(source: Path, shards: int) -> list[tuple[str, str | None, list, list[str]]]:
-    """(shard name, unit id, segments, splits) of ``shards`` complete format-1 shards of ``source``."""
+    """(shard name, unit id, segments, splits) of ``shards`` complete shards of ``source`` (format 1 or Parquet)."""
     from core.data.legacy import LegacyDataset, LegacyShard
 
+    parquet = sorted((source / "shards").glob("*.parquet"))
+    if parquet:
+        return _parquet_corpus(parquet, shards)
     names = sorted(p.name for p in (source / "shards").iterdir() if (p / "shard.json").is_file())
     picks = [names[int(i)] for i in np.unique(np.linspace(0, len(names) - 1, min(shards, len(names))).astype(int))]
     reader = LegacyDataset.__new__(LegacyDataset)                  # no manifest while a generator still runs
@@ -63,6 +74,23 @@ def corpus(source: Path, shards: int) -> list[tuple[str, str | None, list, list[
         reader.shards = [LegacyShard(name, rec["unit_id"], rec["num_segments"], rec["files"])]
         segments, splits = reader.shard_segments(0, check_sha256=True)
         out.append((name, rec["unit_id"], segments, splits))
+    return out
+
+
+def _parquet_corpus(files: list[Path], shards: int) -> list[tuple[str, str | None, list, list[str]]]:
+    import fsspec
+    import pyarrow.parquet as pq
+
+    from core.data.decode import from_table
+    from core.data.store import check_shard
+
+    picks = [files[int(i)] for i in np.unique(np.linspace(0, len(files) - 1, min(shards, len(files))).astype(int))]
+    out = []
+    for path in picks:
+        name = path.name[: -len(".parquet")]
+        info = check_shard(fsspec.filesystem("file"), str(path), name, deep=True)     # page CRCs, row invariants
+        table = pq.read_table(path)
+        out.append((name, info.unit_id, from_table(table), table.column("split").to_pylist()))
     return out
 
 
@@ -113,15 +141,23 @@ def _all_ids(reader) -> list:
 
 
 def training_reads(readers: dict, batches: int, batch_size: int, horizon: int) -> dict:
-    """The batches ``planner train`` builds, batch by batch alternating between the stores (same indices for
-    both: the format-1 and Parquet roots hold the same shards in the same order); wall and process CPU time."""
+    """The batches ``planner train`` builds, in both orders, batch by batch alternating between the stores and
+    orders (same indices for both stores: the format-1 and Parquet roots hold the same shards in the same order);
+    wall and process CPU time. ``readers``: {"old": .., "new": .., "new_grouped": a second reader of the new root
+    (its row-group cache sized for the grouped order)}."""
     from core.maps import load_map
-    from training.data import SegmentExamples, epoch_indices
+    from training.data import GroupedSampler, SegmentExamples, epoch_indices
 
-    first = next(iter(readers.values()))
+    first = readers["old"]
     pool = first.split_indices("train")
     if len(pool) == 0:
         pool = np.arange(len(first))
+    sampler = GroupedSampler(pool, readers["new"].row_groups()[pool])
+    readers["new_grouped"].cache_row_groups = sampler.cache_groups(batch_size)
+    orders = {"uniform": lambda seed, step: epoch_indices(seed, step, batch_size, pool),
+              "grouped": lambda seed, step: sampler.indices(seed, step, batch_size)}
+    runs = {("old", "uniform"): "old", ("new", "uniform"): "new", ("old", "grouped"): "old",
+            ("new", "grouped"): "new_grouped"}
     examples = {name: SegmentExamples("unused", horizon, cache_size=0, reader=r) for name, r in readers.items()}
     first_of_town: dict[str, int] = {}
     for i in pool:
@@ -130,25 +166,39 @@ def training_reads(readers: dict, batches: int, batch_size: int, horizon: int) -
         load_map(town)
     for ex in examples.values():
         ex.batch(np.array(sorted(first_of_town.values())))
-    clocks = {name: {"batch_wall": 0.0, "batch_cpu": 0.0, "raw_wall": 0.0, "raw_cpu": 0.0} for name in readers}
+    _drop_caches(readers)                                               # no row group decoded before timing
+    clocks = {run: {"batch_wall": 0.0, "batch_cpu": 0.0, "raw_wall": 0.0, "raw_cpu": 0.0} for run in runs}
     for step in range(batches):
-        idx = epoch_indices(1, step, batch_size, pool)
-        for name, ex in examples.items():
+        for run, name in runs.items():                                  # the batches (seed 1)
+            idx = orders[run[1]](1, step)
             w, c = time.perf_counter(), time.process_time()
-            ex.batch(idx)
-            clocks[name]["batch_wall"] += time.perf_counter() - w
-            clocks[name]["batch_cpu"] += time.process_time() - c
-        idx = epoch_indices(2, step, batch_size, pool)
-        for name, reader in readers.items():
+            examples[name].batch(idx)
+            clocks[run]["batch_wall"] += time.perf_counter() - w
+            clocks[run]["batch_cpu"] += time.process_time() - c
+    _drop_caches(readers)
+    for step in range(batches):
+        for run, name in runs.items():                                  # raw reads of other batches (seed 2)
+            idx = orders[run[1]](2, step)
+            reader = readers[name]
             w, c = time.perf_counter(), time.process_time()
             for i in idx:
                 reader[int(i)]
-            clocks[name]["raw_wall"] += time.perf_counter() - w
-            clocks[name]["raw_cpu"] += time.process_time() - c
+            clocks[run]["raw_wall"] += time.perf_counter() - w
+            clocks[run]["raw_cpu"] += time.process_time() - c
     n = batches * batch_size
-    return {name: {"segments": n, **{f"{k.replace('_wall', '').replace('_cpu', '')}_segments_per_"
-                                     f"{'cpu_s' if k.endswith('cpu') else 's'}": n / v for k, v in c.items()}}
-            for name, c in clocks.items()}
+    out: dict = {"segments": n, "pool": len(pool), "window_groups": sampler.window,
+                 "cache_row_groups_grouped": readers["new_grouped"].cache_row_groups}
+    for (store, order), c in clocks.items():
+        out.setdefault(store, {})[order] = {
+            f"{k.replace('_wall', '').replace('_cpu', '')}_segments_per_{'cpu_s' if k.endswith('cpu') else 's'}":
+                n / v for k, v in c.items()}
+    return out
+
+
+def _drop_caches(readers: dict) -> None:
+    for r in readers.values():
+        if isinstance(getattr(r, "_groups", None), dict):
+            r._groups.clear()
 
 
 def variants(shards, ids: list[str]) -> list[dict]:
@@ -200,13 +250,16 @@ def main() -> None:
     with tempfile.TemporaryDirectory(dir=REPO / "data") as tmp:
         roots = {"old": Path(tmp) / "old", "new": Path(tmp) / "new"}
         write_s = {"old": write_old(storage, roots["old"], shards), "new": write_new(roots["new"], shards)}
-        readers = {"old": storage.DatasetReader(roots["old"]), "new": DatasetReader(roots["new"])}
+        readers = {"old": storage.DatasetReader(roots["old"]), "new": DatasetReader(roots["new"]),
+                   "new_grouped": DatasetReader(roots["new"])}
         for i in rng.integers(0, n, size=20):                       # same segments from both
             a, b = readers["old"][int(i)], readers["new"][int(i)]
             assert a.segment_id == b.segment_id and np.array_equal(a.agents.x, b.agents.x, equal_nan=True)
-        access = random_access_ms(readers, ids)
+        access = random_access_ms({k: readers[k] for k in ("old", "new")}, ids)
         training = training_reads(readers, args.batches, args.batch_size, args.horizon)
-        for name, reader in readers.items():
+        result["training_setup"] = {k: training.pop(k) for k in list(training) if k not in ("old", "new")}
+        for name in ("old", "new"):
+            reader = readers[name]
             size = int(reader.manifest["bytes_on_disk"])
             result[name] = {"bytes": size, "bytes_per_10k_segments": size * 1e4 / n,
                             "write_segments_per_s": n / write_s[name], "write_s": write_s[name],
@@ -215,7 +268,10 @@ def main() -> None:
     o, w = result["old"], result["new"]
     result["ratios_new_over_old"] = {
         "bytes": w["bytes"] / o["bytes"], "write_segments_per_s": w["write_segments_per_s"] / o["write_segments_per_s"],
-        **{f"training_{k}": w["training"][k] / o["training"][k] for k in o["training"] if k != "segments"},
+        **{f"training_{order}_{k}": w["training"][order][k] / o["training"][order][k]
+           for order in ("uniform", "grouped") for k in o["training"][order]},
+        **{f"training_now_over_before_{k}": w["training"]["grouped"][k] / o["training"]["uniform"][k]
+           for k in o["training"]["uniform"]},
         "random_access_p50": w["random_access"]["p50_ms"] / o["random_access"]["p50_ms"],
         "random_access_cpu_p50": w["random_access"]["cpu_p50_ms"] / max(o["random_access"]["cpu_p50_ms"], 1e-6),
     }
@@ -239,16 +295,27 @@ def markdown(r: dict) -> str:
              f"{w['bytes_per_10k_segments'] / 1e9:.3f} GB | {q['bytes']:.3f} |",
              f"| write segments/s | {o['write_segments_per_s']:.0f} | {w['write_segments_per_s']:.0f} | "
              f"{q['write_segments_per_s']:.2f} |",
-             *(f"| {label} | {o['training'][k]:.1f} | {w['training'][k]:.1f} | {q['training_' + k]:.2f} |"
+             *(f"| {label}, {order} order | {o['training'][order][k]:.1f} | {w['training'][order][k]:.1f} | "
+               f"{q[f'training_{order}_{k}']:.2f} |"
                for k, label in (("batch_segments_per_s", "training batches, segments/s (read + pack + collate)"),
                                 ("batch_segments_per_cpu_s", "training batches, segments per CPU s"),
-                                ("raw_segments_per_s", "raw random reads, segments/s"),
-                                ("raw_segments_per_cpu_s", "raw random reads, segments per CPU s"))),
+                                ("raw_segments_per_s", "raw reads, segments/s"),
+                                ("raw_segments_per_cpu_s", "raw reads, segments per CPU s"))
+               for order in ("uniform", "grouped")),
              f"| random access by id, p50 ms (p90) | {o['random_access']['p50_ms']:.2f} "
              f"({o['random_access']['p90_ms']:.2f}) | {w['random_access']['p50_ms']:.2f} "
              f"({w['random_access']['p90_ms']:.2f}) | {q['random_access_p50']:.2f} |",
              f"| random access by id, CPU p50 ms | {o['random_access']['cpu_p50_ms']:.2f} | "
              f"{w['random_access']['cpu_p50_ms']:.2f} | {q['random_access_cpu_p50']:.2f} |",
+             "", "**Training now vs before** (new store + grouped order, `StepBatches`' default, over old store + "
+             "uniform order, what training used before): batches "
+             f"{q['training_now_over_before_batch_segments_per_cpu_s']:.2f}x the segments per CPU s "
+             f"({q['training_now_over_before_batch_segments_per_s']:.2f}x wall), raw reads "
+             f"{q['training_now_over_before_raw_segments_per_cpu_s']:.2f}x per CPU s. "
+             f"{r['training_setup']['segments']} segments per run of a train pool of {r['training_setup']['pool']}; "
+             "grouped order: windows of "
+             f"{r['training_setup']['window_groups']} row groups, the new reader keeping "
+             f"{r['training_setup']['cache_row_groups_grouped']} decoded.",
              "", "Wall-clock rows depend on the machine's load (shared; the stores alternate read by read and batch "
              "by batch, so both see the same load); the CPU rows are this process's CPU time."]
     if "variants" in r:

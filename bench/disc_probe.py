@@ -21,6 +21,8 @@ import sys
 import time
 from pathlib import Path
 
+import _report  # bench/_report.py
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -186,11 +188,9 @@ def main() -> int:
              f"{'Sampled' if args.actions == 'sample' else 'Mode'} {args.horizon}-step rollouts of the policy; "
              f"{len(pools['train'])} train and "
              f"{len(pools['val'])} held-out validation segments of dataset `{reader.dataset_id}`; ROC AUC of expert "
-             "(positive) against policy states on the held-out ones (0.5: inseparable).", "",
-             "| classifier | AUC, every step | AUC, after 3 s |", "|---|---:|---:|"]
-    lines += [f"| {n} | {r.get('auc_all', '-')} | {r['auc_after_3s']} |" for n, r in rows.items()]
-    args.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+             "(positive) against policy states on the held-out ones (0.5: inseparable).", ""]
+    print(_report.write_markdown(args.out, lines, ("classifier", "AUC, every step", "AUC, after 3 s"),
+                                 [(n, r.get("auc_all", "-"), r["auc_after_3s"]) for n, r in rows.items()]))
     return 0
 
 

@@ -21,6 +21,8 @@ import shlex
 import sys
 from pathlib import Path
 
+import _report  # bench/_report.py
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -119,11 +121,9 @@ def main() -> int:
     lines = [f"# Failure census: {args.run.name}", "", f"Command: `{out['command']}`  ",
              f"Packing: {json.dumps(dataclasses.asdict(learned.features))}  ",
              f"{len(cases)} validation segments of dataset `{reader.dataset_id}`, sampled actions, agents on log: "
-             f"{len(rows)} failed ({100.0 * len(rows) / max(len(cases), 1):.2f} %).", "",
-             "| class | segments | % of all |", "|---|---:|---:|"]
-    lines += [f"| {c} | {n} | {100.0 * n / max(len(cases), 1):.2f} |" for c, n in counts.most_common()]
-    args.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+             f"{len(rows)} failed ({100.0 * len(rows) / max(len(cases), 1):.2f} %).", ""]
+    print(_report.write_markdown(args.out, lines, ("class", "segments", "% of all"),
+                                 [(c, n, f"{100.0 * n / max(len(cases), 1):.2f}") for c, n in counts.most_common()]))
     return 0
 
 

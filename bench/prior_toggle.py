@@ -20,7 +20,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-FLAGS = ("yield_prior", "curve_prior", "idm_prior", "light_dilemma")
+FLAGS = ("yield_prior", "curve_prior", "idm_prior", "light_dilemma", "yield_turning")
 METRICS = ("success", "collision", "offroad", "route_failure", "progress_ratio")
 
 

@@ -44,6 +44,10 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="the raw policy's run (default: the run the model's manifest names)")
     p.add_argument("--url", metavar="URL", help="a running service to drive with (default: start one)")
     p.add_argument("--planners", nargs="+", choices=PLANNERS, default=list(PLANNERS), help="served rows")
+    p.add_argument("--goal", choices=("route", "point", "lane"), default="route",
+                   help="what the served rows' requests say of the goal route: its lanes (default) or its end")
+    p.add_argument("--agent-forecast", choices=("constant_velocity", "turn_rate"),
+                   help="the served rows' options.agent_forecast (default: the service's)")
     p.add_argument("--skip", nargs="*", default=[], choices=("playback", "raw", "rule"), help="rows to leave out")
     p.add_argument("--chunk", type=int, default=10, metavar="N",
                    help="segments per step: after each, the reports and the table so far are written (default 10)")
@@ -135,7 +139,8 @@ def _drive(args, reader, cases, raw: Path, url: str, command: str, goal_route, p
         learned = LearnedPolicy(raw if raw.is_absolute() else ROOT / raw, seed=args.seed)
     clients = {p: http_planner(url) for p in args.planners}
     model = clients[args.planners[0]][1].get("/model").json() if args.planners else {}
-    served = {p: ServedPolicy(clients[p][0], p, seed=args.seed) for p in args.planners}
+    served = {p: ServedPolicy(clients[p][0], p, seed=args.seed, goal=args.goal, agent_forecast=args.agent_forecast)
+              for p in args.planners}
     rows: dict[str, list] = {n: [] for n in row_names}
     per_map: dict[str, dict[str, int]] = {n: {} for n in row_names}
     seconds = dict.fromkeys(row_names, 0.0)
@@ -185,7 +190,8 @@ def _drive(args, reader, cases, raw: Path, url: str, command: str, goal_route, p
                     pol = served[name.removeprefix("served ")]
                     rep["served"] = {"url": url, "model": {k: model.get(k) for k in ("name", "version", "sha256")},
                                      "planner": pol.planner, "replan_hz": 5.0, "num_samples": pol.num_samples,
-                                     "horizon_s": pol.horizon_s, **pol.summary()}
+                                     "horizon_s": pol.horizon_s, "goal": pol.goal,
+                                     "agent_forecast": pol.agent_forecast or "service default", **pol.summary()}
                 reports.append((name, rep))
             _write_all(args, reports, command, len(cases))
     finally:
@@ -220,7 +226,9 @@ the other agents replay their log and do not react, so a follower of the logged 
 AV (counted in collision, not here). Stall: the AV covers < 50 % of the distance the expert covered, where the
 expert moved at least 1 m. Served rows: the client (`service/drive.py`) sends the AV's simulated history, the
 other agents' current states and histories (no futures: the service extrapolates them at constant velocity)
-and the lights' current states at 5 Hz, and follows the selected plan until the next request; fallback % is
+and the lights' current states at 5 Hz with the goal as `--goal` says (`route`: the goal route's lanes, which
+the service plans along; `point` / `lane`: only its end, the service choosing its own route to it), and follows
+the selected plan until the next request; fallback % is
 the share of answers whose selected plan is the fallback stop; plans / s per simulated second. The raw learned
 policy acts at every 15 Hz step with no verification (no plans); the in-process rule planner replans at 5 Hz
 over 4 s (`planner eval --policy rule`), the served one over the request's 6 s."""

@@ -47,6 +47,11 @@ def configure_eval(p: argparse.ArgumentParser) -> None:
                    help="--policy service: options.num_samples (default 32)")
     p.add_argument("--horizon-s", type=positive_float, default=6.0, metavar="S",
                    help="--policy service: options.horizon_s (default 6)")
+    p.add_argument("--goal", choices=("route", "point", "lane"), default="route",
+                   help="--policy service: what each request says of the goal route: its lanes (default; the "
+                        "route it is judged by) or only its end as a point or lane (the service picks a route)")
+    p.add_argument("--agent-forecast", choices=("constant_velocity", "turn_rate"),
+                   help="--policy service: options.agent_forecast of every request (default: the service's)")
     p.add_argument("--out", type=Path, metavar="reports/NAME", help="write NAME.json and NAME.md")
 
 
@@ -69,10 +74,12 @@ def _served_policy(args: argparse.Namespace):
     except (httpx.HTTPError, ValueError) as exc:
         client.close()
         raise PlannerError(f"--url {args.url}: no service answers there ({type(exc).__name__})") from exc
-    policy = ServedPolicy(plan_fn, args.planner, args.replan_hz, args.num_samples, args.horizon_s, args.seed)
+    policy = ServedPolicy(plan_fn, args.planner, args.replan_hz, args.num_samples, args.horizon_s, args.seed,
+                          goal=args.goal, agent_forecast=args.agent_forecast)
     return policy, client, {"url": args.url, "model": {k: model.get(k) for k in ("name", "version", "sha256")},
                             "planner": args.planner or "service default", "replan_hz": args.replan_hz,
-                            "num_samples": args.num_samples, "horizon_s": args.horizon_s}
+                            "num_samples": args.num_samples, "horizon_s": args.horizon_s, "goal": args.goal,
+                            "agent_forecast": args.agent_forecast or "service default"}
 
 
 def run_eval(args: argparse.Namespace) -> int:
@@ -87,8 +94,8 @@ def run_eval(args: argparse.Namespace) -> int:
     if args.policy == "service":
         served, client, served_info = _served_policy(args)
         name = f"served {served_info['planner']}"
-    elif args.url or args.planner:
-        raise PlannerError("--url and --planner apply to --policy service only")
+    elif args.url or args.planner or args.agent_forecast:
+        raise PlannerError("--url, --planner and --agent-forecast apply to --policy service only")
     if served is not None:
         try:
             report = evaluate(DatasetReader(args.data), name, args.test_set, route=args.route, limit=args.limit,

@@ -15,8 +15,14 @@ from core.errors import PlannerError
 TRAIN_VARIANTS = ("bc", "bc_route", "mgail", "mgail_route", "mgail_bc", "mgail_bc_route", "bc_traj_route",
                   "mgail_bc_traj_route")
 TRAIN_DEFAULTS = {"steps": 1000, "batch_size": 8, "horizon": 30, "seed": 0, "eval_every": 100, "workers": 0,
-                  "disc_warmup": 0, "lr": 3e-4, "perturb": 0.0, "dart": 0.0, "curriculum_steps": 0, "val_closed_loop": 0,
-                  "lane_prior": 0.0, "lane_prior_rate": 0.0, "agent_corridor": 0.0}
+                  "disc_warmup": 0, "lr": 3e-4, "perturb": 0.0, "dart": 0.0, "curriculum_steps": 0,
+                  "val_closed_loop": 0, "lane_prior": 0.0, "lane_prior_rate": 0.0, "agent_corridor": 0.0}
+
+
+def add_flags(p: argparse.ArgumentParser, **helps: str) -> None:
+    """On/off options, each given as dest=help (``--route-frame`` for ``route_frame``), in --help in that order."""
+    for dest, text in helps.items():
+        p.add_argument("--" + dest.replace("_", "-"), action="store_true", help=text)
 
 
 def configure_train(p: argparse.ArgumentParser) -> None:
@@ -37,8 +43,7 @@ def configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bptt-window", type=positive_int, metavar="W",
                    help="truncate backprop through the rollout every W steps (default: the whole horizon)")
     p.add_argument("--seed", type=int, default=d["seed"], help=f"seed (default {d['seed']})")
-    p.add_argument("--resume", action="store_true",
-                   help="continue from runs/NAME/checkpoint.pt exactly (a fresh start if there is none)")
+    add_flags(p, resume="continue from runs/NAME/checkpoint.pt exactly (a fresh start if there is none)")
     p.add_argument("--eval-every", type=positive_int, default=d["eval_every"], metavar="K",
                    help=f"validation, checkpoint and curves every K steps (default {d['eval_every']})")
     p.add_argument("--workers", type=int, default=d["workers"], metavar="N",
@@ -59,50 +64,43 @@ def configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--relative-mgail", type=float, metavar="R",
                    help="mgail_bc* variants: the paper's relative MGAIL weight lambda_P / (lambda_P + lambda_BC) "
                         "(default 2/3)")
-    p.add_argument("--balance-bc", action="store_true",
-                   help="scale the BC gradient to the closed-loop terms' norm times the weight ratio")
+    add_flags(p, balance_bc="scale the BC gradient to the closed-loop terms' norm times the weight ratio")
     p.add_argument("--curriculum-steps", type=int, default=d["curriculum_steps"], metavar="N",
                    help="rollouts grow from 1 s to --horizon over the first N steps (default: off)")
     p.add_argument("--val-closed-loop", type=int, default=d["val_closed_loop"], metavar="N",
                    help="closed-loop validation on N val segments every --eval-every steps; keeps best.pt "
                         "by success (default: off)")
-    p.add_argument("--residual-actions", action="store_true",
-                   help="the policy's mixture means are the previous action plus a learned change")
-    p.add_argument("--route-frame", action="store_true",
-                   help="route variants: the AV's lateral offset and heading error against the route join its "
-                        "own features")
+    add_flags(p, residual_actions="the policy's mixture means are the previous action plus a learned change",
+              route_frame="route variants: the AV's lateral offset and heading error against the route join its "
+                          "own features")
     p.add_argument("--lane-prior", type=float, default=d["lane_prior"], metavar="GAIN",
                    help="the mixture means are offsets from a lane-keeping prior action (gain in 1/m, e.g. 0.1; "
                         "needs --residual-actions --route-frame; default: off)")
     p.add_argument("--lane-prior-rate", type=float, default=d["lane_prior_rate"], metavar="RATE",
                    help="with --lane-prior: scale its gain with speed to RATE / speed (1/s, e.g. 1.5), the "
                         "--lane-prior gain its floor, so an offset decays in time at every speed (default: off)")
-    p.add_argument("--lead-features", action="store_true",
-                   help="route variants with --route-frame: the gaps along the route to the car ahead and to a red "
-                        "light's stop line join the AV's own features")
-    p.add_argument("--idm-prior", action="store_true",
-                   help="with --lane-prior and --lead-features: the prior's speed follows IDM on the car ahead and "
-                        "the red light instead of keeping the previous speed")
-    p.add_argument("--sign-prior", action="store_true",
-                   help="with --idm-prior: the prior also stops at stop and yield signs, stands 1 s and goes, as "
-                        "the expert does")
-    p.add_argument("--curve-prior", action="store_true",
-                   help="with --idm-prior: the prior's desired speed is capped by the route's curves ahead, as the "
-                        "expert's is")
-    p.add_argument("--yield-prior", action="store_true",
-                   help="with --idm-prior: the prior also yields at conflicts with crossing and merging traffic "
-                        "(whoever reaches the shared spot later waits), as the expert does")
+    add_flags(p,
+              lead_features="route variants with --route-frame: the gaps along the route to the car ahead and to a "
+                            "red light's stop line join the AV's own features",
+              idm_prior="with --lane-prior and --lead-features: the prior's speed follows IDM on the car ahead and "
+                        "the red light instead of keeping the previous speed",
+              sign_prior="with --idm-prior: the prior also stops at stop and yield signs, stands 1 s and goes, as "
+                         "the expert does",
+              curve_prior="with --idm-prior: the prior's desired speed is capped by the route's curves ahead, as "
+                          "the expert's is",
+              yield_prior="with --idm-prior: the prior also yields at conflicts with crossing and merging traffic "
+                          "(whoever reaches the shared spot later waits), as the expert does")
     p.add_argument("--agent-corridor", type=float, default=d["agent_corridor"], metavar="M",
                    help="route variants: up to a quarter of the agent slots for cars within M m of the route ahead "
                         "that the nearest-first packing leaves out (0: nearest only)")
-    p.add_argument("--disc-dynamics", action="store_true",
-                   help="mgail* variants: the discriminator also sees the AV's acceleration, yaw acceleration and "
-                        "jerk over the rollout (the paper's D(s) sees pose and speed)")
-    p.add_argument("--light-dilemma", action="store_true",
-                   help="with --idm-prior: the prior stops for a yellow or red light only when it can (at most 3.25 / "
-                        "5 m/s^2), else drives through, as the expert does")
-    p.add_argument("--compile", action="store_true",
-                   help="torch.compile the rollout step (faster closed-loop steps after ~1-2 min of compiling)")
+    add_flags(p,
+              disc_dynamics="mgail* variants: the discriminator also sees the AV's acceleration, yaw acceleration "
+                            "and jerk over the rollout (the paper's D(s) sees pose and speed)",
+              light_dilemma="with --idm-prior: the prior stops for a yellow or red light only when it can (at most "
+                            "3.25 / 5 m/s^2), else drives through, as the expert does",
+              yield_turning="with --yield-prior: the agents' paths bend at their yaw rates (a turning car claims "
+                            "no conflict on a route it never reaches)",
+              compile="torch.compile the rollout step (faster closed-loop steps after ~1-2 min of compiling)")
     p.add_argument("--init-from", type=Path, metavar="runs/NAME",
                    help="start a fresh run from another policy: a run directory (best.pt, else checkpoint.pt) "
                         "or a .pt file")
@@ -120,7 +118,8 @@ def run_train(args: argparse.Namespace) -> int:
                       residual_actions=args.residual_actions, route_frame=args.route_frame, compile=args.compile,
                       lane_prior=args.lane_prior, lead_features=args.lead_features, idm_prior=args.idm_prior,
                       sign_prior=args.sign_prior, lane_prior_rate=args.lane_prior_rate, curve_prior=args.curve_prior,
-                      yield_prior=args.yield_prior, light_dilemma=args.light_dilemma, disc_warmup=args.disc_warmup,
+                      yield_prior=args.yield_prior, light_dilemma=args.light_dilemma, yield_turning=args.yield_turning,
+                      disc_warmup=args.disc_warmup,
                       agent_corridor=args.agent_corridor, disc_dynamics=args.disc_dynamics,
                       relative_mgail=args.relative_mgail, init_from=str(args.init_from) if args.init_from else None)
     last = train(cfg, ["planner", *sys.argv[1:]])

@@ -19,6 +19,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from cli import challenge as _challenge
 from cli import data as _data
 from cli import drive_report as _drive_report
 from cli import evaluation as _evaluation
@@ -77,6 +78,16 @@ COMMANDS: tuple[Command, ...] = (
             "(learned / rule / hybrid): one table", _drive_report.configure, _drive_report.run),
     Command(("table",), "put evaluation reports of the same segments side by side (e.g. the paper's Table 1)",
             _evaluation.configure_table, _evaluation.run_table),
+    Command(("challenge", "data"), "generate the challenge classifier's own dataset (another seed, fewer runs)",
+            _challenge.configure_data, _challenge.run_data),
+    Command(("challenge", "label"), "roll a reference planner out on the challenge dataset; label collisions and "
+            "close calls (+-3 s)", _challenge.configure_label, _challenge.run_label),
+    Command(("challenge", "train"), "train the challenge classifier (MLP 1024-1024-512-32, positives upsampled)",
+            _challenge.configure_train, _challenge.run_train),
+    Command(("challenge", "score"), "score every segment of a test set with the challenge classifier",
+            _challenge.configure_score, _challenge.run_score),
+    Command(("challenge", "figure"), "success per difficulty subset (Low / All / Medium / High) from eval reports",
+            _challenge.configure_figure, _challenge.run_figure),
     Command(("train",), "train a policy variant (BC / MGAIL / MGAIL + BC, with or without route)",
             _learning.configure_train, _learning.run_train),
     Command(("diagnose",), "measure why a trained policy fails in closed loop (copycat, steering, recovery)",
@@ -90,7 +101,9 @@ COMMANDS: tuple[Command, ...] = (
     Command(("api-key",), "make an API key and its hashed PLANNER_API_KEYS entry",
             cli_serve.configure_api_key, cli_serve.run_api_key),
 )
-GROUP_HELP = {"maps": "fetch and inspect the HD maps", "data": "inspect and migrate demonstration datasets"}
+GROUP_HELP = {"maps": "fetch and inspect the HD maps",
+              "challenge": "the challenge classifier and difficulty subsets (the paper's figure)",
+              "data": "inspect and migrate demonstration datasets"}
 
 
 def build_parser() -> argparse.ArgumentParser:

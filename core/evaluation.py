@@ -183,7 +183,8 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
         with ProcessPoolExecutor(workers) as pool:
             parts = list(pool.map(_score_chunk, [str(reader.root)] * workers, [policy_name] * workers,
                                   [route] * workers, chunks, [agents] * workers))
-        rows = [r for part in parts for r in part[0]]
+        # back into the cases' order (chunk k holds cases k, k + workers, ...): per-segment rows line up
+        rows = [parts[k % workers][0][k // workers] for k in range(len(cases))]
         per_map = {}
         for part in parts:
             for k, v in part[1].items():
@@ -220,6 +221,9 @@ def report_from_rows(policy_name: str, test_set: str, route: str, rows: list, pe
         "dataset": {"root": str(reader.root), "dataset_id": reader.dataset_id},
         # which segments were scored: reports with equal digests are comparable row by row (``table``)
         "cases_sha256": hashlib.sha256(json.dumps([c.index for c in cases]).encode()).hexdigest(),
+        # every scored segment's outcome, in the cases' order: subsets of the draw (e.g. the challenge
+        # classifier's difficulty levels) are pooled from these without simulating again
+        "per_segment": per_segment_columns(rows, cases),
         "seconds": round(seconds, 2),
         # CPU time of this process and its finished workers: the cost on a shared machine, where wall time
         # depends on everyone else's load
@@ -227,6 +231,21 @@ def report_from_rows(policy_name: str, test_set: str, route: str, rows: list, pe
         "workers": workers,
         "expert": "scripted driver on CARLA towns",
     }
+
+
+PER_SEGMENT_METRICS = ("success", "route_failure", "collision", "offroad")
+
+
+def per_segment_columns(rows: list, cases: list[TestCase]) -> dict[str, list[int]]:
+    """``{"index": dataset indices, metric: 0/1 per segment}`` for the failure metrics, columnar (compact JSON);
+    rows and cases in the same order."""
+    if len(rows) != len(cases):
+        raise ValueError(f"{len(rows)} metric rows for {len(cases)} cases")
+    out = {"index": [int(c.index) for c in cases]}
+    for name in PER_SEGMENT_METRICS:
+        if rows and name in rows[0]:
+            out[name] = [int(bool(r[name])) for r in rows]
+    return out
 
 
 def _cpu_s() -> float:

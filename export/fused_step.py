@@ -43,7 +43,6 @@ from training.lead import LEAD_FEATURES
 from training.model import Policy
 from training.route_frame import ROUTE_FRAME_FEATURES
 
-
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 

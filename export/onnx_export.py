@@ -364,10 +364,11 @@ def scene_nodes(b, policy: Policy, blocks: dict[int, tuple[str, str]], compact: 
         static, per_step = request_nodes(b, tables, roll_agents, roll_mask, red, signs=policy.cfg.sign_prior,
                                          curve=policy.cfg.curve_prior, chord=chord, yellow=yellow)
         if policy.cfg.yield_prior:
-            from export.yield_nodes import yield_request_nodes
+            from export.yield_nodes import yaw_rate_nodes, yield_request_nodes
             with b.scope("yield"):
+                yaw = yaw_rate_nodes(b, roll_agents, roll_mask) if policy.cfg.yield_turning else None
                 per_step.update(yield_request_nodes(b, tables, roll_agents, roll_mask, per_step["agent_ok"], chord,
-                                                    compact=compact))
+                                                    compact=compact, yaw_rate=yaw))
     return SceneValues(caches, ego_bias, tables, static, per_step)
 
 

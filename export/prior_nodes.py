@@ -110,8 +110,9 @@ def route_state_nodes(b: Builder, pose: str, curvature: bool = True, cos_sin: bo
         from export.yield_nodes import nearest_route_point
 
         assert "row_offset" not in tab, "many: one scene's tables"
-        k = nearest_route_point(b, *(b.op("Slice", [pose, b.const([i], "st", np.int64),
-                                                    b.const([i + 1], "en", np.int64), ax2]) for i in (0, 1)), tab)
+        qx, qy = (b.op("Slice", [pose, b.const([i], "st", np.int64), b.const([i + 1], "en", np.int64), ax2])
+                  for i in (0, 1))
+        k = nearest_route_point(b, qx, qy, tab)
     else:
         diff = b.op("Sub", [xy, pxy])                                              # (S, P, 2)
         d2 = b.op("Add", [b.op("ReduceSum", [b.op("Mul", [diff, diff]), ax2], keepdims=0), penalty])  # (S, P)

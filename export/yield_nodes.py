@@ -8,9 +8,10 @@ from __future__ import annotations
 import numpy as np
 from onnx import TensorProto, numpy_helper
 
+from core.scene import DT_S
 from core.sim.world import CONFLICT_HORIZON_S, CONFLICT_MARGIN_M, WINDOW_M, YIELD_BUFFER_M
 from export.graph_builder import Builder
-from training.lead import _FAR, YIELD_MIN_REACH_M, YIELD_POINTS, YIELD_TIE_S
+from training.lead import _FAR, YIELD_MAX_CURVATURE, YIELD_MIN_REACH_M, YIELD_POINTS, YIELD_TIE_S
 
 # the route arc of a path point that may not claim a conflict: minus the AV's arc it stays beyond any reach
 _NONE = 1e30
@@ -110,8 +111,42 @@ def route_arc_offset_nodes(b: Builder, qx: str, qy: str, tables: dict[str, str])
     return offset, along
 
 
+def yaw_rate_nodes(b: Builder, roll_agents: str, roll_mask: str) -> str:
+    """``training.lead.agent_yaw_rates`` (T + 1, N) of the rollout steps' agents, the step before step 0 the
+    packed history's second-to-last (``agents``, ``agents_mask``), as ``Policy.rollout`` reads them."""
+    prev_i = b.const([-2], "i", np.int64)
+    prev = b.op("Concat", [b.op("Transpose", [b.op("Gather", ["agents", prev_i], axis=1)], perm=[1, 0, 2]),
+                           _sl(b, roll_agents, 0, -1, 0)], axis=0)                                  # (T + 1, N, 7)
+    prev_mask = b.op("Concat", [b.op("Transpose", [b.op("Gather", ["agents_mask", prev_i], axis=1)], perm=[1, 0]),
+                                _sl(b, roll_mask, 0, -1, 0)], axis=0)                               # (T + 1, N)
+    c1, s1 = (b.op("Squeeze", [_sl(b, roll_agents, i, i + 1, 2), b.const([2], "ax", np.int64)]) for i in (2, 3))
+    c0, s0 = (b.op("Squeeze", [_sl(b, prev, i, i + 1, 2), b.const([2], "ax", np.int64)]) for i in (2, 3))
+    tan_y = b.op("Sub", [b.op("Mul", [s1, c0]), b.op("Mul", [c1, s0])])
+    tan_x = b.op("Add", [b.op("Mul", [c1, c0]), b.op("Mul", [s1, s0])])
+    turn = b.op("Div", [b.op("Atan", [b.op("Div", [tan_y, b.op("Max", [tan_x, b.const(1e-6)])])]), b.const(DT_S)])
+    return b.op("Where", [b.op("And", [roll_mask, prev_mask]), turn, b.const(0.0)])
+
+
+def _turning_path(b: Builder, agents: str, d: str, yaw: str) -> tuple[str, str]:
+    """``training.lead.agent_paths``'s arc: points (A, K) x and y at distances d (A, K) of agents (A, 7) with
+    yaw rates (A, 1), the same float operations."""
+    kappa = b.op("Clip", [b.op("Div", [yaw, b.op("Max", [_sl(b, agents, 4, 5, 1), b.const(1.0)])]),
+                          b.const(-YIELD_MAX_CURVATURE), b.const(YIELD_MAX_CURVATURE)])
+    half = b.op("Mul", [b.op("Mul", [b.const(0.5), kappa]), d])                           # (A, K)
+    small = b.op("Less", [b.op("Abs", [half]), b.const(1e-4)])
+    sin_h, cos_h = b.op("Sin", [half]), b.op("Cos", [half])
+    sinc = b.op("Where", [small, b.const(1.0), b.op("Div", [sin_h, b.op("Where", [small, b.const(1.0), half])])])
+    chord = b.op("Mul", [d, sinc])
+    c, s = _sl(b, agents, 2, 3, 1), _sl(b, agents, 3, 4, 1)
+    dir_x = b.op("Sub", [b.op("Mul", [c, cos_h]), b.op("Mul", [s, sin_h])])
+    dir_y = b.op("Add", [b.op("Mul", [s, cos_h]), b.op("Mul", [c, sin_h])])
+    return (b.op("Add", [_sl(b, agents, 0, 1, 1), b.op("Mul", [chord, dir_x])]),
+            b.op("Add", [_sl(b, agents, 1, 2, 1), b.op("Mul", [chord, dir_y])]))
+
+
 def yield_request_nodes(b: Builder, tables: dict[str, str], roll_agents: str, roll_mask: str, agent_ok: str,
-                        chord: str | None = None, compact: bool = False) -> dict[str, str]:
+                        chord: str | None = None, compact: bool = False, yaw_rate: str | None = None
+                        ) -> dict[str, str]:
     """Per-step values (T + 1, 1, M) for ``yield_nodes`` from the agents at each rollout step, roll_agents
     (T + 1, N, 7) and roll_mask (T + 1, N), and ``agent_ok`` (T + 1, 1, N): the agents in the AV's lane heading
     along the route (``prior_nodes.request_nodes``: car following, no conflict). M = N K for the path points
@@ -125,7 +160,9 @@ def yield_request_nodes(b: Builder, tables: dict[str, str], roll_agents: str, ro
     step the agents with a point that may claim a conflict first and only as many agents as the most of
     them at any step (at least one; M = N' K, N'), so the ``Loop`` body reads 3 agents, not 16 (the bench
     snapshots: 3 to 7 of 16 packed agents are real, at most 3 at a step come near the route). The others
-    have no conflict, and an agent without one adds ``_FAR`` to ``yield_nodes``'s min: the same gap."""
+    have no conflict, and an agent without one adds ``_FAR`` to ``yield_nodes``'s min: the same gap.
+
+    ``yaw_rate`` (T + 1, N) (``yaw_rate_nodes``): the paths bend at it (``PolicyConfig.yield_turning``)."""
     n_pts = YIELD_POINTS
     v_j, len_j, wid_j = (_sl(b, roll_agents, i, i + 1, 2) for i in (4, 5, 6))                # (T + 1, N, 1)
     reach = b.op("Min", [b.op("Add", [b.op("Max", [b.op("Mul", [b.op("Max", [v_j, b.const(0.0)]),
@@ -141,8 +178,12 @@ def yield_request_nodes(b: Builder, tables: dict[str, str], roll_agents: str, ro
     agents = b.op("Gather", [b.op("Reshape", [roll_agents, b.shape(-1, 7)]), rows], axis=0)          # (A, 7)
     flat_dist = b.op("Reshape", [dist, b.shape(-1, n_pts)])                                          # ((T + 1) N, K)
     d = b.op("Gather", [flat_dist, rows], axis=0)                                                    # (A, K)
-    px = b.op("Add", [_sl(b, agents, 0, 1, 1), b.op("Mul", [d, _sl(b, agents, 2, 3, 1)])])
-    py = b.op("Add", [_sl(b, agents, 1, 2, 1), b.op("Mul", [d, _sl(b, agents, 3, 4, 1)])])
+    if yaw_rate is None:
+        px = b.op("Add", [_sl(b, agents, 0, 1, 1), b.op("Mul", [d, _sl(b, agents, 2, 3, 1)])])
+        py = b.op("Add", [_sl(b, agents, 1, 2, 1), b.op("Mul", [d, _sl(b, agents, 3, 4, 1)])])
+    else:
+        px, py = _turning_path(b, agents, d, b.op("Gather", [b.op("Reshape", [yaw_rate, b.shape(-1, 1)]), rows],
+                                                     axis=0))                                # (A, K) each
     col = b.shape(-1, 1)
     offset, along = route_arc_offset_nodes(b, b.op("Reshape", [px, col]), b.op("Reshape", [py, col]), tables)
     flat = b.shape(0, 1, -1)                                                # (T + 1, N, K) -> (T + 1, 1, N K)

@@ -3,10 +3,11 @@
 The AV of a test segment is driven by ``POST /plan``: at each replanning instant (every ``replan_steps``
 steps, 3 = 5 Hz) the client sends what a car would have then (``service.snapshot.plan_request_from_segment``
 of the rollout so far): the AV's own *simulated* history, the other agents' current states and histories
-(on their log: they do not react), the lights' states now and the goal (the end of the goal route). It
+(on their log: they do not react), the lights' states now and the goal route's lanes (``goal="route"``; or
+only its end, ``point`` / ``lane``, where the service then picks its own route to it). It
 follows the selected plan's states until the next request; the simulator (``core.metrics``) then scores the
 whole 9 s with the same metrics as every other policy. The service sees no agent's future: it extrapolates
-them at constant velocity, as it would for a real car.
+them as ``options.agent_forecast`` says (constant velocity by default), as it would for a real car.
 
 When a request is refused (e.g. 422: the AV has been driven off the map) the AV keeps following what is
 left of its last plan, and stands still once that runs out; the refusals are counted.
@@ -97,10 +98,14 @@ class DriveLog:
 
 def drive_served(segment: Segment, route: RouteRef, plan_fn: PlanFn, planner: str | None = None,
                  replan: int = 3, num_samples: int = 32, horizon_s: float = 6.0, seed: int = 0,
-                 history_steps: int = 11) -> tuple[Segment, DriveLog]:
+                 history_steps: int = 11, goal: str = "route", agent_forecast: str | None = None
+                 ) -> tuple[Segment, DriveLog]:
     """The segment with the AV's future replaced by a drive through ``plan_fn``; ``planner`` None: the
-    service's default; request k's sampling seed is ``seed + k``."""
-    conditioned = dataclasses.replace(segment, logged_route=route)     # the goal: the end of the goal route
+    service's default; request k's sampling seed is ``seed + k``. ``goal``: what the client sends of the
+    goal route (``service.snapshot.plan_request_from_segment``): ``route``, its lanes (the route it is judged
+    by), or ``point`` / ``lane``, its end (the service then chooses its own route to it). ``agent_forecast``:
+    the requests' ``options.agent_forecast`` (None: the service's default)."""
+    conditioned = dataclasses.replace(segment, logged_route=route)     # the goal route, as the request sends it
     tr = segment.agents
     e, n_steps = segment.ego_index, tr.num_steps
     x, y, h, v = (np.array(getattr(tr, f), dtype=np.float64) for f in ("x", "y", "heading", "speed"))
@@ -110,9 +115,12 @@ def drive_served(segment: Segment, route: RouteRef, plan_fn: PlanFn, planner: st
     while t < n_steps - 1:
         now = dataclasses.replace(conditioned, agents=dataclasses.replace(tr, x=x, y=y, heading=h, speed=v))
         body = plan_request_from_segment(now, step=t, history_steps=history_steps, num_samples=num_samples,
-                                         horizon_s=horizon_s, seed=seed + log.plans, return_candidates="selected")
+                                         horizon_s=horizon_s, seed=seed + log.plans, return_candidates="selected",
+                                         goal=goal)
         if planner is not None:
             body["options"]["planner"] = planner
+        if agent_forecast is not None:
+            body["options"]["agent_forecast"] = agent_forecast
         status, answer = plan_fn(body)
         log.plans += 1
         if status == 200:
@@ -143,15 +151,18 @@ class ServedPolicy:
     seeds each segment's requests by its order (segment i: seeds 1000 i, 1000 i + 1, ...)."""
 
     def __init__(self, plan_fn: PlanFn, planner: str | None = None, replan_hz: float = 5.0, num_samples: int = 32,
-                 horizon_s: float = 6.0, seed: int = 0, progress_every: int = 0):
-        self.plan_fn, self.planner, self.progress_every = plan_fn, planner, progress_every
+                 horizon_s: float = 6.0, seed: int = 0, progress_every: int = 0, goal: str = "route",
+                 agent_forecast: str | None = None):
+        self.plan_fn, self.planner, self.progress_every, self.goal = plan_fn, planner, progress_every, goal
+        self.agent_forecast = agent_forecast
         self.replan = replan_steps(replan_hz)
         self.num_samples, self.horizon_s, self.seed = num_samples, horizon_s, seed
         self.logs: list[tuple[str, DriveLog]] = []
 
     def __call__(self, segment: Segment, route: RouteRef) -> Segment:
         out, log = drive_served(segment, route, self.plan_fn, self.planner, self.replan, self.num_samples,
-                                self.horizon_s, self.seed + 1000 * len(self.logs))
+                                self.horizon_s, self.seed + 1000 * len(self.logs), goal=self.goal,
+                                agent_forecast=self.agent_forecast)
         self.logs.append((segment.segment_id, log))
         if self.progress_every and len(self.logs) % self.progress_every == 0:
             print(f"served {self.planner or 'default'}: {len(self.logs)} segments", file=sys.stderr, flush=True)

@@ -47,6 +47,7 @@ def plan_request_from_segment(segment: Segment, road_map: RoadMap | None = None,
       extrapolates at constant velocity, as it would for a real car);
     * traffic_lights: every light of the segment, its state at ``step``;
     * goal: ``"point"``: the end of the logged route's polyline as (x, y); ``"lane"``: its last lane id;
+      ``"route"``: its lanes (the service plans along them instead of choosing its own route);
     * options: num_samples, horizon_s, seed, return_candidates.
 
     ``road_map`` is optional: when given, the goal point is checked to lie on one of its lanes (the
@@ -95,8 +96,10 @@ def plan_request_from_segment(segment: Segment, road_map: RoadMap | None = None,
         goal_body: dict = {"x": round(gx, digits), "y": round(gy, digits)}
     elif goal == "lane":
         goal_body = {"lane_id": int(route.lane_ids[-1])}
+    elif goal == "route":
+        goal_body = {"route_lane_ids": [int(x) for x in route.lane_ids]}
     else:
-        raise ValueError(f"goal must be 'point' or 'lane', got {goal!r}")
+        raise ValueError(f"goal must be 'point', 'lane' or 'route', got {goal!r}")
 
     return {
         "map_id": segment.map_id,

@@ -131,3 +131,35 @@ def test_compose_serves_the_image_on_8000():
 @pytest.mark.parametrize("name", ["Dockerfile", "smoke.sh"])
 def test_files_exist(name):
     assert (ROOT / "docker" / name).is_file()
+
+
+# What the image's build runs with only the serve extra installed (Dockerfile STEP "planner maps fetch && planner
+# route"): modules of the data/train/ray extras are made unimportable, so a parser-time import of one fails here
+# instead of in the image build (it did once: cli/challenge.py reached fsspec through core.data).
+_NOT_IN_SERVE = ("torch", "fsspec", "pyarrow", "ray", "pandas", "tqdm", "onnx", "onnxscript", "shapely", "networkx")
+_BLOCK = f"""
+import importlib.abc, sys
+class _Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path, target=None):
+        if name.split(".")[0] in {_NOT_IN_SERVE!r}:
+            raise ModuleNotFoundError(f"No module named {{name!r}} (not in the serve extra)")
+sys.meta_path.insert(0, _Block())
+sys.argv = ["planner", *sys.argv[1:]]
+from cli.main import main
+raise SystemExit(main())
+"""
+
+
+def test_the_cli_runs_with_only_the_serve_extra():
+    import sys
+
+    def planner(*argv: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-c", _BLOCK, *argv], cwd=ROOT, capture_output=True, text=True,
+                              timeout=300)
+
+    r = planner("route", "--map", "carla_Town03", "--start=-76.3,-169.5,1.86", "--goal", "82.6,164.9",
+                "--alternatives", "2")
+    assert r.returncode == 0, r.stderr
+    assert "carla_Town03" in r.stdout or r.stdout.strip()
+    blocked = planner("data", "info", "data/none")   # the check can fail: this command needs pyarrow
+    assert blocked.returncode != 0 and "not in the serve extra" in blocked.stderr

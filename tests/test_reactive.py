@@ -184,6 +184,34 @@ def test_learned_policy_stepped_in_a_world_equals_its_batched_rollout_and_sees_t
         assert np.all(np.isfinite(a.agents.x[rows])) and a.agents.x.shape == seg.agents.x.shape
 
 
+def test_stepped_rollout_with_turning_yield_paths_equals_the_batched_one(reader, torch_single_thread):
+    """With ``yield_turning`` the stepped rollout encodes each step with the one before (the agents' yaw rates
+    need it): without controlled agents it is still the batched rollout."""
+    torch = pytest.importorskip("torch")
+    import dataclasses
+
+    from core.features import FeatureConfig
+    from tests.test_lead import sign_policy
+    from training.closed_loop import LearnedPolicy
+    from training.model import Policy
+
+    base = sign_policy(zero_head=False)
+    net = Policy(dataclasses.replace(base.cfg, yield_prior=True, yield_turning=True)).eval()
+    net.load_state_dict(base.state_dict())
+    segs = [reader[i] for i in range(len(reader)) if interactive_agents(reader[i])][:3]
+    routes = [s.logged_route for s in segs]
+
+    def run(worlds):
+        with torch.no_grad():
+            return LearnedPolicy.live(net, FeatureConfig(max_signs=8), seed=0)(segs, routes, worlds)
+
+    plain = run(None)
+    empty = run([ReactiveAgents(s, (), episode_scenario(s)) for s in segs])
+    for a, b in zip(plain, empty, strict=True):
+        np.testing.assert_allclose(a.agents.x[a.ego_index], b.agents.x[b.ego_index], atol=1e-3)
+        np.testing.assert_allclose(a.agents.y[a.ego_index], b.agents.y[b.ego_index], atol=1e-3)
+
+
 def test_cli_eval_with_scripted_agents_and_the_learned_kind_refused(reader, tmp_path):
     import json
     import subprocess

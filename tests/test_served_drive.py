@@ -177,6 +177,10 @@ def test_http_drive_equals_the_in_process_pipeline(server, dataset):
         assert np.array_equal(getattr(over_http.agents, f), getattr(in_proc.agents, f)), f
     assert log_http == log_local
     assert log_http.plans == math.ceil((seg.agents.num_steps - 16) / 3) and not log_http.refused
+    # every request sent the goal route itself (drive_served's default goal), not only its end
+    seen: list[dict] = []
+    drive_served(seg, route, lambda b: (seen.append(b), local(b))[1], **kw)
+    assert all(b["goal"] == {"route_lane_ids": route.lane_ids.tolist()} for b in seen) and len(seen) == log_http.plans
     # the AV moved under the plans and everyone else is untouched
     e = seg.ego_index
     assert not np.array_equal(over_http.agents.x[e], seg.agents.x[e])
@@ -193,7 +197,7 @@ def test_planner_eval_policy_service_over_http(server, dataset, tmp_path):
     report = json.loads(out.with_suffix(".json").read_text())
     assert report["policy"] == "served rule" and report["n_segments"] == 2
     served = report["served"]
-    assert served["planner"] == "rule" and served["replan_hz"] == 5.0
+    assert served["planner"] == "rule" and served["replan_hz"] == 5.0 and served["goal"] == "route"
     assert served["plans_per_s"]["mean"] == pytest.approx(5.0, abs=0.2)
     assert served["rule_selected_rate"]["mean"] == 100.0 and served["fallback_rate"]["mean"] is not None
     assert {"stall", "at_fault_collision", "success"} <= set(report["metrics"])

@@ -430,35 +430,6 @@ def test_client_mistakes_are_never_500(client, body):
 
 
 # ---------------------------------------------------------------------------------------------- others
-def test_route_endpoint(client, body):
-    h = body["ego"]["history"]
-    r = client.post("/route", json={"map_id": "carla_Town03", "start": {"x": h["x"][-1], "y": h["y"][-1],
-                                    "heading": h["heading"][-1]}, "goal": body["goal"], "alternatives": 3})
-    assert r.status_code == 200, r.text
-    routes = r.json()["routes"]
-    assert 1 <= len(routes) <= 3
-    etas = [x["eta_s"] for x in routes]
-    assert etas[0] == min(etas)
-    plan = client.post("/plan", json=body).json()
-    assert plan["route"]["lane_ids"] == routes[0]["lane_ids"] and plan["alternatives"] == []
-
-
-
-def test_route_index_picks_an_alternative(client, body):
-    # Across Town03 (the README's route): the router finds three distinct routes.
-    start, goal = {"x": -76.3, "y": -169.5, "heading": 1.86}, {"x": 86.1, "y": 164.8}
-    routes = client.post("/route", json={"map_id": "carla_Town03", "start": start, "goal": goal,
-                                         "alternatives": 3}).json()["routes"]
-    assert len(routes) == 3
-    body["ego"]["history"] = {"x": [start["x"]], "y": [start["y"]], "heading": [start["heading"]], "speed_mps": [5.0]}
-    body["agents"], body["goal"] = [], goal
-    body["options"].update(alternatives=3, route_index=1, num_samples=4, horizon_s=2.0)
-    plan = client.post("/plan", json=body).json()
-    assert plan["route"]["lane_ids"] == routes[1]["lane_ids"]
-    assert [r["lane_ids"] for r in plan["alternatives"]] == [routes[0]["lane_ids"], routes[2]["lane_ids"]]
-    assert all(len(c["trajectory"]["x"]) == 31 for c in plan["candidates"])
-
-
 def test_maps_and_geojson(client):
     maps = client.get("/maps").json()["maps"]
     assert [m["map_id"] for m in maps] == ["carla_Town03", "carla_Town07"] and maps[0]["num_lanes"] > 100

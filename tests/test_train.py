@@ -209,8 +209,11 @@ def test_interrupted_checkpoint_write_keeps_the_previous_checkpoint(tmp_path, mo
 
 
 @pytest.mark.slow
-def test_two_processes_equal_one_on_the_same_global_batch(dataset, tmp_path):
-    extra = ("--batch-size", "4", "--steps", "3", "--eval-every", "3")
+@pytest.mark.parametrize("balance", [False, True], ids=["plain", "balance_bc"])
+def test_two_processes_equal_one_on_the_same_global_batch(dataset, tmp_path, balance):
+    # --balance-bc scales BC's gradient by the ratio of two gradient norms: those of the global batch's
+    # gradients, not of each rank's half (which once made two processes train something else)
+    extra = ("--batch-size", "4", "--steps", "3", "--eval-every", "3") + (("--balance-bc",) if balance else ())
     one = subprocess.run(cli_train("mgail_bc_route", dataset, tmp_path / "one", *extra), cwd=REPO,
                          env=subprocess_env(), capture_output=True, text=True, timeout=300)
     assert one.returncode == 0, one.stderr[-2000:]
@@ -225,10 +228,19 @@ def test_two_processes_equal_one_on_the_same_global_batch(dataset, tmp_path):
         for k in ("loss", "bc", "discriminator", "mgail", "grad_norm_policy", "grad_norm_discriminator", "val_bc"):
             if k in ra:
                 assert rb[k] == pytest.approx(ra[k], rel=1e-4, abs=1e-5), (ra["step"], k)
+    # the weights per tensor, relative to its norm: Adam scales each element's update by its own gradient
+    # history, so an element whose gradient is near zero moves by up to the learning rate in a direction the
+    # all-reduce's rounding decides (measured: one element of 16k by 7.7e-5 after 3 steps, the tensor's
+    # relative difference 1e-5); ranks that did not average their gradients would move every element
+    # differently, by about the learning rate each step (estimated: ~1e-3 of a tensor of weights ~0.1)
     ca, cb = (load_checkpoint(tmp_path / d / "checkpoint.pt") for d in ("one", "two"))
     for model in ("policy", "discriminator"):
         for k, v in ca[model].items():
-            torch.testing.assert_close(cb[model][k], v, rtol=1e-4, atol=1e-5, msg=f"{model}.{k}")
+            if not v.is_floating_point():
+                assert torch.equal(cb[model][k], v), f"{model}.{k}"
+                continue
+            rel = float((cb[model][k] - v).norm() / v.norm().clamp(min=1e-12))
+            assert rel < 1e-4, (f"{model}.{k}", rel)
 
 
 def test_trained_run_evaluates_in_closed_loop(dataset, tmp_path):
@@ -279,7 +291,8 @@ def test_cli_eval_of_a_trained_run_records_how_it_was_trained(dataset, tmp_path)
 
 def test_closed_loop_validation_keeps_the_best_checkpoint(dataset, tmp_path):
     """Recovery perturbations and DART, a rollout curriculum, the balanced BC gradient and closed-loop validation:
-    best.pt holds the step with the highest validation success (the first of equals), and a run resumes
+    best.pt holds the step with the highest validation success (of equals, the progress ratio nearer 100 %, then
+    the first), and a run resumes
     exactly with all of them on."""
     out = tmp_path / "traj"
     cfg = TrainConfig("mgail_bc_traj_route", str(dataset), str(out), steps=4, batch_size=2, horizon=20, eval_every=1,
@@ -289,7 +302,12 @@ def test_closed_loop_validation_keeps_the_best_checkpoint(dataset, tmp_path):
     records = train_mod.read_metrics(out / "metrics.jsonl")
     val = [(r["step"], r["val_success"]) for r in records if "val_success" in r]
     assert [s for s, _ in val] == [0, 1, 2, 3, 4]
-    best_step = max(val, key=lambda sv: (sv[1], -sv[0]))[0]
+    judged: dict | None = None                     # the trainer's rule: higher success, ties to progress nearer 100 %
+    for r in records:
+        if "val_success" in r and (judged is None or train_mod.better(r, judged)):
+            judged = {"step": r["step"], "success": r["val_success"] or 0.0, "metrics": r}
+    assert judged is not None
+    best_step = judged["step"]
     best = load_checkpoint(out / "best.pt")
     assert best["step"] == best_step and best["validation"]["test_set"] == "validation"
     assert all(r["grad_norm_bc_raw"] > 0 and r["grad_norm_closed_loop_raw"] > 0 for r in records[1:])

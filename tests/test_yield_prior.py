@@ -136,10 +136,10 @@ def test_closed_loop_the_av_lets_the_crossing_car_pass_then_goes():
 YIELD_TOWN, YIELD_SEED = "carla_Town03", 4     # the zero-head prior's rollout yields in the first AV's segment
 
 
-@pytest.mark.maps
-def test_yield_prior_exports_with_parity_on_a_real_junction():
-    """Town03 seed 4: the zero-head prior with the yield part drives differently from without it (> 0.5 m: the
-    yield branch acts in this rollout), and the fused ONNX rollout equals Policy.rollout's."""
+def assert_prior_change_exports(town: str, seed: int, segment: int, before: dict, after: dict) -> None:
+    """The zero-head prior policy (``tests.test_lead.sign_policy``) with the ``PolicyConfig`` fields ``before``
+    and with ``after`` on the given segment of a real episode: ``after`` drives differently (> 0.5 m: the
+    changed branch acts in this rollout), and its fused ONNX rollout equals its ``Policy.rollout``."""
     import dataclasses
 
     from core.data.episodes import EpisodeConfig, run_episode
@@ -150,15 +150,23 @@ def test_yield_prior_exports_with_parity_on_a_real_junction():
     from training.batch import segment_example
     from training.model import Policy
 
-    seg = run_episode(YIELD_TOWN, YIELD_SEED, EpisodeConfig(num_agents=24, num_steps=160, egos_per_window=2))[0]
-    without = sign_policy(zero_head=True)
-    policy = Policy(dataclasses.replace(without.cfg, yield_prior=True)).eval()
-    policy.load_state_dict(without.state_dict())
+    seg = run_episode(town, seed, EpisodeConfig(num_agents=24, num_steps=160, egos_per_window=2))[segment]
+    base = sign_policy(zero_head=True)
+    first, second = (Policy(dataclasses.replace(base.cfg, **change)).eval() for change in (before, after))
+    first.load_state_dict(base.state_dict())
+    second.load_state_dict(base.state_dict())
     feat = FeatureConfig(max_signs=8)
     horizon, samples = 90, 2
-    inputs = runtime_inputs(segment_example(seg, load_map(YIELD_TOWN), horizon, feat))
+    inputs = runtime_inputs(segment_example(seg, load_map(town), horizon, feat))
     rng = np.random.default_rng(0)
     noise = (rng.gumbel(size=(samples, horizon, 8)).astype(np.float32), np.zeros((samples, horizon, 3), np.float32))
-    ref = reference_rollout(policy, **inputs, noise=noise)
-    assert (ref.poses - reference_rollout(without, **inputs, noise=noise).poses).abs().max() > 0.5
-    assert_onnx_matches(policy, feat, inputs, noise, ref)
+    ref = reference_rollout(second, **inputs, noise=noise)
+    assert (ref.poses - reference_rollout(first, **inputs, noise=noise).poses).abs().max() > 0.5
+    assert_onnx_matches(second, feat, inputs, noise, ref)
+
+
+@pytest.mark.maps
+def test_yield_prior_exports_with_parity_on_a_real_junction():
+    """Town03 seed 4: the zero-head prior with the yield part drives differently from without it (> 0.5 m: the
+    yield branch acts in this rollout), and the fused ONNX rollout equals Policy.rollout's."""
+    assert_prior_change_exports(YIELD_TOWN, YIELD_SEED, 0, {}, {"yield_prior": True})

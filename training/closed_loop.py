@@ -132,8 +132,10 @@ class LearnedPolicy:
         poses = [pose[:, 0].double().numpy()]
         for k in range(HORIZON):
             t = h_len - 1 + k                                    # the inputs' index of segment step CURRENT + k
-            step = StepInputs(agents[:, t:t + 1], mask[:, t:t + 1], lights[:, t:t + 1])
-            gmm, state = policy.step(cache, policy.encode_dynamic(cache, step), pose, motion, history.size, state)
+            # with turning yield paths the step before too: the agents' yaw rates need it
+            lo = max(t - 1, 0) if policy.cfg.yield_turning else t
+            dyn = policy.encode_dynamic(cache, StepInputs(agents[:, lo:t + 1], mask[:, lo:t + 1], lights[:, lo:t + 1]))
+            gmm, state = policy.step(cache, dyn.steps(t - lo, t - lo + 1), pose, motion, history.size, state)
             action = (gmm.mode_of_best_component() if self.actions == "mode"
                       else gmm.sample(gumbel[:, :, k], normal[:, :, k]))
             pose, motion = delta_step(pose, action), action

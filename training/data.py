@@ -1,12 +1,20 @@
 """Training data: which segments a step trains on, and segment -> ``SceneExample`` -> ``SceneBatch``.
 
-Batches are a pure function of (seed, step): ``epoch_indices`` walks a fresh seeded permutation of the
-train pool every epoch (every segment once per epoch, no replacement within one), so
+Batches are a pure function of (seed, step): every epoch walks a fresh seeded order of the train pool (every
+segment once per epoch, no replacement within one), so
 
 * a resumed run reads exactly the batches an uninterrupted one would, with no sampler state to save;
 * a ``torch.utils.data.DataLoader`` may build batches ahead (workers, prefetch) without changing them;
 * data-parallel ranks take contiguous slices of the same global batch (``StepBatches(rank=, world=)``);
 * recovery perturbations (``training.augment``) are drawn from (seed, step, rank) the same way.
+
+Two orders: ``epoch_indices`` (a uniform permutation) and ``GroupedSampler`` (``StepBatches``' default): the
+Parquet store decodes a whole row group (8 segments) to read one segment (~2 ms CPU, ``bench/dataset.py``), so
+a uniform order pays that for every segment; the grouped order permutes the row groups, takes them
+``WINDOW_GROUPS`` at a time and permutes the segments within each window, so a reader that keeps a window's
+groups decoded (``DatasetReader.cache_row_groups``) decodes each once per epoch. A batch of 32 then has ~7 of its
+496 pairs from one row group (uniform over 40k segments: ~0.1), and 16 consecutive steps share a window's 512
+segments.
 """
 
 from __future__ import annotations
@@ -40,6 +48,56 @@ def epoch_indices(seed: int, step: int, batch_size: int, pool: np.ndarray) -> np
         sel = epochs == e
         out[sel] = pool[perm[pos[sel]]]
     return out
+
+
+WINDOW_GROUPS = 64        # row groups shuffled together (64 x 8 = 512 segments; decoded, ~0.5 MB each)
+
+
+class GroupedSampler:
+    """Row-group-aware epoch order of ``pool``: a pure function of (seed, epoch) like ``epoch_indices``.
+
+    ``groups[i]`` is the row group of ``pool[i]`` (``DatasetReader.row_groups()[pool]``). Epoch e: the distinct
+    groups in a permutation from (seed, e), cut into windows of ``window`` groups; the window's pool segments in
+    a random order from the same stream; the epoch is the windows one after another."""
+
+    def __init__(self, pool: np.ndarray, groups: np.ndarray, window: int = WINDOW_GROUPS):
+        if len(pool) == 0:
+            raise ValueError("empty training pool")
+        if len(groups) != len(pool) or window < 1:
+            raise ValueError(f"{len(groups)} groups for {len(pool)} pool segments, window {window}")
+        self.pool, self.window = np.asarray(pool, np.int64), int(window)
+        _, self._group_rank = np.unique(np.asarray(groups), return_inverse=True)
+        self._num_groups = int(self._group_rank.max()) + 1
+        self._epoch: tuple[int, int, np.ndarray] | None = None      # (seed, epoch, order): the last one built
+
+    def epoch_order(self, seed: int, epoch: int) -> np.ndarray:
+        """(len(pool),) the pool's segments in epoch ``epoch``'s order."""
+        if self._epoch is not None and self._epoch[:2] == (seed, epoch):
+            return self._epoch[2]
+        rng = np.random.default_rng([seed, epoch, 0x6E0])
+        slot = np.empty(self._num_groups, np.int64)
+        slot[rng.permutation(self._num_groups)] = np.arange(self._num_groups)
+        window_of = slot[self._group_rank] // self.window
+        order = self.pool[np.lexsort((rng.random(len(self.pool)), window_of))]
+        self._epoch = (seed, epoch, order)
+        return order
+
+    def indices(self, seed: int, step: int, batch_size: int) -> np.ndarray:
+        """(batch_size,) global segment indices of step ``step``: samples ``step * batch_size ...`` of the stream
+        "epoch e = epoch_order(seed, e)"."""
+        n = len(self.pool)
+        k = step * batch_size + np.arange(batch_size)
+        epochs, pos = k // n, k % n
+        out = np.empty(batch_size, np.int64)
+        for e in np.unique(epochs):
+            sel = epochs == e
+            out[sel] = self.epoch_order(seed, int(e))[pos[sel]]
+        return out
+
+    def cache_groups(self, batch_size: int) -> int:
+        """Row groups a reader should keep so that each is decoded once per epoch: a window's, plus a batch's
+        worth for the window boundary."""
+        return self.window + batch_size
 
 
 class SegmentExamples:
@@ -90,10 +148,18 @@ class StepBatches(torch.utils.data.Dataset):
 
     def __init__(self, examples: SegmentExamples, pool: np.ndarray, batch_size: int, seed: int, steps: int,
                  rank: int = 0, world: int = 1, perturbation: Perturbation | None = None,
-                 dart: Dart | None = None):
+                 dart: Dart | None = None, order: str = "grouped"):
         if batch_size % world:
             raise ValueError(f"batch size {batch_size} is not divisible by the world size {world}")
+        if order not in ("grouped", "uniform"):
+            raise ValueError(f"order must be 'grouped' or 'uniform', got {order!r}")
         self.examples, self.pool, self.batch_size, self.seed, self.steps = examples, pool, batch_size, seed, steps
+        self.order = order
+        self.sampler: GroupedSampler | None = None
+        if order == "grouped":
+            reader = examples.reader
+            self.sampler = GroupedSampler(pool, reader.row_groups()[pool])
+            reader.cache_row_groups = max(reader.cache_row_groups, self.sampler.cache_groups(batch_size))
         self.rank, self.world = rank, world
         self.perturbation = perturbation
         self.dart = dart if dart is not None and dart.probability > 0 else None
@@ -103,8 +169,11 @@ class StepBatches(torch.utils.data.Dataset):
 
     def indices(self, step: int) -> np.ndarray:
         per_rank = self.batch_size // self.world
-        return epoch_indices(self.seed, step, self.batch_size, self.pool)[self.rank * per_rank:
-                                                                            (self.rank + 1) * per_rank]
+        if self.sampler is not None:
+            batch = self.sampler.indices(self.seed, step, self.batch_size)
+        else:
+            batch = epoch_indices(self.seed, step, self.batch_size, self.pool)
+        return batch[self.rank * per_rank:(self.rank + 1) * per_rank]
 
     def __getitem__(self, step: int) -> SceneBatch:
         indices = self.indices(int(step))

@@ -1,5 +1,6 @@
 """The scene encoder shared by the policy and the discriminator: five feature groups, their frames, and
-the latent cross-attention stack (``training.model`` puts a GRU and a GMM head, or a logit, behind it).
+the latent cross-attention stack (its block: ``training.attention``; ``training.model`` puts a GRU and a
+GMM head, or a logit, behind it).
 
 Frames. Inputs arrive in the *scene frame* (``core.features``: the AV's pose at the packing step). The
 policy must act in the AV's *current* frame, which moves every rollout step. Each token is embedded as
@@ -42,7 +43,6 @@ reaches the policy through the GRU, which is warmed up over the packed history (
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import cast
 
@@ -51,14 +51,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from core.scene import DT_S, LIGHT_RED, LIGHT_YELLOW
+from training.attention import CrossAttentionBlock
 from training.inputs import StaticInputs, StepInputs
 from training.lead import INPUT_GAIN as LEAD_INPUT_GAIN
-from training.lead import LEAD_FEATURES, LeadState, lead_features, lead_state
+from training.lead import LEAD_FEATURES, LeadState, agent_yaw_rates, lead_features, lead_state
 from training.route_frame import ROUTE_FRAME_FEATURES, RouteState, features_of, route_state
 
 GROUPS = ("roadgraph", "route", "lights", "agents")
 STATIC_GROUPS = ("roadgraph", "route")
-_NEG = -1e9  # logit of a padding token: finite, so softmax stays NaN-free in any dtype
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -199,104 +199,6 @@ class GroupEncoder(nn.Module):
         return cast(torch.Tensor, sum(w.square().sum() for w in weights))
 
 
-class CrossAttentionBlock(nn.Module):
-    """Latents (..., L, D) attend to one group's tokens (residual), then a residual dense layer. A learned
-    null token (key and value, no geometry) keeps attention defined when every token is padding."""
-
-    def __init__(self, cfg: EncoderConfig):
-        super().__init__()
-        inner = cfg.heads * cfg.head_dim
-        self.heads, self.head_dim = cfg.heads, cfg.head_dim
-        self.q_norm = nn.LayerNorm(cfg.latent_dim)
-        self.wq = nn.Linear(cfg.latent_dim, inner)
-        self.wk = nn.Linear(cfg.embed_dim, inner)
-        self.wv = nn.Linear(cfg.embed_dim, inner)
-        self.null_k = nn.Parameter(torch.randn(cfg.heads, 1, cfg.head_dim) * 0.02)
-        self.null_v = nn.Parameter(torch.zeros(cfg.heads, 1, cfg.head_dim))
-        self.wo = nn.Linear(inner, cfg.latent_dim)
-        self.ff_norm = nn.LayerNorm(cfg.latent_dim)
-        self.ff = nn.Linear(cfg.latent_dim, cfg.latent_dim)
-
-    def split_tokens(self, t: torch.Tensor) -> torch.Tensor:
-        """(..., n, H*dh) -> (..., H, n, dh)"""
-        return t.unflatten(-1, (self.heads, self.head_dim)).transpose(-2, -3)
-
-    def token_kv(self, content: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Pose-free keys and values (..., H, n, dh) of token contents (..., n, E)."""
-        return self.split_tokens(self.wk(content)), self.split_tokens(self.wv(content))
-
-    def factored_kv(self, content: torch.Tensor, psi: torch.Tensor, mask: torch.Tensor
-                    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The cached form of a group for this block: content (B, 1, T', n, E), psi (B, 1, T' or 1, n, P),
-        mask (B, 1, T' or 1, n) -> keys (B, 1, T', H, 1 + n, dh + P + 1) = [W_k h, psi, mask bias] and
-        values (B, 1, T', H, 1 + n, dh + P) = [W_v h, psi], the null token first (psi 0, bias 0).
-        With queries [Q / sqrt(dh), M-term, 1] one matmul gives every logit (content, geometry and
-        padding mask) and one matmul every value and the attention-weighted psi."""
-        k, v = self.token_kv(content)
-        lead = k.shape[:-2]                                                        # (B, 1, T', H)
-        n, p = k.shape[-2], psi.shape[-1]
-        psi_h = psi.unsqueeze(-3).expand(*lead, n, p)
-        bias = torch.zeros_like(mask, dtype=k.dtype).masked_fill(~mask, _NEG).unsqueeze(-2).unsqueeze(-1)
-        keys = torch.cat([k, psi_h, bias.expand(*lead, n, 1)], dim=-1)
-        values = torch.cat([v, psi_h], dim=-1)
-        null_k = torch.cat([self.null_k, self.null_k.new_zeros(self.heads, 1, p + 1)], -1).expand(*lead, 1, -1)
-        null_v = torch.cat([self.null_v, self.null_v.new_zeros(self.heads, 1, p)], -1).expand(*lead, 1, -1)
-        return torch.cat([null_k, keys], dim=-2), torch.cat([null_v, values], dim=-2)
-
-    def _queries(self, z: torch.Tensor) -> torch.Tensor:
-        """Scaled queries (..., H, L, dh)."""
-        return self.split_tokens(self.wq(self.q_norm(z))) * (1.0 / math.sqrt(self.head_dim))
-
-    def _residual(self, z: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-        """out (..., H, L, dh) attention output -> residual attention, then the residual dense layer."""
-        z = z + self.wo(out.transpose(-2, -3).flatten(-2))
-        return z + F.gelu(self.ff(self.ff_norm(z)))
-
-    def attend_naive(self, z: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """z (B, S, T, L, D); tokens (B, S, T, n, E) already in the AV frame; mask (B, *, *, n)."""
-        q = self._queries(z)
-        k, v = self.token_kv(tokens)
-        logits = (q @ k.transpose(-1, -2)).masked_fill(~mask[..., None, None, :], _NEG)
-        null = (q * self.null_k).sum(-1, keepdim=True)                             # (..., H, L, 1)
-        attn = torch.softmax(torch.cat([null, logits], dim=-1), dim=-1)
-        return self._residual(z, attn[..., 1:] @ v + attn[..., :1] * self.null_v)
-
-    def geometry_kv(self, geometry: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(W_k G, W_v G) as (H, dh, F) for the group's geometry weight G (E, F): parameters only, so the
-        static cache holds them."""
-        return (self.wk.weight @ geometry).view(self.heads, self.head_dim, -1), \
-            (self.wv.weight @ geometry).view(self.heads, self.head_dim, -1)
-
-    def attend_factored(self, z: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, frame: torch.Tensor,
-                        gk: torch.Tensor, gv: torch.Tensor) -> torch.Tensor:
-        """z (B, S, T, L, D); keys, values from ``factored_kv``, shared by the S samples (T' = 1 or T);
-        frame M (B, S, T, F, P); gk, gv from ``geometry_kv``.
-
-        The samples (and, for T' = 1, the steps) are folded into the query rows so that the shared keys
-        and values are multiplied in place, never copied per sample."""
-        q = self._queries(z)                                                        # (B, S, T, H, L, dh)
-        b, s, t, h, l, dh = q.shape
-        tk = keys.shape[2]
-
-        def fold(x: torch.Tensor) -> torch.Tensor:                                 # -> (B, T', H, rows, c)
-            if tk == 1:
-                return x.permute(0, 3, 1, 2, 4, 5).reshape(b, 1, h, s * t * l, x.shape[-1])
-            return x.permute(0, 2, 3, 1, 4, 5).reshape(b, t, h, s * l, x.shape[-1])
-
-        def unfold(x: torch.Tensor) -> torch.Tensor:                               # -> (B, S, T, H, L, c)
-            if tk == 1:
-                return x.reshape(b, h, s, t, l, x.shape[-1]).permute(0, 2, 3, 1, 4, 5)
-            return x.reshape(b, t, h, s, l, x.shape[-1]).permute(0, 3, 1, 2, 4, 5)
-
-        m = frame.unsqueeze(-3)                                                     # (B, S, T, 1, F, P)
-        coef = torch.einsum("...hld,hdf->...hlf", q, gk) @ m                        # (B, S, T, H, L, P)
-        q_ext = torch.cat([q, coef, torch.ones_like(q[..., :1])], dim=-1)
-        attn = torch.softmax(fold(q_ext) @ keys[:, 0].transpose(-1, -2), dim=-1)   # (B, T', H, rows, 1 + n)
-        out = unfold(attn @ values[:, 0])                                           # (B, S, T, H, L, dh + P)
-        phi_mean = out[..., dh:] @ m.transpose(-1, -2)                              # (B, S, T, H, L, F)
-        return self._residual(z, out[..., :dh] + torch.einsum("...hlf,hdf->...hld", phi_mean, gv))
-
-
 @dataclass
 class GroupCache:
     """One group's encoded tokens. Efficient form: ``kv[i]`` = block i's ``factored_kv`` (pose-free keys
@@ -332,8 +234,8 @@ class DynamicCache:
     groups: dict[str, GroupCache]
     num_steps: int
     # lead features: the raw agents (B, 1, T', N, 7), their mask (B, 1, T', N), red-or-yellow and yellow
-    # (B, 1, T', L)
-    context: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+    # (B, 1, T', L), the agents' yaw rates (B, 1, T', N) (``agent_yaw_rates``)
+    context: tuple[torch.Tensor, ...] | None = None
 
     def steps(self, start: int, stop: int) -> DynamicCache:
         if not 0 <= start < stop <= self.num_steps:
@@ -364,7 +266,8 @@ class SceneEncoder(nn.Module):
         self.ego = GroupEncoder(ego_in, None, cfg)
         self.ego_to_latent = nn.Linear(cfg.embed_dim, cfg.latent_dim)
         self.latents = nn.Parameter(torch.randn(cfg.num_latents, cfg.latent_dim) * 0.1)
-        self.blocks = nn.ModuleList([CrossAttentionBlock(cfg) for _ in self.block_groups])
+        self.blocks = nn.ModuleList([CrossAttentionBlock(cfg.latent_dim, cfg.embed_dim, cfg.heads, cfg.head_dim)
+                                     for _ in self.block_groups])
 
     @property
     def output_dim(self) -> int:
@@ -463,7 +366,7 @@ class SceneEncoder(nn.Module):
             red = (steps.light_states[..., LIGHT_RED] + steps.light_states[..., LIGHT_YELLOW]) > 0.5
             yellow = steps.light_states[..., LIGHT_YELLOW] > 0.5
             context = (steps.agents.unsqueeze(1), steps.agents_mask.unsqueeze(1), red.unsqueeze(1),
-                       yellow.unsqueeze(1))
+                       yellow.unsqueeze(1), agent_yaw_rates(steps.agents, steps.agents_mask).unsqueeze(1))
         return DynamicCache(groups, steps.agents.shape[1], context)
 
     def lead_state(self, cache: StaticCache, dynamic: DynamicCache, av: RouteState, size: torch.Tensor,
@@ -471,7 +374,7 @@ class SceneEncoder(nn.Module):
         """``training.lead.lead_state`` for the AV's route state (curvature geometry) at the steps of
         ``dynamic``; size (B, 2); ``speed`` (B, S, T): the lines it stops at follow the dilemma-zone rule."""
         assert cache.route_points is not None and dynamic.context is not None
-        agents, agents_mask, red, yellow = dynamic.context
+        agents, agents_mask, red, yellow = dynamic.context[:4]
         lights = torch.cat([cache.light_xy * self.cfg.pos_scale_m, cache.light_dirs[..., 0, :]], -1)
         return lead_state(av, size[:, 0], cache.route_points, agents, agents_mask, lights, cache.lights_mask, red,
                           None if speed is None else yellow, speed)

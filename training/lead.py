@@ -63,6 +63,9 @@ NO_SIGN_CLEARED = -_FAR
 YIELD_POINTS = 16
 YIELD_TIE_S = 0.1          # the expert yields when it reaches the shared spot more than this later
 YIELD_MIN_REACH_M = 8.0
+# with ``PolicyConfig.yield_turning`` the path bends at the agent's yaw rate over the last step, as a
+# constant-curvature arc (|curvature| at most YIELD_MAX_CURVATURE: a 5 m turn radius)
+YIELD_MAX_CURVATURE = 0.2
 
 
 def _on_route(xy: torch.Tensor, dirs: torch.Tensor, mask: torch.Tensor, pose: torch.Tensor) -> RouteState:
@@ -163,17 +166,55 @@ def idm_accel(v: torch.Tensor, gap: torch.Tensor, dv: torch.Tensor,
     return IDM_ACCEL_MPS2 * (free - (s_star / gap.clamp(min=0.1)) ** 2)
 
 
+def agent_yaw_rates(agents: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Each agent's heading change from the step before over DT_S (rad/s), (..., T, N) from agents (..., T, N, 7)
+    [x, y, cos, sin, ...] and mask (..., T, N); 0 at the first step and where either step is padding."""
+    c, s = agents[..., 2], agents[..., 3]
+    # atan of the tangent (ONNX has no Atan2): a heading change below 90 deg in one step
+    turn = torch.atan((s[..., 1:, :] * c[..., :-1, :] - c[..., 1:, :] * s[..., :-1, :])
+                      / (c[..., 1:, :] * c[..., :-1, :] + s[..., 1:, :] * s[..., :-1, :]).clamp(min=1e-6)) / DT_S
+    turn = torch.where(mask[..., 1:, :] & mask[..., :-1, :], turn, torch.zeros_like(turn))
+    return torch.cat([torch.zeros_like(turn[..., :1, :]), turn], -2)
+
+
 def yield_gap(av: RouteState, av_speed: torch.Tensor, av_size: torch.Tensor,
               route: tuple[torch.Tensor, torch.Tensor, torch.Tensor], agents: torch.Tensor,
-              agents_mask: torch.Tensor) -> torch.Tensor:
-    """The bumper gap (B, S, T) to the spot where the route first meets the path of an agent that reaches it
-    sooner (``_FAR``: none), the expert's conflict rule without its memory: whoever reaches the shared spot
+              agents_mask: torch.Tensor, yaw_rate: torch.Tensor | None = None) -> torch.Tensor:
+    """The bumper gap (B, S, T) to the nearest conflict the AV yields at (``yield_gaps``, min over agents)."""
+    return yield_gaps(av, av_speed, av_size, route, agents, agents_mask, yaw_rate).min(-1).values
+
+
+def agent_paths(agents: torch.Tensor, dist: torch.Tensor, yaw_rate: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Points (..., N, K, 2) and headings (..., N, K) of each agent's path at distances ``dist`` (..., N, K) along
+    it, from agents (..., N, 7): straight along its heading, or with ``yaw_rate`` (..., N) rad/s an arc of
+    curvature yaw rate / max(speed, 1 m/s) (clamped to YIELD_MAX_CURVATURE): the chord to arc length d has
+    length d sinc(kappa d / 2) and points half the turn ahead."""
+    heading = torch.atan2(agents[..., 3], agents[..., 2])[..., None]                     # (..., N, 1)
+    if yaw_rate is None:
+        return agents[..., None, :2] + dist[..., None] * agents[..., None, 2:4], heading.expand_as(dist)
+    kappa = (yaw_rate / agents[..., 4].clamp(min=1.0)).clamp(-YIELD_MAX_CURVATURE, YIELD_MAX_CURVATURE)
+    half = 0.5 * kappa[..., None] * dist                                                  # (..., N, K)
+    small = half.abs() < 1e-4
+    sinc = torch.where(small, torch.ones_like(half), torch.sin(half) / torch.where(small, torch.ones_like(half), half))
+    chord, ch, sh = dist * sinc, torch.cos(half), torch.sin(half)
+    c, s = agents[..., 2:3], agents[..., 3:4]                # the chord's direction: the heading turned by half
+    pts = agents[..., None, :2] + chord[..., None] * torch.stack([c * ch - s * sh, s * ch + c * sh], -1)
+    return pts, heading + 2.0 * half
+
+
+def yield_gaps(av: RouteState, av_speed: torch.Tensor, av_size: torch.Tensor,
+               route: tuple[torch.Tensor, torch.Tensor, torch.Tensor], agents: torch.Tensor,
+               agents_mask: torch.Tensor, yaw_rate: torch.Tensor | None = None) -> torch.Tensor:
+    """Per agent (B, S, T, N), the bumper gap to the spot where the route first meets the path of an agent that
+    reaches it sooner (``_FAR``: none), the expert's conflict rule without its memory: whoever reaches the shared spot
     later yields, and stops ``YIELD_BUFFER_M`` short of it.
 
     av: the AV's route state (curvature geometry) (B, S, T); av_speed (B, S, T) m/s; av_size (B, 2) [length,
     width]; route points (B, 1, 1, P, .); agents (B, 1, T, N, 7) [x, y, cos, sin, speed, length, width] with
     agents_mask (B, 1, T, N). Each agent's path: YIELD_POINTS points from its centre along its heading over
-    max(speed * 6 s, 8 m) + its length (at most 60 m). A conflict: a path point within (widths / 2 + 0.4 m)
+    max(speed * 6 s, 8 m) + its length (at most 60 m); with ``yaw_rate`` (B, 1, T, N) an arc bending at it
+    (``agent_paths``). A conflict: a path point within (widths / 2 + 0.4 m)
     of the route, on the route ahead of the AV's centre within the AV's own reach (the same rule) and before
     the route's end. Agents in the AV's lane heading along it (a lead or a follower: car following, as the
     expert excludes them) have none. Times: distance / max(speed, 1 m/s) on both sides.
@@ -190,9 +231,9 @@ def yield_gap(av: RouteState, av_speed: torch.Tensor, av_size: torch.Tensor,
     reach_j = (v_j.clamp(min=0.0) * CONFLICT_HORIZON_S).clamp(min=YIELD_MIN_REACH_M) + len_j
     dist_j = reach_j.clamp(max=WINDOW_M)[..., None] * torch.linspace(0.0, 1.0, YIELD_POINTS,
                                                                      dtype=agents.dtype)  # (B, 1, T, N, K)
-    pts = agents[..., None, :2] + dist_j[..., None] * agents[..., None, 2:4]
+    pts, path_heading = agent_paths(agents, dist_j, yaw_rate)
     n, k = pts.shape[-3], pts.shape[-2]
-    flat = torch.cat([pts, heading[..., None, None].expand(*heading.shape, k, 1)], -1).flatten(-3, -2)
+    flat = torch.cat([pts, path_heading[..., None]], -1).flatten(-3, -2)
     on = _on_route(xy, dirs, mask, flat)                                                # (B, 1, T, N * K)
     along, offset = on.along.unflatten(-1, (n, k)), on.offset.unflatten(-1, (n, k))
     chord = (xy[..., 1:, :] - xy[..., :-1, :]).norm(dim=-1) * (mask[..., 1:] & mask[..., :-1])
@@ -211,7 +252,7 @@ def yield_gap(av: RouteState, av_speed: torch.Tensor, av_size: torch.Tensor,
     t_j = first_j / v_j.clamp(min=1.0)
     yields = has & (t_i > t_j + YIELD_TIE_S)
     gap = (first_i - 0.5 * length - 0.5 * wid_j - YIELD_BUFFER_M).clamp(min=0.0)
-    return torch.where(yields, gap, torch.full_like(gap, _FAR)).min(-1).values
+    return torch.where(yields, gap, torch.full_like(gap, _FAR))
 
 
 def idm_prior_accel(lead: LeadState, av_speed: torch.Tensor, av_length: torch.Tensor,

@@ -76,6 +76,10 @@ class PolicyConfig:
     # ... and yields at conflicts with crossing and merging traffic as the expert does (``training.lead.
     # yield_gap``: whoever reaches the shared spot later waits)
     yield_prior: bool = False
+    # ... with the agents' paths bent at their yaw rates (``training.lead.agent_paths``): a straight path
+    # crossed the route where a turning car never came (``bench/yield_census.py``: 15 of the 16 followers
+    # that ran into an AV yielding where the expert did not had a logged path that never met the route)
+    yield_turning: bool = False
     # ... and drives through a yellow or red light it is too close to stop for, as the expert does
     # (``training.lead.lead_state``'s dilemma-zone rule; off: it stops at every one)
     light_dilemma: bool = False
@@ -120,6 +124,8 @@ class Policy(nn.Module):
         if (cfg.sign_prior or cfg.curve_prior or cfg.yield_prior or cfg.light_dilemma) and not cfg.idm_prior:
             raise ValueError("the sign, curve and yield priors and the light rule are parts of the longitudinal prior "
                              "(idm_prior)")
+        if cfg.yield_turning and not cfg.yield_prior:
+            raise ValueError("yield_turning bends the yield prior's paths: it needs yield_prior")
 
     def l2_penalty(self, weight: float = 0.01) -> torch.Tensor:
         """L2 regularisation of the group dense layers (paper: weight 0.01), to add to the policy loss."""
@@ -167,7 +173,9 @@ class Policy(nn.Module):
             conflict = None
             if self.cfg.yield_prior:
                 assert dynamic.context is not None
-                conflict = yield_gap(st, speed, size, cache.route_points, *dynamic.context[:2])
+                agents, agents_mask, *_, yaw_rate = dynamic.context
+                conflict = yield_gap(st, speed, size, cache.route_points, agents, agents_mask,
+                                     yaw_rate if self.cfg.yield_turning else None)
             accel = idm_prior_accel(lead, speed, size[:, 0], sign_gap, v0, conflict)
             dx = (motion[..., 0] + DT_S * DT_S * accel).clamp(min=0.0)
             dx = st.valid * dx + (1.0 - st.valid) * motion[..., 0]

@@ -203,7 +203,8 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
     base = PolicyConfig(residual_actions=cfg.residual_actions, lane_prior_gain=cfg.lane_prior,
                         lane_prior_rate=cfg.lane_prior_rate,
                         idm_prior=cfg.idm_prior, sign_prior=cfg.sign_prior, curve_prior=cfg.curve_prior,
-                        yield_prior=cfg.yield_prior, light_dilemma=cfg.light_dilemma)
+                        yield_prior=cfg.yield_prior, light_dilemma=cfg.light_dilemma,
+                        yield_turning=cfg.yield_turning)
     base = dataclasses.replace(base, encoder=dataclasses.replace(base.encoder, route_frame=cfg.route_frame,
                                                                  lead_features=cfg.lead_features))
     policy = Policy(with_route(base, cfg.route))
@@ -371,27 +372,33 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
         opt_policy.zero_grad(set_to_none=True)
         if opt_disc is not None:
             opt_disc.zero_grad(set_to_none=True)
+        reduced: set[int] = set()             # parameters whose gradients are already averaged over the ranks
         if bc_part is not None:
             # BC's gradient (~1e3, tight GMM scales) would drown the closed-loop terms' (~1-10): give it the
             # closed-loop terms' EMA norm times the weight ratio, so "adversarial : BC = 2 : 1" holds in norm
             pp = [p for p in policy.parameters()]
-            g_bc = torch.autograd.grad(bc_part, pp, retain_graph=True, allow_unused=True)
+            g_bc = [g if g is not None else torch.zeros_like(p)
+                    for p, g in zip(pp, torch.autograd.grad(bc_part, pp, retain_graph=True, allow_unused=True),
+                                    strict=True)]
             total.backward()
             g_cl = [p.grad if p.grad is not None else torch.zeros_like(p) for p in pp]
-            n_bc = float(torch.sqrt(sum((g.square().sum() for g in g_bc if g is not None), torch.zeros(()))))
+            # the norms below are the global batch's: average both parts over the ranks first (each rank's
+            # own half has other norms, and the update would depend on the number of processes)
+            all_reduce_mean(g_bc + g_cl, world)
+            reduced = {id(p) for p in pp}
+            n_bc = float(torch.sqrt(sum((g.square().sum() for g in g_bc), torch.zeros(()))))
             n_cl = float(torch.sqrt(sum((g.square().sum() for g in g_cl), torch.zeros(()))))
             for key, n in (("bc", n_bc), ("closed_loop", n_cl)):
                 grad_ema[key] = n if key not in grad_ema else 0.98 * grad_ema[key] + 0.02 * n
             ratio = (weights.bc / max(weights.mgail * cfg.adversarial + weights.trajectory, 1e-12)
                      * grad_ema["closed_loop"] / max(grad_ema["bc"], 1e-12))
-            for p, g in zip(pp, g_bc, strict=True):
-                if g is not None:
-                    p.grad = (p.grad if p.grad is not None else torch.zeros_like(p)) + ratio * g
+            for p, gc, g in zip(pp, g_cl, g_bc, strict=True):
+                p.grad = gc + ratio * g
             values["grad_norm_bc_raw"] = torch.tensor(n_bc)
             values["grad_norm_closed_loop_raw"] = torch.tensor(n_cl)
         else:
             total.backward()
-        all_reduce_mean([p.grad for p in params if p.grad is not None], world)
+        all_reduce_mean([p.grad for p in params if p.grad is not None and id(p) not in reduced], world)
         grad_norms = {"grad_norm_policy": torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)}
         if not warm:
             opt_policy.step()

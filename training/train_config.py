@@ -64,6 +64,7 @@ class TrainConfig:
     curve_prior: bool = False            # ... and slows for curves ahead (PolicyConfig.curve_prior)
     yield_prior: bool = False            # ... and yields at conflicts with crossing traffic (PolicyConfig.yield_prior)
     light_dilemma: bool = False          # ... and drives through lights it cannot stop for (PolicyConfig.light_dilemma)
+    yield_turning: bool = False          # ... the yield prior's paths bend at the agents' yaw rates (needs yield_prior)
     agent_corridor: float = 0.0          # route variants: FeatureConfig.agent_corridor_m (0: the nearest agents only)
     disc_dynamics: bool = False          # the discriminator sees [ax, yaw acceleration, jerk] too (EncoderConfig)
     compile: bool = False                # torch.compile the rollout step (~1.35x on CPU after ~90 s compiling)
@@ -116,6 +117,8 @@ class TrainConfig:
             raise PlannerError("lane_prior_rate must be >= 0 and needs lane_prior (its floor)")
         if (self.sign_prior or self.curve_prior or self.yield_prior or self.light_dilemma) and not self.idm_prior:
             raise PlannerError("sign_prior, curve_prior, yield_prior and light_dilemma need idm_prior")
+        if self.yield_turning and not self.yield_prior:
+            raise PlannerError("yield_turning bends the yield prior's paths: it needs yield_prior")
 
     @property
     def route(self) -> bool:

@@ -15,7 +15,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from core.data.schema import DECODE_COLUMNS, Block, from_table
+from core.data.decode import DECODE_COLUMNS, Block, from_table
 from core.data.store import (
     SPLITS,
     DatasetError,
@@ -28,7 +28,7 @@ from core.data.store import (
 from core.scene import Segment
 
 MAX_OPEN_SHARDS = 32     # Parquet files kept open at once (each holds a descriptor or a memory map)
-MAX_ROW_GROUPS = 16      # decoded row groups kept (a neighbour of the segment just read is then free)
+MAX_ROW_GROUPS = 16      # decoded row groups kept by default (a neighbour of the segment just read is then free)
 
 
 class DatasetReader:
@@ -39,8 +39,9 @@ class DatasetReader:
     Picklable, and safe across ``fork``: a process reopens its own files.
     """
 
-    def __init__(self, root: str | os.PathLike):
+    def __init__(self, root: str | os.PathLike, cache_row_groups: int = MAX_ROW_GROUPS):
         self.root = os.fspath(root)
+        self.cache_row_groups = cache_row_groups        # decoded row groups kept (LRU); a sampler may raise it
         self.fs, self._path = filesystem(root)
         self.manifest, self.shards = load_manifest(root)
         check_files(self.fs, self._path, self.shards)
@@ -49,6 +50,7 @@ class DatasetReader:
         self._split_of: np.ndarray | None = None
         self._ids: np.ndarray | None = None
         self._index_of: dict[str, int] | None = None
+        self._row_groups: np.ndarray | None = None
         self._reset()
 
     def _reset(self) -> None:
@@ -104,9 +106,8 @@ class DatasetReader:
         rows = [pf.metadata.row_group(g).num_rows for g in range(pf.metadata.num_row_groups)]
         self._group_starts[k] = np.concatenate([[0], np.cumsum(rows)]).astype(np.int64)
         self._files[k] = pf
-        while len(self._files) > MAX_OPEN_SHARDS:
-            old, _ = self._files.popitem(last=False)
-            self._group_starts.pop(old, None)
+        while len(self._files) > MAX_OPEN_SHARDS:       # the group starts (a few ints) stay
+            self._files.popitem(last=False)
         return pf
 
     def _group(self, k: int, g: int) -> Block:
@@ -120,7 +121,7 @@ class DatasetReader:
         except (OSError, pa.ArrowException) as e:
             raise DatasetError(f"cannot read row group {g}: {e}", shard=info.name, file=info.file) from e
         self._groups[key] = block
-        while len(self._groups) > MAX_ROW_GROUPS:
+        while len(self._groups) > max(self.cache_row_groups, 1):
             self._groups.popitem(last=False)
         return block
 
@@ -134,12 +135,29 @@ class DatasetReader:
 
     # -- segments
 
+    def _starts_of(self, k: int) -> np.ndarray:
+        if self._pid != os.getpid() or k not in self._group_starts:
+            self._file(k)
+        return self._group_starts[k]
+
     def __getitem__(self, i: int) -> Segment:
         k, j = self.locate(i)
-        self._file(k)
-        starts = self._group_starts[k]
+        starts = self._starts_of(k)
         g = int(np.searchsorted(starts, j, side="right")) - 1
         return self._group(k, g).segment(j - int(starts[g]))
+
+    def row_groups(self) -> np.ndarray:
+        """(N,) int64 dataset-wide number of the Parquet row group holding each segment, in global order (reads
+        every shard's footer once). Segments of one row group decode together: a sampler that visits them close
+        in time (``training.data.GroupedSampler``) decodes each group once."""
+        if self._row_groups is None:
+            parts, first = [], 0
+            for k in range(len(self.shards)):
+                starts = self._starts_of(k)
+                parts.append(first + np.repeat(np.arange(len(starts) - 1), np.diff(starts)))
+                first += len(starts) - 1
+            self._row_groups = np.concatenate(parts).astype(np.int64) if parts else np.zeros(0, np.int64)
+        return self._row_groups
 
     def shard_segments(self, k: int) -> list[Segment]:
         """Every segment of shard ``k``, in order (one read, one decode)."""

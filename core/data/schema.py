@@ -1,4 +1,4 @@
-"""One segment = one Arrow/Parquet row: the schema, and ``Segment`` <-> Arrow record batches.
+"""One segment = one Arrow/Parquet row: the schema, and ``Segment`` -> Arrow record batches (back: ``decode``).
 
 ``T`` = ``SEGMENT_STEPS`` = 151 steps at 15 Hz, ``A`` = the segment's agents, ``L`` its lights, ``R`` its routes
 (the logged route first, then the alternatives). No padding: every per-agent column is a list of exactly ``A``
@@ -43,7 +43,7 @@ from collections.abc import Sequence
 import numpy as np
 import pyarrow as pa
 
-from core.scene import SEGMENT_STEPS, AgentTrajectories, RouteRef, Segment
+from core.scene import SEGMENT_STEPS, Segment
 
 T = SEGMENT_STEPS
 STATE_FIELDS = ("x", "y", "heading", "speed", "length", "width")
@@ -66,8 +66,6 @@ SCHEMA = pa.schema([
     ("route_polylines", pa.list_(pa.list_(pa.list_(pa.float32(), 2)))),
     ("meta", pa.string()),
 ])
-# what ``Block`` decodes (the counts and the split are for readers outside; a Segment does not carry them)
-DECODE_COLUMNS = tuple(f.name for f in SCHEMA if f.name not in ("split", "num_agents", "num_lights", "num_routes"))
 
 
 def _offsets(lengths: Sequence[int]) -> np.ndarray:
@@ -119,75 +117,6 @@ def to_record_batch(segments: Sequence[Segment], splits: Sequence[str]) -> pa.Re
         "meta": pa.array([json.dumps(s.meta, sort_keys=True, allow_nan=False) for s in segments], pa.string()),
     }
     return pa.RecordBatch.from_arrays([columns[f.name] for f in SCHEMA], schema=SCHEMA)
-
-
-class _Column:
-    """A list column of a table as (offsets, flat numpy values): rows ``offsets[i]:offsets[i+1]`` of ``values``."""
-
-    def __init__(self, chunked: pa.ChunkedArray, dtype: type, width: int = 1, depth: int = 1):
-        arr = chunked.combine_chunks() if chunked.num_chunks != 1 else chunked.chunk(0)
-        offsets = np.asarray(arr.offsets, np.int64)
-        self.offsets = offsets - offsets[0]
-        inner = arr.flatten()
-        self.inner_offsets = None
-        if depth == 2:                                  # list<list<..>>: offsets of the inner lists too
-            inner_off = np.asarray(inner.offsets, np.int64)
-            self.inner_offsets = inner_off - inner_off[0]
-            inner = inner.flatten()
-        if width > 1:
-            inner = inner.flatten()
-        self.values = inner.to_numpy(zero_copy_only=False).astype(dtype, copy=False)
-        self.width = width
-
-    def rows(self, i: int) -> np.ndarray:
-        lo, hi = self.offsets[i], self.offsets[i + 1]
-        out = self.values[lo * self.width:hi * self.width]
-        return np.array(out.reshape(-1, self.width) if self.width > 1 else out)
-
-
-class Block:
-    """A table of the format's rows decoded once into flat numpy columns; ``segment(i)`` is then only slicing
-    (a reader caches blocks per row group, so the neighbours of a segment just read cost microseconds)."""
-
-    def __init__(self, table: pa.Table):
-        self.num_rows = table.num_rows
-        self._states = {name: _Column(table.column(name), np.float32, T) for name in STATE_FIELDS}
-        self._valid = _Column(table.column("valid"), np.bool_, T)
-        self._light_states = _Column(table.column("light_states"), np.int8, T)
-        self._flat = {name: _Column(table.column(name), dt) for name, dt in
-                      (("agent_ids", np.int64), ("agent_type", np.int8), ("fully_observed", np.bool_),
-                       ("light_ids", np.int64))}
-        self._lanes = _Column(table.column("route_lane_ids"), np.int64, depth=2)
-        self._polys = _Column(table.column("route_polylines"), np.float32, 2, depth=2)
-        self._scalars = {name: table.column(name).to_pylist() for name in
-                         ("segment_id", "map_id", "run_id", "seed", "start_step", "ego_index", "meta")}
-
-    def segment(self, i: int) -> Segment:
-        lanes, polys, sc = self._lanes, self._polys, self._scalars
-        assert lanes.inner_offsets is not None and polys.inner_offsets is not None
-        routes = []
-        for r in range(int(lanes.offsets[i]), int(lanes.offsets[i + 1])):
-            lk0, lk1 = lanes.inner_offsets[r], lanes.inner_offsets[r + 1]
-            p0, p1 = polys.inner_offsets[r], polys.inner_offsets[r + 1]
-            routes.append(RouteRef(lane_ids=np.array(lanes.values[lk0:lk1]),
-                                   polyline=np.array(polys.values[2 * p0:2 * p1].reshape(-1, 2))))
-        agents = AgentTrajectories(**{name: c.rows(i) for name, c in self._states.items()}, valid=self._valid.rows(i))
-        return Segment(
-            segment_id=sc["segment_id"][i], map_id=sc["map_id"][i], run_id=sc["run_id"][i], seed=int(sc["seed"][i]),
-            start_step=int(sc["start_step"][i]), agents=agents, agent_ids=self._flat["agent_ids"].rows(i),
-            agent_type=self._flat["agent_type"].rows(i), fully_observed=self._flat["fully_observed"].rows(i),
-            ego_index=int(sc["ego_index"][i]), light_ids=self._flat["light_ids"].rows(i),
-            light_states=self._light_states.rows(i).reshape(-1, T), logged_route=routes[0],
-            alternative_routes=tuple(routes[1:]), meta=json.loads(sc["meta"][i]),
-        )
-
-
-def from_table(table: pa.Table) -> list[Segment]:
-    """Rows of a ``SCHEMA`` table (any subset of rows, in order) -> ``Segment`` objects."""
-    if table.num_rows == 0:
-        return []
-    block = Block(table)
-    return [block.segment(i) for i in range(table.num_rows)]
 
 
 def check_table(table: pa.Table) -> str | None:

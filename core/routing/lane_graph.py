@@ -284,8 +284,10 @@ class LaneGraph:
         return np.arange(self.lane_first[lane_id], self.lane_first[lane_id] + self.lane_count[lane_id])
 
     def match_pose(self, x: float, y: float, heading: float, max_distance_m: float = 5.0,
-                   max_heading_diff_rad: float = float(np.deg2rad(45.0))) -> int:
-        """Nearest waypoint whose heading agrees with the pose; OffMapError when none is near enough."""
+                   max_heading_diff_rad: float = float(np.deg2rad(45.0)), prefer_lanes=None) -> int:
+        """Nearest waypoint whose heading agrees with the pose; OffMapError when none is near enough.
+        ``prefer_lanes``: where such waypoints of these lanes exist (e.g. a route's, where lanes overlap at a
+        junction), the nearest of them."""
         _check_finite(x, y, heading)
         cand = self._tree.query_ball_point([x, y], max_distance_m)
         if not cand:
@@ -306,6 +308,10 @@ class LaneGraph:
                 f"no lane near ({x:.1f}, {y:.1f}) runs in heading {heading:.2f} rad "
                 f"(+-{max_heading_diff_rad:.2f}) within {max_distance_m} m; is the pose against traffic?"
             )
+        if prefer_lanes is not None:
+            pref = ok & np.isin(self.lane[c], np.fromiter(prefer_lanes, dtype=np.int64))
+            if np.any(pref):
+                ok = pref
         return int(c[ok][np.argmin(dist[ok])])
 
     def match_goal(self, x: float, y: float, max_distance_m: float = 5.0) -> list[int]:

@@ -159,6 +159,35 @@ class Router:
             routes = [dataclasses.replace(r, meta={**r.meta, "goal": match.to_dict()}) for r in routes]
         return routes
 
+    def route_along(self, start: tuple[float, float, float], lane_ids: Sequence[int],
+                    max_match_m: float = 5.0) -> Route:
+        """The lowest-cost route from a pose to the end of the last of ``lane_ids`` (a lane sequence in driving
+        order, e.g. a client's own mission plan) that never leaves that sequence's road-route (every lane of
+        every road section it passes; ``LaneGraph.road_route``): lane changes within those sections are
+        allowed, other roads are not. The start must be matched to a lane of the road-route."""
+        g = self.graph
+        lanes = [int(x) for x in lane_ids]
+        if not lanes:
+            raise PlannerError("a route needs at least one lane")
+        unknown = [lid for lid in lanes if lid not in g.sections]
+        if unknown:
+            raise PlannerError(f"lane(s) {unknown[:5]} are not lanes of {g.road_map.map_id}")
+        _, road = g.road_route(lanes)
+        s = g.match_pose(float(start[0]), float(start[1]), float(start[2]), max_distance_m=max_match_m,
+                         prefer_lanes=road)
+        if int(g.lane[s]) not in road:
+            raise NoRouteError(f"the start is on lane {int(g.lane[s])}, which is not on the given route's road "
+                               f"sections (lanes {sorted(road)[:8]}{'...' if len(road) > 8 else ''})")
+        on_road = np.isin(g.lane, np.fromiter(road, dtype=np.int64))
+        weights = np.where(on_road[self._edge_dst] & on_road[self._edge_src], self._edge_w, np.inf)
+        goal = int(g.lane_nodes(lanes[-1])[-1])
+        best = self._best_to_targets(s, [(goal, False)], weights)
+        if best is None:
+            raise NoRouteError(f"no path on {g.road_map.map_id} from lane {int(g.lane[s])} to the end of lane "
+                               f"{lanes[-1]} within the given route's road sections (are the lanes in driving "
+                               "order and connected?)")
+        return dataclasses.replace(self._make_route(*best), meta={"along": lanes})
+
     def match_goal(self, goal: tuple[float, float] | None = None, goal_lane: int | None = None,
                    goal_heading: float | None = None, max_match_m: float = 5.0) -> GoalMatch:
         """The goal's lane and place on it (``core.routing.goals``)."""

@@ -133,13 +133,24 @@ class GoalLane(_Strict):
     lane_id: JsonInt = Field(ge=0, le=2**53, description="a lane id of the map (GET /maps/{map_id})")
 
 
+class GoalRoute(_Strict):
+    """A route to follow, as lanes in driving order (your own mission planner's, or ``lane_ids`` of an
+    earlier answer's route): the service plans along their road sections (every lane of every road section
+    they pass; lane changes within those are allowed, other roads are not) to the end of the last lane. The
+    AV must be on one of those sections; the route is never re-chosen, so it is what the plan is judged by."""
+
+    route_lane_ids: list[Annotated[int, Field(ge=0, le=2**53), Strict(False), BeforeValidator(_json_integer)]] = Field(
+        min_length=1, max_length=512, description="lane ids of the map (GET /maps/{map_id}), driving order")
+
+
 def _exactly_one(schema: dict[str, Any]) -> None:
-    # GoalPoint and GoalLane forbid each other's fields, so exactly one of them matches: say so (oneOf)
+    # the goal forms forbid each other's fields, so exactly one of them matches: say so (oneOf)
     schema["oneOf"] = schema.pop("anyOf")
 
 
-Goal = Annotated[GoalPoint | GoalLane, Field(description="exactly one of: a point (x, y[, heading]) or a lane_id",
-                                             json_schema_extra=_exactly_one)]
+Goal = Annotated[GoalPoint | GoalLane | GoalRoute,
+                 Field(description="exactly one of: a point (x, y[, heading]), a lane_id, or route_lane_ids",
+                       json_schema_extra=_exactly_one)]
 
 
 class PlanOptions(_Strict):
@@ -157,6 +168,11 @@ class PlanOptions(_Strict):
         DEFAULT_PLANNER, description="learned: the policy's samples; rule: the PDM-Closed-style rule planner's "
                                      "proposals (core.planning.rule); hybrid: both, verified and ranked together. "
                                      "Default: the one that drove best through the service (reports/served_drive.md)")
+    agent_forecast: Literal["constant_velocity", "turn_rate"] = Field(
+        "constant_velocity", description="how agents without a given future (and past its end) are extrapolated "
+                                         "for the policy and the verification: heading and speed held, or the "
+                                         "yaw rate of their last step held as it decays (tau 3 s; "
+                                         "core.planning.forecast)")
     deadline_ms: Annotated[int, Field(ge=1, le=60_000), Strict(False), BeforeValidator(_json_integer)] | None = Field(
         None, description="ms from the moment the service admits the request: a plan not answered by then is dropped "
                     "(still queued: never computed) and answered 504 deadline_exceeded instead of late; "

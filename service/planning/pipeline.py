@@ -33,7 +33,7 @@ from core.planning.verify import NO_FAILURE, Verification, concat, has_length, v
 from core.routing import LaneGraph, Route, Router
 from core.scene import DT_S
 from export.runtime import RolloutRequest
-from service.api.schemas import Goal, GoalLane, PlanRequest
+from service.api.schemas import Goal, GoalLane, GoalRoute, PlanRequest
 from service.planning.scene import SceneArrays, agent_boxes, agent_futures, light_one_hot, model_futures, scene_arrays
 
 DIGITS = 3                       # mm, mrad in responses
@@ -85,7 +85,10 @@ class Timer:
 
 
 def routes_for(router: Router, pose: tuple[float, float, float], goal: Goal, alternatives: int) -> list[Route]:
-    """The best route and up to ``alternatives - 1`` alternatives from the pose to the goal."""
+    """The best route and up to ``alternatives - 1`` alternatives from the pose to the goal; a given route
+    (``GoalRoute``) is the one route, never an alternative to others."""
+    if isinstance(goal, GoalRoute):
+        return [router.route_along(pose, goal.route_lane_ids)]
     if isinstance(goal, GoalLane):
         return router.routes(pose, goal_lane=int(goal.lane_id), alternatives=alternatives)
     return router.routes(pose, goal=(float(goal.x), float(goal.y)), alternatives=alternatives,

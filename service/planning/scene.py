@@ -2,7 +2,8 @@
 
 Histories of different lengths are aligned at the current (last) state and front-padded as invalid.
 Agents' futures: the given states where valid; past the end of a given future, and for agents without one,
-constant-velocity extrapolation (heading and speed held) from the last valid state.
+an extrapolation from the last valid state: constant velocity (heading and speed held; the default) or, with
+``options.agent_forecast = "turn_rate"``, the last step's yaw rate decaying (``core.planning.forecast``).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.features import PackedFeatures, to_frame
+from core.planning.forecast import turn_rate_forecast, yaw_rate
 from core.scene import DT_S, LIGHT_CODES, LIGHT_UNKNOWN
 from service.api.schemas import Agent, PlanRequest, Track
 
@@ -59,8 +61,9 @@ def scene_arrays(req: PlanRequest) -> SceneArrays:
     return SceneArrays(ego_hist, others, valid, ids, light_ids, light_states)
 
 
-def _future_of(agent: Agent, horizon: int) -> tuple[np.ndarray, np.ndarray]:
-    """(T, 4) [x, y, heading, speed] map frame and valid (T,) over the next T steps."""
+def _future_of(agent: Agent, horizon: int, forecast: str = "constant_velocity") -> tuple[np.ndarray, np.ndarray]:
+    """(T, 4) [x, y, heading, speed] map frame and valid (T,) over the next T steps; past what is given,
+    ``forecast`` (``constant_velocity``, or ``turn_rate``: ``core.planning.forecast``)."""
     cur, _ = _track_array(agent.history)
     hist_valid = np.ones(len(cur), bool) if agent.history.valid is None else np.asarray(agent.history.valid)
     out = np.zeros((horizon, 4))
@@ -75,7 +78,11 @@ def _future_of(agent: Agent, horizon: int) -> tuple[np.ndarray, np.ndarray]:
         if len(seen):
             last, last_step = fut[seen[-1]], int(seen[-1]) + 1
     rest = np.arange(given, horizon)
-    if len(rest):
+    if len(rest) and forecast == "turn_rate":
+        w0 = _last_yaw_rate(cur, hist_valid, fut if given else None, fval[:given] if given else None)
+        ahead = turn_rate_forecast(*last[:4].tolist(), w0, int(rest[-1] + 1 - last_step), DT_S)
+        out[rest], ok[rest] = ahead[rest - last_step], True
+    elif len(rest):
         dt = (rest + 1 - last_step) * DT_S
         out[rest, 0] = last[0] + last[3] * np.cos(last[2]) * dt
         out[rest, 1] = last[1] + last[3] * np.sin(last[2]) * dt
@@ -84,12 +91,25 @@ def _future_of(agent: Agent, horizon: int) -> tuple[np.ndarray, np.ndarray]:
     return out, ok
 
 
+def _last_yaw_rate(hist: np.ndarray, hist_valid: np.ndarray, fut: np.ndarray | None,
+                   fut_valid: np.ndarray | None) -> float:
+    """The yaw rate of the last step between two consecutive valid states (history, then the given future);
+    0 when the last valid state has no valid one just before it."""
+    states = hist if fut is None else np.concatenate([hist, fut[:len(fut_valid)]])
+    valid = hist_valid if fut is None else np.concatenate([hist_valid, fut_valid])
+    j = np.flatnonzero(valid)
+    if len(j) < 2 or j[-1] - j[-2] != 1:
+        return 0.0
+    return yaw_rate(float(states[j[-2], 2]), float(states[j[-1], 2]), DT_S)
+
+
 def agent_futures(req: PlanRequest, horizon: int) -> tuple[np.ndarray, np.ndarray]:
-    """Every agent's future over the horizon: states (A, T, 4) [x, y, heading, speed] and valid (A, T)."""
+    """Every agent's future over the horizon: states (A, T, 4) [x, y, heading, speed] and valid (A, T);
+    past a given future, and for agents without one, ``options.agent_forecast``'s extrapolation."""
     states = np.zeros((len(req.agents), horizon, 4))
     valid = np.zeros((len(req.agents), horizon), bool)
     for i, agent in enumerate(req.agents):
-        states[i], valid[i] = _future_of(agent, horizon)
+        states[i], valid[i] = _future_of(agent, horizon, req.options.agent_forecast)
     return states, valid
 
 
