@@ -233,7 +233,7 @@ def report_from_rows(policy_name: str, test_set: str, route: str, rows: list, pe
     }
 
 
-PER_SEGMENT_METRICS = ("success", "route_failure", "collision", "offroad")
+PER_SEGMENT_METRICS = ("success", "route_failure", "collision", "offroad", "at_fault_collision", "stall")
 
 
 def per_segment_columns(rows: list, cases: list[TestCase]) -> dict[str, list[int]]:

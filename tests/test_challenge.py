@@ -182,6 +182,9 @@ def test_eval_reports_keep_per_segment_results_in_the_cases_order(tiny_reader):
     assert two["per_segment"] == seg and one["cases_sha256"] == two["cases_sha256"]
     assert 0 < sum(seg["success"]) < len(seg["success"])          # some fail: the order is tested
     assert one["metrics"]["success"]["mean"] == pytest.approx(100 * np.mean(seg["success"]), abs=1e-3)
+    # stall and AV-at-fault collisions are kept too (a served drive's census reads them per segment)
+    for name in ("stall", "at_fault_collision", "collision"):
+        assert one["metrics"][name]["mean"] == pytest.approx(100 * np.mean(seg[name]), abs=1e-3), name
 
 
 def test_labelling_a_rollout_set_and_a_deterministic_classifier(tiny_reader, torch_single_thread):
