@@ -60,11 +60,25 @@ def _request_record(answer: dict, av_speed: float, expert_speed: float, t_s: flo
         "t_s": round(t_s, 3), "av_speed": round(av_speed, 2), "expert_speed": round(expert_speed, 2),
         "num_valid": int(answer["num_valid"]), "fallback": bool(answer["fallback"]),
         "selected_speed_1s": round(sel["trajectory"]["speed_mps"][AHEAD_STEPS], 2),
+        "selected_speeds": [round(v, 2) for v in sel["trajectory"]["speed_mps"][1:2 * AHEAD_STEPS + 1]],
         "median_sample_speed_1s": round(float(np.median(ahead)), 2) if ahead else None,
         "max_sample_speed_1s": round(max(ahead), 2) if ahead else None,
         "max_valid_speed_1s": round(max(s for s, v in zip(ahead, valid, strict=True) if v), 2) if any(valid) else None,
         "invalid_by_check": dict(reasons),
     }
+
+
+def _add_logged_futures(body: dict, seg, step: int) -> None:
+    """Every agent of the request gets its logged future over the request's horizon (what
+    ``plan_request_from_segment(include_futures=True)`` sends): the others replay their log, so this is
+    exactly what they will do."""
+    from service.snapshot import _track
+
+    rows = {int(a): r for r, a in enumerate(seg.agent_ids)}
+    hi = min(seg.agents.num_steps, step + 1 + round(body["options"]["horizon_s"] * 15))
+    for agent in body["agents"]:
+        if hi > step + 1:
+            agent["future"] = _track(seg.agents, rows[agent["id"]], step + 1, hi, 3)
 
 
 def _classify(records: list[dict]) -> str:
@@ -95,6 +109,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--model", type=Path, default=ROOT / "models" / "default")
     p.add_argument("--only", type=int, nargs="*", help="positions in the draw to drive (default: all)")
     p.add_argument("--agent-forecast", choices=("constant_velocity", "turn_rate"))
+    p.add_argument("--replan-hz", type=float, default=5.0, help="requests per simulated second (default 5)")
+    p.add_argument("--oracle-futures", action="store_true",
+                   help="send the other agents' logged futures (a perfect forecast) instead of letting the "
+                        "service extrapolate them: is the forecast what slows the samples?")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
 
@@ -126,12 +144,15 @@ def main(argv: list[str] | None = None) -> int:
         e = seg.ego_index
         records: list[dict] = []
         state = {"t": CURRENT_STEP}
-        replan = replan_steps(5.0)
+        replan = replan_steps(args.replan_hz)
 
-        def plan_fn(body: dict, seg=seg, e=e, records=records, state=state, local=local) -> tuple[int, dict]:
+        def plan_fn(body: dict, seg=seg, e=e, records=records, state=state, local=local,
+                    replan=replan) -> tuple[int, dict]:
             body["options"]["return_candidates"] = "all"
-            status, answer = local(body)
             t = state["t"]
+            if args.oracle_futures:
+                _add_logged_futures(body, seg, t)
+            status, answer = local(body)
             if status == 200:
                 av_speed = float(body["ego"]["history"]["speed_mps"][-1])
                 records.append(_request_record(answer, av_speed, float(seg.agents.speed[e, t]),
@@ -140,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
             return status, answer
 
         # ServedPolicy's seeds: segment at position i sends seeds 1000 i + k (drive-report's draw order)
-        served, _ = drive_served(seg, route, plan_fn, "learned", seed=args.seed + 1000 * pos,
+        served, _ = drive_served(seg, route, plan_fn, "learned", replan=replan, seed=args.seed + 1000 * pos,
                                  agent_forecast=args.agent_forecast)
         m_served = score_segment(served, seg, route)
         m_raw = score_segment(raw([seg], [route])[0], seg, route)
@@ -156,7 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     bad = [r for r in rows if r["cause"]]
     out = {"command": shlex.join(["python", "bench/served_stall.py", *sys.argv[1:]]),
            "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"), "machine": _machine.machine_info(),
-           "dataset_id": reader.dataset_id, "model": manifest.get("version"), "n_segments": len(rows),
+           "dataset_id": reader.dataset_id, "model": manifest.get("version"),
+           "oracle_futures": args.oracle_futures, "replan_hz": args.replan_hz, "n_segments": len(rows),
            "served_stall": sum(bool(r["served"]["stall"]) for r in rows),
            "raw_stall": sum(bool(r["raw"]["stall"]) for r in rows),
            "served_failures": sum(not r["served"]["success"] for r in rows),

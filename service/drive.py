@@ -31,6 +31,8 @@ from core.scene import CURRENT_STEP, DT_S, RouteRef, Segment
 from service.snapshot import plan_request_from_segment
 
 REPLAN_STEPS_PER_S = 15
+# 4 s of the AV's own history: a stop sign's standing second and the launch past its line (up to 3 m)
+EGO_HISTORY_STEPS = 60
 PlanFn = Callable[[dict], tuple[int, dict]]
 SERVED_STATS = ("fallback_rate", "plans_per_s", "refused_rate", "rule_selected_rate", "learned_selected_rate")
 
@@ -98,13 +100,15 @@ class DriveLog:
 
 def drive_served(segment: Segment, route: RouteRef, plan_fn: PlanFn, planner: str | None = None,
                  replan: int = 3, num_samples: int = 32, horizon_s: float = 6.0, seed: int = 0,
-                 history_steps: int = 11, goal: str = "route", agent_forecast: str | None = None
-                 ) -> tuple[Segment, DriveLog]:
+                 history_steps: int = 11, goal: str = "route", agent_forecast: str | None = None,
+                 ego_history_steps: int = EGO_HISTORY_STEPS) -> tuple[Segment, DriveLog]:
     """The segment with the AV's future replaced by a drive through ``plan_fn``; ``planner`` None: the
     service's default; request k's sampling seed is ``seed + k``. ``goal``: what the client sends of the
     goal route (``service.snapshot.plan_request_from_segment``): ``route``, its lanes (the route it is judged
     by), or ``point`` / ``lane``, its end (the service then chooses its own route to it). ``agent_forecast``:
-    the requests' ``options.agent_forecast`` (None: the service's default)."""
+    the requests' ``options.agent_forecast`` (None: the service's default). The AV's own history goes back
+    ``ego_history_steps`` (the others' ``history_steps``): what the service needs to know it has stopped at a
+    sign and may go (``core.planning.sign_memory``)."""
     conditioned = dataclasses.replace(segment, logged_route=route)     # the goal route, as the request sends it
     tr = segment.agents
     e, n_steps = segment.ego_index, tr.num_steps
@@ -114,7 +118,8 @@ def drive_served(segment: Segment, route: RouteRef, plan_fn: PlanFn, planner: st
     t = CURRENT_STEP
     while t < n_steps - 1:
         now = dataclasses.replace(conditioned, agents=dataclasses.replace(tr, x=x, y=y, heading=h, speed=v))
-        body = plan_request_from_segment(now, step=t, history_steps=history_steps, num_samples=num_samples,
+        body = plan_request_from_segment(now, step=t, history_steps=history_steps,
+                                         ego_history_steps=ego_history_steps, num_samples=num_samples,
                                          horizon_s=horizon_s, seed=seed + log.plans, return_candidates="selected",
                                          goal=goal)
         if planner is not None:

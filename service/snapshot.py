@@ -37,10 +37,11 @@ def plan_request_from_segment(segment: Segment, road_map: RoadMap | None = None,
                               history_steps: int = 11, num_samples: int = 32, horizon_s: float = 6.0,
                               seed: int = 0, goal: str = "point", include_futures: bool = False,
                               max_agents: int | None = None, return_candidates: str | int = "all",
-                              digits: int = 3) -> dict:
+                              digits: int = 3, ego_history_steps: int | None = None) -> dict:
     """A valid ``POST /plan`` body for ``segment`` at ``step`` (default: the segment's current step).
 
-    * ego: the AV's size and its last ``history_steps`` states (oldest first, current last, 1/15 s apart);
+    * ego: the AV's size and its last ``ego_history_steps`` states (default ``history_steps``; oldest first,
+      current last, 1/15 s apart);
     * agents: every other road user valid at ``step`` (nearest first, at most ``max_agents``), with id,
       type, size and history (``valid`` flags where the log has gaps); with ``include_futures`` also their
       logged future over the horizon (the "known future" a client may send; by default the service
@@ -64,8 +65,9 @@ def plan_request_from_segment(segment: Segment, road_map: RoadMap | None = None,
     e = segment.ego_index
     if not t.valid[e, step]:
         raise ValueError(f"the AV is not valid at step {step}")
+    ego_lo = lo if ego_history_steps is None else max(0, step - ego_history_steps + 1)
     ego = {"length_m": round(float(t.length[e, step]), digits), "width_m": round(float(t.width[e, step]), digits),
-           "history": _track(t, e, lo, hi, digits)}
+           "history": _track(t, e, ego_lo, hi, digits)}
 
     horizon = round(horizon_s * 15)
     rows = [r for r in range(t.num_agents) if r != e and t.valid[r, step]]

@@ -25,7 +25,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "plan_request.json"
 TEST_LIMITS = {"PLANNER_MAX_AGENTS": "20", "PLANNER_MAX_BODY_BYTES": "200000", "PLANNER_MAX_SAMPLES": "64",
-               "PLANNER_MAX_HORIZON_S": "9", "PLANNER_MAX_HISTORY_STEPS": "30"}
+               "PLANNER_MAX_HORIZON_S": "9", "PLANNER_MAX_HISTORY_STEPS": "90"}
 
 pytestmark = pytest.mark.maps
 

@@ -15,13 +15,13 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from core.errors import PlannerError
-from core.features import from_frame, pack
+from core.features import PackedFeatures, from_frame, pack
 from core.maps.lane_index import LaneIndex
 from core.maps.types import RoadMap
 from core.metrics.lane_query import FastLaneQuery
@@ -29,6 +29,7 @@ from core.planning import fallback as fallback_mod
 from core.planning import rank as rank_mod
 from core.planning.drive import plan_step, route_context
 from core.planning.rule import RulePlan
+from core.planning.sign_memory import cleared_lines
 from core.planning.verify import NO_FAILURE, Verification, concat, has_length, verify
 from core.routing import LaneGraph, Route, Router
 from core.scene import DT_S
@@ -174,6 +175,26 @@ def rule_plan(scene: SceneArrays, route: Route, bundle: MapBundle, fut_states: n
                      lights, bundle.lanes, horizon)
 
 
+def without_cleared_signs(packed: PackedFeatures, ego_hist: np.ndarray, route_polyline: np.ndarray) -> PackedFeatures:
+    """``packed`` with the sign lines the AV's history shows it has stopped at and cleared left out
+    (``core.planning.sign_memory``: the memory a stateless request cannot carry)."""
+    if not packed.signs_mask.any():
+        return packed
+    idx = np.flatnonzero(packed.signs_mask)
+    xy = from_frame(packed.signs[idx, :2].astype(np.float64), packed.frame)
+    c, s = np.cos(packed.frame[2]), np.sin(packed.frame[2])
+    d = packed.signs[idx, 2:4].astype(np.float64)
+    dirs = np.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]], -1)
+    done = cleared_lines(ego_hist, xy, dirs, np.asarray(route_polyline, np.float64))
+    if not done.any():
+        return packed
+    mask = packed.signs_mask.copy()
+    mask[idx[done]] = False
+    signs = packed.signs.copy()
+    signs[idx[done]] = 0.0              # padding rows carry nothing, as packed
+    return replace(packed, signs=signs, signs_mask=mask)
+
+
 def _check_current_states(req: PlanRequest) -> None:
     """The current (last) state of every history must be valid: it is where the AV and each agent are."""
     tracks = [("ego.history", req.ego.history)] + [(f"agents.{i}.history", a.history) for i, a in enumerate(req.agents)]
@@ -219,6 +240,7 @@ def plan(req: PlanRequest, bundle: MapBundle, runtime: Any,
         with timer.stage("pack"):
             packed = pack(bundle.road_map, scene.ego_hist, scene.others_hist, scene.others_valid, scene.others_ids,
                           scene.light_ids, scene.light_states, route.polyline, runtime.feature_config)
+            packed = without_cleared_signs(packed, scene.ego_hist, route.polyline)
             m_fut, m_mask = model_futures(packed, scene, fut_states, fut_valid)
             lights = light_one_hot(packed, scene, horizon)
         with timer.stage("rollout"):

@@ -80,7 +80,8 @@ def _future_of(agent: Agent, horizon: int, forecast: str = "constant_velocity") 
     rest = np.arange(given, horizon)
     if len(rest) and forecast == "turn_rate":
         w0 = _last_yaw_rate(cur, hist_valid, fut if given else None, fval[:given] if given else None)
-        ahead = turn_rate_forecast(*last[:4].tolist(), w0, int(rest[-1] + 1 - last_step), DT_S)
+        x0, y0, h0, v0 = (float(v) for v in last[:4])
+        ahead = turn_rate_forecast(x0, y0, h0, v0, w0, int(rest[-1] + 1 - last_step), DT_S)
         out[rest], ok[rest] = ahead[rest - last_step], True
     elif len(rest):
         dt = (rest + 1 - last_step) * DT_S
@@ -95,8 +96,10 @@ def _last_yaw_rate(hist: np.ndarray, hist_valid: np.ndarray, fut: np.ndarray | N
                    fut_valid: np.ndarray | None) -> float:
     """The yaw rate of the last step between two consecutive valid states (history, then the given future);
     0 when the last valid state has no valid one just before it."""
-    states = hist if fut is None else np.concatenate([hist, fut[:len(fut_valid)]])
-    valid = hist_valid if fut is None else np.concatenate([hist_valid, fut_valid])
+    if fut is None or fut_valid is None:
+        states, valid = hist, hist_valid
+    else:
+        states, valid = np.concatenate([hist, fut[:len(fut_valid)]]), np.concatenate([hist_valid, fut_valid])
     j = np.flatnonzero(valid)
     if len(j) < 2 or j[-1] - j[-2] != 1:
         return 0.0
