@@ -366,7 +366,7 @@ def test_mismatched_array_lengths_are_422(client, body):
     (lambda b: b.__setitem__("agents", [dict(b["agents"][0], id=i) for i in range(21)]), "agents"),
     (lambda b: b["options"].__setitem__("num_samples", 65), "num_samples"),
     (lambda b: b["options"].__setitem__("horizon_s", 9.5), "horizon_s"),
-    (lambda b: b["ego"]["history"].update({k: v * 4 for k, v in b["ego"]["history"].items()}), "history"),
+    (lambda b: b["ego"]["history"].update({k: v * 9 for k, v in b["ego"]["history"].items()}), "history"),
     (lambda b: b["options"].__setitem__("num_samples", 0), "num_samples"),
     (lambda b: b["ego"].__setitem__("length_m", -1.0), "length_m"),
     (lambda b: b["options"].__setitem__("route_index", 3), "route_index"),
@@ -462,7 +462,7 @@ def test_openapi_states_the_limits(client):
     opts = schemas["PlanOptions"]["properties"]
     assert opts["num_samples"]["maximum"] == 64 and opts["horizon_s"]["maximum"] == 9.0
     assert schemas["PlanRequest"]["properties"]["agents"]["maxItems"] == 20
-    assert schemas["History"]["properties"]["x"]["maxItems"] == 30
+    assert schemas["History"]["properties"]["x"]["maxItems"] == 90
     assert "/plan" in spec["paths"] and "413" in spec["paths"]["/plan"]["post"]["responses"]
 
 
