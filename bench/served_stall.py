@@ -65,6 +65,9 @@ def _request_record(answer: dict, av_speed: float, expert_speed: float, t_s: flo
         "max_sample_speed_1s": round(max(ahead), 2) if ahead else None,
         "max_valid_speed_1s": round(max(s for s, v in zip(ahead, valid, strict=True) if v), 2) if any(valid) else None,
         "invalid_by_check": dict(reasons),
+        # when the first failed check fails, per check: the earliest over the candidates (s after the request)
+        "first_failure_s": {k: min(c["checks"][k]["first_failure_s"] for c in cands if not c["checks"][k]["ok"])
+                            for k in CHECKS if any(not c["checks"][k]["ok"] for c in cands)},
     }
 
 

@@ -186,7 +186,10 @@ class Router:
             raise NoRouteError(f"no path on {g.road_map.map_id} from lane {int(g.lane[s])} to the end of lane "
                                f"{lanes[-1]} within the given route's road sections (are the lanes in driving "
                                "order and connected?)")
-        return dataclasses.replace(self._make_route(*best), meta={"along": lanes})
+        # on route means on the given lanes' road-route, as the evaluation judges it: the path's own road
+        # lanes begin where the start was matched, which at a lane's end can be the next lane's first
+        # waypoint, leaving out the lane the AV is still on (every candidate then fails the route check)
+        return dataclasses.replace(self._make_route(*best), meta={"along": lanes}, road_lanes=road)
 
     def match_goal(self, goal: tuple[float, float] | None = None, goal_lane: int | None = None,
                    goal_heading: float | None = None, max_match_m: float = 5.0) -> GoalMatch:
