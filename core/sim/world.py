@@ -22,6 +22,7 @@ from core.geometry import box_corners
 from core.scene import DT_S, LIGHT_GREEN, LIGHT_RED, LIGHT_UNKNOWN, LIGHT_YELLOW, AgentTrajectories
 from core.sim.driver import MAX_BRAKE_MPS2, DriverParams, idm_accel
 from core.sim.lights import LightSchedule
+from core.sim.packed import PackedPaths
 from core.sim.paths import AgentPath
 
 SCRIPTED, LOG, EXTERNAL = 0, 1, 2
@@ -68,6 +69,8 @@ class Simulator:
         self.stopping_for = np.full(n, np.nan)    # arc of the light stop line we decided to stop for
         self.yielded = np.zeros((n, n), dtype=bool)  # yielded[i, j]: i yielded to j last step
         self.history: list[AgentState] = [self._copy_state()]
+        # all paths in flat arrays: the per-step path reads are one numpy call for all agents (core.sim.packed)
+        self._packed = PackedPaths(paths, speed_limits)
         self.light_history: list[np.ndarray] = [lights.states(self.t * DT_S)]
         self._external: AgentState | None = None
 
@@ -89,14 +92,12 @@ class Simulator:
             v = st.speed[scripted]
             ds = np.maximum(0.0, v * DT_S + 0.5 * accel * DT_S**2)
             st.speed[scripted] = np.maximum(0.0, v + accel * DT_S)
-            for k, i in enumerate(scripted):
-                path = self.paths[i]
-                assert path is not None
-                self.s[i] = min(self.s[i] + ds[k], path.length_m)
-                xy, h = path.at(self.s[i])
-                st.x[i], st.y[i], st.heading[i] = xy[0, 0], xy[0, 1], h[0]
-                if self.s[i] >= path.length_m:
-                    st.speed[i] = 0.0
+            length = self._packed.length[scripted]
+            s = np.minimum(self.s[scripted] + ds, length)
+            self.s[scripted] = s
+            xy, h = self._packed.at(scripted, s[:, None])
+            st.x[scripted], st.y[scripted], st.heading[scripted] = xy[:, 0, 0], xy[:, 0, 1], h[:, 0]
+            st.speed[scripted[s >= length]] = 0.0
             self.wait_s[scripted] = np.where(st.speed[scripted] < 0.1, self.wait_s[scripted] + DT_S, 0.0)
         self.t += 1
         log_rows = np.flatnonzero(self.controller == LOG)
@@ -144,23 +145,28 @@ class Simulator:
         xy = np.empty((len(rows), len(offsets), 2))
         hd = np.empty((len(rows), len(offsets)))
         arc = np.empty((len(rows), len(offsets)))
-        for k, i in enumerate(rows):
-            path, s_now = self.paths[i], self.s[i]
-            if self.controller[i] == LOG and path is not None:
-                s_now = self.log_arc[i, self.t] if self.log_arc is not None else np.nan
-                path = path if np.isfinite(s_now) else None
-            elif self.controller[i] != SCRIPTED:
-                path = None
-            if path is not None:
-                s = s_now + offsets
-                xy[k], hd[k] = path.at(s)
-                arc[k] = np.where(s <= path.length_m, offsets, np.inf)   # past the end: nothing
-            else:  # constant-velocity extrapolation for agents we cannot read the mind of
-                reach = max(st.speed[i] * CONFLICT_HORIZON_S, 1.0)
-                d = np.array([np.cos(st.heading[i]), np.sin(st.heading[i])])
-                xy[k] = np.array([st.x[i], st.y[i]]) + np.minimum(offsets, reach)[:, None] * d
-                hd[k] = st.heading[i]
-                arc[k] = np.where(offsets <= reach, offsets, np.inf)
+        ctrl = self.controller[rows]
+        has_path = np.isfinite(self._packed.length[rows])
+        s_now = self.s[rows].copy()
+        log = (ctrl == LOG) & has_path
+        if log.any():
+            s_now[log] = self.log_arc[rows[log], self.t] if self.log_arc is not None else np.nan
+        # scripted agents and logs read off their own path follow it; the others are extrapolated
+        on_path = ((ctrl == SCRIPTED) & has_path) | (log & np.isfinite(s_now))
+        k = np.flatnonzero(on_path)
+        if len(k):
+            s = s_now[k][:, None] + offsets
+            xy[k], hd[k] = self._packed.at(rows[k], s)
+            arc[k] = np.where(s <= self._packed.length[rows[k]][:, None], offsets, np.inf)  # past the end: nothing
+        k = np.flatnonzero(~on_path)
+        if len(k):  # constant-velocity extrapolation for agents we cannot read the mind of
+            i = rows[k]
+            reach = np.maximum(st.speed[i] * CONFLICT_HORIZON_S, 1.0)
+            d = np.stack([np.cos(st.heading[i]), np.sin(st.heading[i])], -1)
+            along = np.minimum(offsets, reach[:, None])[..., None] * d[:, None]
+            xy[k] = np.stack([st.x[i], st.y[i]], -1)[:, None] + along
+            hd[k] = st.heading[i][:, None]
+            arc[k] = np.where(offsets <= reach[:, None], offsets, np.inf)
         return xy, arc, hd
 
     def _scripted_accel(self, rows: np.ndarray) -> np.ndarray:
@@ -174,17 +180,14 @@ class Simulator:
         win, arc, win_h = all_win[row_pos], all_arc[row_pos], all_h[row_pos]
 
         # Desired speed: speed limit at the agent, capped by curves ahead (reachable with comfortable braking).
-        v0 = np.empty(len(rows))
-        for k, i in enumerate(rows):
-            path = self.paths[i]
-            assert path is not None
-            lim = self.speed_limits[i]
-            assert lim is not None
-            idx = np.clip(np.searchsorted(path.s, self.s[i] + arc[k][np.isfinite(arc[k])]), 0, len(path.s) - 1)
-            v_curve = np.sqrt(p.lat_accel_mps2[k] / np.maximum(path.curvature[idx], 1e-4))
-            d = arc[k][np.isfinite(arc[k])]
-            v_allowed = np.sqrt(v_curve**2 + 2 * p.decel_mps2[k] * np.maximum(d - half_len[k], 0.0))
-            v0[k] = min(p.speed_factor[k] * lim[idx[0]], float(v_allowed.min()))
+        finite = np.isfinite(arc)
+        d = np.where(finite, arc, 0.0)            # past the route's end: any point on it, masked below
+        idx = self._packed.left(rows, self.s[rows][:, None] + d)
+        with np.errstate(divide="ignore"):
+            v_curve = np.sqrt(p.lat_accel_mps2[:, None] / np.maximum(self._packed.curvature[idx], 1e-4))
+        v_allowed = np.sqrt(v_curve**2 + 2 * p.decel_mps2[:, None] * np.maximum(d - half_len[:, None], 0.0))
+        first = idx[np.arange(len(rows)), np.argmax(finite, axis=1)]
+        v0 = np.minimum(p.speed_factor * self._packed.limit[first], np.where(finite, v_allowed, np.inf).min(axis=1))
 
         gaps = [np.full(len(rows), np.inf)]
         obstacle_v = [np.zeros(len(rows))]
