@@ -4,6 +4,8 @@ Only the algorithm is frozen here; constants and helpers come from ``core.sim.wo
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from core.geometry import box_corners
@@ -24,7 +26,6 @@ from core.sim.world import (
     WINDOW_STEP_M,
     YIELD_BUFFER_M,
     AgentState,
-    _bbox,
 )
 
 
@@ -306,3 +307,12 @@ class ReferenceSimulator:
         new_yield[np.ix_(others, others)] = i_yields
         self.yielded = new_yield
         return gap[row_pos]
+
+
+def _bbox(points: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-row bounding box (R, 2) lo/hi of points (R, W, 2) where ok (R, W); empty rows get an empty box."""
+    big = np.where(ok[..., None], points, np.nan)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        lo, hi = np.nanmin(big, axis=1), np.nanmax(big, axis=1)
+    return np.nan_to_num(lo, nan=np.inf), np.nan_to_num(hi, nan=-np.inf)

@@ -13,7 +13,7 @@ State arrays are ``(A,)``; the history of every step is kept for ``trajectories(
 
 from __future__ import annotations
 
-import warnings
+import bisect
 from dataclasses import dataclass
 
 import numpy as np
@@ -71,6 +71,7 @@ class Simulator:
         self.history: list[AgentState] = [self._copy_state()]
         # all paths in flat arrays: the per-step path reads are one numpy call for all agents (core.sim.packed)
         self._packed = PackedPaths(paths, speed_limits)
+        self._stops = [[] if p is None else p.stops.tolist() for p in paths]   # sorted stop-line arcs
         self.light_history: list[np.ndarray] = [lights.states(self.t * DT_S)]
         self._external: AgentState | None = None
 
@@ -222,15 +223,19 @@ class Simulator:
             obstacle_v.append(lead_v[np.arange(len(rows)), j])
 
         # 2. Lights and stop signs on my path; 3. the end of my route.
-        light_states = self.lights.states(self.t * DT_S)
-        stop_gap = np.full(len(rows), np.inf)
+        light_states = self.light_history[-1]          # lights.states(self.t * DT_S), kept by step()
+        s_rows = self.s[rows]
+        fronts = s_rows + half_len
+        stop_gap = self._packed.length[rows] - s_rows - half_len + p.min_gap_m
         for k, i in enumerate(rows):
+            # only the agents with a stop line ahead go through the Python loop below
+            first = bisect.bisect_right(self._stops[i], fronts[k] - 0.5)
+            if first == len(self._stops[i]):
+                continue
             path = self.paths[i]
             assert path is not None
-            front = self.s[i] + half_len[k]
-            stop_gap[k] = path.length_m - self.s[i] - half_len[k] + p.min_gap_m[k]
-            ahead = np.flatnonzero(path.stops > front - 0.5)
-            for q in ahead[:3]:
+            front = fronts[k]
+            for q in range(first, min(first + 3, len(self._stops[i]))):
                 gap = path.stops[q] - front - 0.5
                 light = path.stop_light[q]
                 if light >= 0:
@@ -331,8 +336,5 @@ class Simulator:
 
 def _bbox(points: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-row bounding box (R, 2) lo/hi of points (R, W, 2) where ok (R, W); empty rows get an empty box."""
-    big = np.where(ok[..., None], points, np.nan)
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        lo, hi = np.nanmin(big, axis=1), np.nanmax(big, axis=1)
-    return np.nan_to_num(lo, nan=np.inf), np.nan_to_num(hi, nan=-np.inf)
+    keep = ok[..., None]
+    return np.where(keep, points, np.inf).min(axis=1), np.where(keep, points, -np.inf).max(axis=1)
