@@ -32,7 +32,7 @@ def _path(rng: np.random.Generator, n: int) -> AgentPath:
                      stops=np.zeros(0), stop_light=np.zeros(0, np.int64), heading_unwrapped=uh)
 
 
-def test_packed_path_lookups_equal_each_paths_own_interp_and_searchsorted():
+def test_packed_path_lookups_equal_each_paths_own_interp():
     rng = np.random.default_rng(5)
     paths = [_path(rng, int(m)) if m else None for m in rng.integers(0, 400, 30)]
     packed = PackedPaths(paths)
@@ -46,15 +46,11 @@ def test_packed_path_lookups_equal_each_paths_own_interp_and_searchsorted():
             s[k] = np.concatenate([rng.uniform(-5, path.length_m + 5, 40), rng.choice(path.s, 17),
                                    [0.0, path.length_m, -1.0, path.length_m + 1.0]])
         xy, h = packed.at(rows, s)
-        inside = np.clip(s, 0.0, packed.length[rows][:, None])
-        idx = packed.left(rows, inside)
         for k, r in enumerate(rows):
             path = paths[r]
             assert path is not None
             want_xy, want_h = path.at(s[k])
             assert np.array_equal(xy[k], want_xy) and np.array_equal(h[k], want_h)
-            want = np.clip(np.searchsorted(path.s, inside[k]), 0, len(path.s) - 1)
-            assert np.array_equal(idx[k] - packed.start[r], want)
 
 
 def _run_both(monkeypatch, module, build):

@@ -20,6 +20,7 @@ import numpy as np
 
 from core.geometry import box_corners
 from core.scene import DT_S, LIGHT_GREEN, LIGHT_RED, LIGHT_UNKNOWN, LIGHT_YELLOW, AgentTrajectories
+from core.sim import kernels
 from core.sim.driver import MAX_BRAKE_MPS2, DriverParams, idm_accel
 from core.sim.lights import LightSchedule
 from core.sim.packed import PackedPaths
@@ -179,48 +180,32 @@ class Simulator:
         all_win, all_arc, all_h = self._windows(others)              # (O, W, 2), (O, W)
         row_pos = np.searchsorted(others, rows)                      # rows are valid, so they are in others
         win, arc, win_h = all_win[row_pos], all_arc[row_pos], all_h[row_pos]
+        pk = self._packed
 
         # Desired speed: speed limit at the agent, capped by curves ahead (reachable with comfortable braking).
-        finite = np.isfinite(arc)
-        d = np.where(finite, arc, 0.0)            # past the route's end: any point on it, masked below
-        idx = self._packed.left(rows, self.s[rows][:, None] + d)
-        with np.errstate(divide="ignore"):
-            v_curve = np.sqrt(p.lat_accel_mps2[:, None] / np.maximum(self._packed.curvature[idx], 1e-4))
-        v_allowed = np.sqrt(v_curve**2 + 2 * p.decel_mps2[:, None] * np.maximum(d - half_len[:, None], 0.0))
-        first = idx[np.arange(len(rows)), np.argmax(finite, axis=1)]
-        v0 = np.minimum(p.speed_factor * self._packed.limit[first], np.where(finite, v_allowed, np.inf).min(axis=1))
-
-        gaps = [np.full(len(rows), np.inf)]
-        obstacle_v = [np.zeros(len(rows))]
+        v0 = kernels.desired_speed(pk.s, pk.curvature, pk.limit, pk.start[rows], pk.end[rows], self.s[rows], arc,
+                                   half_len, p.lat_accel_mps2, p.decel_mps2, p.speed_factor)
 
         # 1. Anything on my path: corners and centre of every other valid box within my corridor.
         boxes = np.stack([st.x[others], st.y[others], st.length[others], st.width[others], st.heading[others]], -1)
         pts = np.concatenate([box_corners(boxes), boxes[:, None, :2]], axis=1)        # (O, 5, 2)
-        lo, hi = _bbox(win, np.isfinite(arc))                                          # (R, 2)
+        lo, hi = kernels.bbox(win, np.isfinite(arc))                                   # (R, 2)
         reach = st.width[rows] / 2 + CORRIDOR_MARGIN_M
-        near = (pts.min(1)[None] <= hi[:, None] + reach[:, None, None]).all(-1) & \
-            (pts.max(1)[None] >= lo[:, None] - reach[:, None, None]).all(-1)         # (R, O)
-        near &= others[None, :] != rows[:, None]
-        lead_gap = np.full(near.shape, np.inf)
-        lead_v = np.zeros(near.shape)
-        on_path = np.zeros(near.shape, dtype=bool)
-        ri, oi = np.nonzero(near)
-        if len(ri):
-            diff = win[ri][:, :, None, :] - pts[oi][:, None, :, :]                      # (P, W, 5, 2)
-            d2 = np.einsum("pwkc,pwkc->pwk", diff, diff)
-            hit = (d2 < (reach[ri] ** 2)[:, None, None]).any(-1) & np.isfinite(arc[ri]) & (arc[ri] > 0)  # (P, W)
-            got = hit.any(1)
-            first = np.argmax(hit, axis=1)
-            gap = np.maximum(arc[ri, first] - half_len[ri] - WINDOW_STEP_M / 2, 0.0)
-            h_at = win_h[ri, first]
-            lv = np.maximum(st.speed[others][oi] * np.cos(st.heading[others][oi] - h_at), 0.0)
-            lead_gap[ri[got], oi[got]] = gap[got]
-            lead_v[ri[got], oi[got]] = lv[got]
-            on_path[ri[got], oi[got]] = True
+        lead_gap, lead_at = kernels.corridor_leads(win, arc, pts, lo, hi, reach, half_len, rows, others,
+                                                   WINDOW_STEP_M)                     # (R, O)
+        on_path = lead_at >= 0
+        gaps = [np.full(len(rows), np.inf)]
+        obstacle_v = [np.zeros(len(rows))]
         if lead_gap.size:
+            k = np.arange(len(rows))
             j = np.argmin(lead_gap, axis=1)
-            gaps.append(lead_gap[np.arange(len(rows)), j])
-            obstacle_v.append(lead_v[np.arange(len(rows)), j])
+            gaps.append(lead_gap[k, j])
+            # the leader's speed along my path where it sits on it (0 where nobody does)
+            got = on_path[k, j]
+            h_at = win_h[k, np.maximum(lead_at[k, j], 0)]
+            o = others[j]
+            lv = np.maximum(st.speed[o] * np.cos(st.heading[o] - h_at), 0.0)
+            obstacle_v.append(np.where(got, lv, 0.0))
 
         # 2. Lights and stop signs on my path; 3. the end of my route.
         light_states = self.light_history[-1]          # lights.states(self.t * DT_S), kept by step()
@@ -269,9 +254,8 @@ class Simulator:
         gaps.append(yield_gap)
         obstacle_v.append(np.zeros(len(rows)))
 
-        acc = np.full(len(rows), np.inf)
-        for g, ov in zip(gaps, obstacle_v, strict=True):
-            acc = np.minimum(acc, idm_accel(v, v0, g, v - ov, p))
+        # the most cautious IDM acceleration over every constraint, all in one call
+        acc = idm_accel(v, v0, np.stack(gaps), v - np.stack(obstacle_v), p).min(axis=0)
         return np.clip(acc, -MAX_BRAKE_MPS2, p.accel_mps2)
 
     def _yield_gaps(self, rows, row_pos, others, all_win, all_arc, on_path) -> np.ndarray:
@@ -285,12 +269,12 @@ class Simulator:
         st = self.state
         n = self.num_agents
         step = 2
-        win = all_win[:, ::step]                                          # (O, V, 2)
-        arc = all_arc[:, ::step]
+        win = np.ascontiguousarray(all_win[:, ::step])                  # (O, V, 2)
+        arc = np.ascontiguousarray(all_arc[:, ::step])
         reach = np.maximum(st.speed[others] * CONFLICT_HORIZON_S, 8.0) + st.length[others]
         ok = np.isfinite(arc) & (arc <= reach[:, None])                  # (O, V)
         thr = (st.width[others][:, None] + st.width[others][None, :]) / 2 + CONFLICT_MARGIN_M  # (O, O)
-        lo, hi = _bbox(win, ok)
+        lo, hi = kernels.bbox(win, ok)
         has = (lo[:, None] <= hi[None] + thr[..., None]).all(-1) & (hi[:, None] >= lo[None] - thr[..., None]).all(-1)
         np.fill_diagonal(has, False)
         # only the scripted rows decide (log and external agents do what they do): their decisions alone
@@ -303,17 +287,7 @@ class Simulator:
         follow[row_pos] |= on_path
         follow[:, row_pos] |= on_path.T
         has &= ~follow
-        d_i = np.full(has.shape, np.inf)
-        d_j = np.full(has.shape, np.inf)
-        pi, pj = np.nonzero(has)
-        if len(pi):
-            diff = win[pi][:, :, None, :] - win[pj][:, None, :, :]                    # (P, V, V, 2)
-            d2 = np.einsum("pabc,pabc->pab", diff, diff)
-            close = (d2 < (thr[pi, pj] ** 2)[:, None, None]) & ok[pi][:, :, None] & ok[pj][:, None, :]
-            mine_hit, theirs_hit = close.any(2), close.any(1)                         # (P, V)
-            got = mine_hit.any(1)
-            d_i[pi[got], pj[got]] = arc[pi[got], np.argmax(mine_hit[got], 1)]
-            d_j[pi[got], pj[got]] = arc[pj[got], np.argmax(theirs_hit[got], 1)]
+        d_i, d_j = kernels.conflicts(win, arc, ok, thr, has)
         has &= np.isfinite(d_i)
         v = np.maximum(st.speed[others], 1.0)
         t_i, t_j = d_i / v[:, None], d_j / v[None, :]
@@ -333,8 +307,3 @@ class Simulator:
         self.yielded = new_yield
         return gap[row_pos]
 
-
-def _bbox(points: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-row bounding box (R, 2) lo/hi of points (R, W, 2) where ok (R, W); empty rows get an empty box."""
-    keep = ok[..., None]
-    return np.where(keep, points, np.inf).min(axis=1), np.where(keep, points, -np.inf).max(axis=1)
