@@ -179,12 +179,20 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
     elif workers > 1 and policy_name in POLICIES:
         from concurrent.futures import ProcessPoolExecutor
 
-        chunks = [cases[k::workers] for k in range(workers)]
+        # Each worker takes a contiguous block of the cases in dataset order: an episode's segments are
+        # stored together, so with scripted agents each worker re-spawns only its own episodes (about a
+        # CPU second each on the towns) instead of every worker re-spawning all of them.
+        order = sorted(range(len(cases)), key=lambda k: cases[k].index)
+        bounds = [len(cases) * w // workers for w in range(workers + 1)]
+        blocks = [order[bounds[w]:bounds[w + 1]] for w in range(workers)]
         with ProcessPoolExecutor(workers) as pool:
             parts = list(pool.map(_score_chunk, [str(reader.root)] * workers, [policy_name] * workers,
-                                  [route] * workers, chunks, [agents] * workers))
-        # back into the cases' order (chunk k holds cases k, k + workers, ...): per-segment rows line up
-        rows = [parts[k % workers][0][k // workers] for k in range(len(cases))]
+                                  [route] * workers, [[cases[k] for k in b] for b in blocks], [agents] * workers))
+        # back into the cases' order: per-segment rows line up
+        rows = [None] * len(cases)
+        for block, part in zip(blocks, parts, strict=True):
+            for k, row in zip(block, part[0], strict=True):
+                rows[k] = row
         per_map = {}
         for part in parts:
             for k, v in part[1].items():

@@ -138,6 +138,9 @@ def test_evaluate_with_scripted_agents(reader):
     assert scripted["cases_sha256"] == log["cases_sha256"]
     play = evaluate(reader, "playback", "interactive", agents="scripted", workers=2)
     assert play["n_segments"] == log["n_segments"]
+    # workers take blocks of episodes; the rows come back in the cases' order, the numbers the same
+    one = evaluate(reader, "playback", "interactive", agents="scripted")
+    assert play["per_segment"] == one["per_segment"] and play["metrics"] == one["metrics"]
 
 
 @pytest.mark.parametrize("kwargs, message", [
