@@ -58,8 +58,17 @@ def world_cost(data: str, limit: int, seed: int, route: str) -> dict:
     if route == "novel":
         keep = [k for k, s in enumerate(segs) if s.alternative_routes]
         cases, segs = [cases[k] for k in keep], [segs[k] for k in keep]
-    for s in segs:
-        _map_context(s.map_id)
+    from core.data.episodes import router_for_map
+
+    maps = sorted({s.map_id for s in segs})
+    t = time.process_time()
+    for m in maps:                                    # per-process set-up of every evaluation (maps, lanes)
+        _map_context(m)
+    map_setup_s = time.process_time() - t
+    t = time.process_time()
+    for m in maps:                                    # and with scripted agents the episodes' routers
+        router_for_map(m)
+    router_setup_s = time.process_time() - t
     t = time.process_time()
     for s in segs:
         episode_scenario(s)
@@ -88,7 +97,8 @@ def world_cost(data: str, limit: int, seed: int, route: str) -> dict:
     equal = sum(all(np.array_equal(getattr(a.agents, f), getattr(b.agents, f))
                     for f in ("x", "y", "heading", "speed", "valid")) for a, b in zip(new, old, strict=True))
     n = len(segs)
-    return {"segments": n, "episodes": episodes,
+    return {"segments": n, "episodes": episodes, "maps": maps,
+            "setup_cpu_s_per_process": {"maps": round(map_setup_s, 1), "routers": round(router_setup_s, 1)},
             "mean_agents_per_segment": round(float(np.mean([s.agents.num_agents for s in segs])), 1),
             "cpu_s_per_segment": {"score_log": round(score_s / n, 4),
                                   "episode_respawn_per_episode": round(respawn_s / episodes, 4),
@@ -99,7 +109,7 @@ def world_cost(data: str, limit: int, seed: int, route: str) -> dict:
             "segments_bit_equal": f"{equal}/{n}"}
 
 
-def planner_eval(tree: Path, policy: str, agents: str, args, out: Path) -> dict:
+def planner_eval(tree: Path, policy: str, agents: str, args, out: Path, setup: float) -> dict:
     cmd = [sys.executable, "-m", "cli.main", "eval", "--policy", policy, "--data", args.data,
            "--test-set", "interactive", "--route", args.route, "--agents", agents, "--limit", str(args.limit),
            "--workers", str(args.workers), "--seed", str(args.seed), "--out", str(out)]
@@ -112,6 +122,8 @@ def planner_eval(tree: Path, policy: str, agents: str, args, out: Path) -> dict:
     return {"command": shlex.join(["python", *cmd[1:]]), "tree": str(tree), "segments": n,
             "wall_s": round(wall, 1), "report_seconds": report["seconds"], "cpu_seconds": report["cpu_seconds"],
             "workers": report["workers"], "wall_min_per_2000": round(wall / n * BUDGET_SEGMENTS / 60, 1),
+            # the per-process set-up (maps, lanes, routers: the same for 200 or 2,000 segments) counted once
+            "wall_min_per_2000_setup_once": round((setup + max(wall - setup, 0.0) / n * BUDGET_SEGMENTS) / 60, 1),
             "loadavg_after": [round(x, 2) for x in os.getloadavg()], "_report": report}
 
 
@@ -122,8 +134,9 @@ def same_results(a: dict, b: dict) -> bool:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", required=True)
-    p.add_argument("--limit", type=int, default=200, help="Interactive segments per planner eval run")
-    p.add_argument("--world-limit", type=int, default=60, help="segments for the old/new world CPU comparison")
+    p.add_argument("--limit", type=int, default=200,
+                   help="Interactive segments drawn per planner eval run (--route novel: those with one)")
+    p.add_argument("--world-limit", type=int, default=150, help="segments for the old/new world CPU comparison")
     p.add_argument("--route", default="novel", choices=("logged", "novel"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
@@ -136,6 +149,8 @@ def main() -> int:
                     "environment": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS",)}}
     result["world"] = world_cost(args.data, args.world_limit, args.seed, args.route)
     print(json.dumps(result["world"], indent=2), flush=True)
+    su = result["world"]["setup_cpu_s_per_process"]
+    setup = {"log": su["maps"], "scripted": su["maps"] + su["routers"]}
     policies = ["playback"] + ([args.policy_run] if args.policy_run else [])
     runs: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -143,11 +158,12 @@ def main() -> int:
             name = "playback" if policy == "playback" else "trained"
             cell = runs[name] = {}
             for agents in ("log", "scripted"):
-                cell[agents] = planner_eval(ROOT, policy, agents, args, Path(tmp) / f"{name}_{agents}")
+                cell[agents] = planner_eval(ROOT, policy, agents, args, Path(tmp) / f"{name}_{agents}",
+                                            setup[agents])
                 print(name, agents, {k: v for k, v in cell[agents].items() if k != "_report"}, flush=True)
             if args.baseline_tree:
                 cell["scripted_old_code"] = planner_eval(args.baseline_tree, policy, "scripted", args,
-                                                         Path(tmp) / f"{name}_scripted_old")
+                                                         Path(tmp) / f"{name}_scripted_old", setup["scripted"])
                 old, new = cell["scripted_old_code"], cell["scripted"]
                 cell["old_code_same_results"] = same_results(old["_report"], new["_report"])
                 cell["scripted_speedup_wall"] = round(old["wall_s"] / new["wall_s"], 2)
@@ -155,8 +171,8 @@ def main() -> int:
                       "same results:", cell["old_code_same_results"], flush=True)
             log, scripted = cell["log"], cell["scripted"]
             cell["scripted_over_log_wall"] = round(scripted["wall_s"] / log["wall_s"], 2)
-            cell["budget_met_scripted"] = scripted["wall_min_per_2000"] <= BUDGET_MIN
-            cell["budget_met_log"] = log["wall_min_per_2000"] <= BUDGET_MIN
+            cell["budget_met_scripted"] = scripted["wall_min_per_2000_setup_once"] <= BUDGET_MIN
+            cell["budget_met_log"] = log["wall_min_per_2000_setup_once"] <= BUDGET_MIN
     for cell in runs.values():
         for v in cell.values():
             if isinstance(v, dict):
@@ -173,6 +189,7 @@ def main() -> int:
 def markdown(r: dict) -> str:
     w = r["world"]
     c = w["cpu_s_per_segment"]
+    su = w["setup_cpu_s_per_process"]
     m = r["machine"]
     lines = ["# Evaluation cost with scripted agents", "", f"Command: `{r['command']}`", "",
              f"Machine: {m['cpu_count']} CPUs, load average at start {m['loadavg_at_start']}, at end "
@@ -185,8 +202,12 @@ def markdown(r: dict) -> str:
              f"| {c['score_log']} | {c['episode_respawn_per_episode']} | {c['scripted_world_old']} | "
              f"{c['scripted_world_new']} | {w['world_speedup']}x | {w['segments_bit_equal']} |", "",
              "## `planner eval` wall time (whole command, set-up included)", "",
-             "| policy | agents | code | segments | workers | wall s | CPU s | 2,000 segments (min) | "
-             "vs log agents | load after |", "|---|---|---|---:|---:|---:|---:|---:|---:|---|"]
+             f"Per-process set-up (CPU s, the draw's {len(w['maps'])} towns): maps and lanes "
+             f"{su['maps']}, routers for re-spawning {su['routers']}. "
+             "2,000 segments: wall / N x 2,000 (set-up counted 2,000 / N times: an upper bound) and with the set-up "
+             "counted once (the budget verdict).", "",
+             "| policy | agents | code | segments | workers | wall s | CPU s | 2,000 segments (min), set-up once | "
+             "(upper bound) | vs log agents | load after |", "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|"]
     for name, cell in r["planner_eval"].items():
         log_wall = cell["log"]["wall_s"]
         for key in ("log", "scripted", "scripted_old_code"):
@@ -195,7 +216,8 @@ def markdown(r: dict) -> str:
             e = cell[key]
             lines.append(f"| {name} | {key.split('_')[0]} | {'old' if key.endswith('old_code') else 'new'} | "
                          f"{e['segments']} | {e['workers']} | {e['wall_s']} | {e['cpu_seconds']} | "
-                         f"{e['wall_min_per_2000']} | {e['wall_s'] / log_wall:.2f}x | {e['loadavg_after']} |")
+                         f"{e['wall_min_per_2000_setup_once']} | {e['wall_min_per_2000']} | "
+                         f"{e['wall_s'] / log_wall:.2f}x | {e['loadavg_after']} |")
     lines += [""]
     for name, cell in r["planner_eval"].items():
         same = cell.get("old_code_same_results")
