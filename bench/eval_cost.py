@@ -127,13 +127,22 @@ def planner_eval(tree: Path, policy: str, agents: str, args, out: Path, setup: f
             "loadavg_after": [round(x, 2) for x in os.getloadavg()], "_report": report}
 
 
+def idle_estimate_min(e: dict, setup: float) -> float:
+    """Minutes for 2,000 segments on an idle 2-core machine from the run's CPU seconds: each process sets up
+    once (``setup``), the rest scales with the segments; ``--workers 2`` runs on both cores, a trained run
+    (one process, OMP_NUM_THREADS=1) on one."""
+    procs = e["workers"]
+    per_segment = max(e["cpu_seconds"] - procs * setup, 0.0) / e["segments"]
+    return round((procs * setup + per_segment * BUDGET_SEGMENTS) / min(procs, 2) / 60, 1)
+
+
 def same_results(a: dict, b: dict) -> bool:
     return a["per_segment"] == b["per_segment"] and a["metrics"] == b["metrics"]
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", required=True)
+    p.add_argument("--data")
     p.add_argument("--limit", type=int, default=200,
                    help="Interactive segments drawn per planner eval run (--route novel: those with one)")
     p.add_argument("--world-limit", type=int, default=150, help="segments for the old/new world CPU comparison")
@@ -142,8 +151,14 @@ def main() -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--policy-run", help="a trained run directory (planner train --out)")
     p.add_argument("--baseline-tree", type=Path, help="a checkout of the code before the change")
+    p.add_argument("--baseline-for", choices=("playback", "all"), default="all",
+                   help="repeat with the old code the scripted runs of Playback only, or of every policy")
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--render", action="store_true", help="only rewrite --out's .md from its .json")
     args = p.parse_args()
+    if args.render:
+        args.out.with_suffix(".md").write_text(markdown(json.loads(args.out.read_text())))
+        return 0
 
     result: dict = {"command": shlex.join(["python", *sys.argv]), "machine": machine_info("numba", "torch"),
                     "environment": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS",)}}
@@ -161,7 +176,7 @@ def main() -> int:
                 cell[agents] = planner_eval(ROOT, policy, agents, args, Path(tmp) / f"{name}_{agents}",
                                             setup[agents])
                 print(name, agents, {k: v for k, v in cell[agents].items() if k != "_report"}, flush=True)
-            if args.baseline_tree:
+            if args.baseline_tree and (args.baseline_for == "all" or name == "playback"):
                 cell["scripted_old_code"] = planner_eval(args.baseline_tree, policy, "scripted", args,
                                                          Path(tmp) / f"{name}_scripted_old", setup["scripted"])
                 old, new = cell["scripted_old_code"], cell["scripted"]
@@ -171,8 +186,11 @@ def main() -> int:
                       "same results:", cell["old_code_same_results"], flush=True)
             log, scripted = cell["log"], cell["scripted"]
             cell["scripted_over_log_wall"] = round(scripted["wall_s"] / log["wall_s"], 2)
-            cell["budget_met_scripted"] = scripted["wall_min_per_2000_setup_once"] <= BUDGET_MIN
-            cell["budget_met_log"] = log["wall_min_per_2000_setup_once"] <= BUDGET_MIN
+            for key in [k for k in ("log", "scripted", "scripted_old_code") if k in cell]:
+                e = cell[key]
+                e["idle_2core_min_per_2000"] = idle_estimate_min(e, setup[key.split("_")[0]])
+            cell["budget_met_scripted"] = scripted["idle_2core_min_per_2000"] <= BUDGET_MIN
+            cell["budget_met_log"] = log["idle_2core_min_per_2000"] <= BUDGET_MIN
     for cell in runs.values():
         for v in cell.values():
             if isinstance(v, dict):
@@ -204,10 +222,16 @@ def markdown(r: dict) -> str:
              "## `planner eval` wall time (whole command, set-up included)", "",
              f"Per-process set-up (CPU s, the draw's {len(w['maps'])} towns): maps and lanes "
              f"{su['maps']}, routers for re-spawning {su['routers']}. "
-             "2,000 segments: wall / N x 2,000 (set-up counted 2,000 / N times: an upper bound) and with the set-up "
-             "counted once (the budget verdict).", "",
-             "| policy | agents | code | segments | workers | wall s | CPU s | 2,000 segments (min), set-up once | "
-             "(upper bound) | vs log agents | load after |", "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|"]
+             "2,000 segments: from this run's wall time with the set-up counted once, and (the budget verdict, "
+             "since the shared machine's other jobs stretch wall time) on an idle 2-core machine from the CPU "
+             "seconds: each process's set-up once plus the per-segment CPU x 2,000, over 2 cores with "
+             "`--workers 2`, over 1 for a trained run (one process, `--workers` does not apply).", "",
+             "| policy | agents | code | segments | workers | wall s | CPU s | 2,000 segments: idle 2 cores (min) | "
+             "from wall, set-up once (min) | wall vs log agents | load after |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|"]
+    setup = {"log": su["maps"], "scripted": su["maps"] + su["routers"]}
+    idle = {(name, key): idle_estimate_min(e, setup[key.split("_")[0]]) for name, cell in r["planner_eval"].items()
+            for key, e in cell.items() if isinstance(e, dict)}
     for name, cell in r["planner_eval"].items():
         log_wall = cell["log"]["wall_s"]
         for key in ("log", "scripted", "scripted_old_code"):
@@ -216,14 +240,14 @@ def markdown(r: dict) -> str:
             e = cell[key]
             lines.append(f"| {name} | {key.split('_')[0]} | {'old' if key.endswith('old_code') else 'new'} | "
                          f"{e['segments']} | {e['workers']} | {e['wall_s']} | {e['cpu_seconds']} | "
-                         f"{e['wall_min_per_2000_setup_once']} | {e['wall_min_per_2000']} | "
+                         f"{idle[name, key]} | {e['wall_min_per_2000_setup_once']} | "
                          f"{e['wall_s'] / log_wall:.2f}x | {e['loadavg_after']} |")
     lines += [""]
     for name, cell in r["planner_eval"].items():
         same = cell.get("old_code_same_results")
-        met = "met" if cell["budget_met_scripted"] else "not met"
-        lines.append(f"- {name}: 5-min budget with scripted agents **{met}**"
-                     f" (log agents: {'met' if cell['budget_met_log'] else 'not met'})"
+        met = "met" if idle[name, "scripted"] <= BUDGET_MIN else "not met"
+        lines.append(f"- {name}: 5-min budget with scripted agents **{met}** ({idle[name, 'scripted']} min; log "
+                     f"agents: {'met' if idle[name, 'log'] <= BUDGET_MIN else 'not met'}, {idle[name, 'log']} min)"
                      + ("" if same is None else f"; old and new code give {'identical' if same else 'DIFFERENT'} "
                         f"per-segment results and metrics; new/old wall speed-up {cell['scripted_speedup_wall']}x"))
     lines += ["", "Commands of each run:", ""]
