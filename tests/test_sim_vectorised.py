@@ -13,9 +13,10 @@ from core.data.episodes import EpisodeConfig, _spawn, episode_scenario
 from core.data.generate import generate
 from core.data.reader import DatasetReader
 from core.data.test_sets import interactive_agents
+from core.geometry import project_to_polyline
 from core.sim.packed import PackedPaths
 from core.sim.paths import AgentPath
-from core.sim.reactive import ReactiveAgents, react_to
+from core.sim.reactive import ReactiveAgents, project, react_to
 
 from .conftest import tiny_gen_config
 from .sim_reference import ReferenceSimulator
@@ -53,6 +54,20 @@ def test_packed_path_lookups_equal_each_paths_own_interp():
             assert np.array_equal(xy[k], want_xy) and np.array_equal(h[k], want_h)
 
 
+def test_compiled_projection_equals_project_to_polyline():
+    rng = np.random.default_rng(9)
+    for _ in range(40):
+        line = _path(rng, int(rng.integers(2, 300))).xy
+        if rng.random() < 0.2:
+            line = np.vstack([line[:5], line[4:]])              # a zero-length segment: the 1e-12 floor
+        pts = np.vstack([line[rng.integers(0, len(line), 10)],   # on vertices, on and beside the line
+                         line[rng.integers(0, len(line), 50)] + rng.normal(0.0, 2.0, (50, 2)),
+                         rng.uniform(line.min(0) - 20, line.max(0) + 20, (40, 2))])
+        s, d = project(pts, line)
+        want_s, want_d = project_to_polyline(pts, line)
+        assert np.array_equal(s, want_s) and np.array_equal(d, want_d)
+
+
 def _run_both(monkeypatch, module, build):
     """Build the world twice (the second with the reference simulator in ``module``) and step both."""
     new = build()
@@ -85,6 +100,17 @@ def test_town_episode_is_bit_equal_to_the_per_agent_world(monkeypatch, map_id, s
     # the rules' branches were exercised (the stop-sign towns, not Town04 by this seed, clear a sign)
     assert seen["stopped for a light"] and seen["yielded"]
     assert seen["stop sign cleared"] or map_id == "carla_Town04"
+
+
+def test_tiny_dataset_is_the_same_with_the_per_agent_world(monkeypatch, tmp_path):
+    """gen-data end to end: every shard's bytes the same whichever world generated it."""
+    generate(tiny_gen_config(), tmp_path / "new", workers=1)
+    monkeypatch.setattr(scenario, "Simulator", ReferenceSimulator)
+    generate(tiny_gen_config(), tmp_path / "ref", workers=1)
+    new, ref = sorted((tmp_path / "new" / "shards").iterdir()), sorted((tmp_path / "ref" / "shards").iterdir())
+    assert [p.name for p in new] == [p.name for p in ref] and len(new) == 4
+    for a, b in zip(new, ref, strict=True):
+        assert a.read_bytes() == b.read_bytes(), a.name
 
 
 @pytest.fixture(scope="module")

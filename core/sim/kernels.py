@@ -187,3 +187,27 @@ def conflicts(win, arc, ok, thr, has):
                     d_j[i, j] = arc[j, b]
                     break
     return d_i, d_j
+
+
+@njit(cache=True)
+def project(points, a, ab, ab2, arc):
+    """``core.geometry.project_to_polyline`` point by point: arc position s (N,) and signed lateral offset d
+    (N,) of each point (N, 2) on the nearest segment (the first on ties), given the segments' starts ``a``
+    (P-1, 2), directions ``ab``, squared lengths ``ab2`` (floored at 1e-12) and vertex arc lengths (P,)."""
+    n, m = points.shape[0], a.shape[0]
+    s, d = np.empty(n), np.empty(n)
+    for i in range(n):
+        best, best_k, best_t = np.inf, 0, 0.0
+        for k in range(m):
+            apx, apy = points[i, 0] - a[k, 0], points[i, 1] - a[k, 1]
+            t = (apx * ab[k, 0] + apy * ab[k, 1]) / ab2[k]
+            t = min(max(t, 0.0), 1.0)
+            qx, qy = points[i, 0] - (a[k, 0] + t * ab[k, 0]), points[i, 1] - (a[k, 1] + t * ab[k, 1])
+            d2 = qx * qx + qy * qy
+            if d2 < best:
+                best, best_k, best_t = d2, k, t
+        s[i] = arc[best_k] + best_t * np.sqrt(ab2[best_k])
+        apx, apy = points[i, 0] - a[best_k, 0], points[i, 1] - a[best_k, 1]
+        cross = ab[best_k, 0] * apy - ab[best_k, 1] * apx
+        d[i] = np.sign(cross) * np.sqrt(best)
+    return s, d
