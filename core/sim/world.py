@@ -13,15 +13,17 @@ State arrays are ``(A,)``; the history of every step is kept for ``trajectories(
 
 from __future__ import annotations
 
-import warnings
+import bisect
 from dataclasses import dataclass
 
 import numpy as np
 
 from core.geometry import box_corners
 from core.scene import DT_S, LIGHT_GREEN, LIGHT_RED, LIGHT_UNKNOWN, LIGHT_YELLOW, AgentTrajectories
+from core.sim import kernels
 from core.sim.driver import MAX_BRAKE_MPS2, DriverParams, idm_accel
 from core.sim.lights import LightSchedule
+from core.sim.packed import PackedPaths
 from core.sim.paths import AgentPath
 
 SCRIPTED, LOG, EXTERNAL = 0, 1, 2
@@ -68,6 +70,9 @@ class Simulator:
         self.stopping_for = np.full(n, np.nan)    # arc of the light stop line we decided to stop for
         self.yielded = np.zeros((n, n), dtype=bool)  # yielded[i, j]: i yielded to j last step
         self.history: list[AgentState] = [self._copy_state()]
+        # all paths in flat arrays: the per-step path reads are one numpy call for all agents (core.sim.packed)
+        self._packed = PackedPaths(paths, speed_limits)
+        self._stops = [[] if p is None else p.stops.tolist() for p in paths]   # sorted stop-line arcs
         self.light_history: list[np.ndarray] = [lights.states(self.t * DT_S)]
         self._external: AgentState | None = None
 
@@ -89,14 +94,12 @@ class Simulator:
             v = st.speed[scripted]
             ds = np.maximum(0.0, v * DT_S + 0.5 * accel * DT_S**2)
             st.speed[scripted] = np.maximum(0.0, v + accel * DT_S)
-            for k, i in enumerate(scripted):
-                path = self.paths[i]
-                assert path is not None
-                self.s[i] = min(self.s[i] + ds[k], path.length_m)
-                xy, h = path.at(self.s[i])
-                st.x[i], st.y[i], st.heading[i] = xy[0, 0], xy[0, 1], h[0]
-                if self.s[i] >= path.length_m:
-                    st.speed[i] = 0.0
+            length = self._packed.length[scripted]
+            s = np.minimum(self.s[scripted] + ds, length)
+            self.s[scripted] = s
+            xy, h = self._packed.at(scripted, s[:, None])
+            st.x[scripted], st.y[scripted], st.heading[scripted] = xy[:, 0, 0], xy[:, 0, 1], h[:, 0]
+            st.speed[scripted[s >= length]] = 0.0
             self.wait_s[scripted] = np.where(st.speed[scripted] < 0.1, self.wait_s[scripted] + DT_S, 0.0)
         self.t += 1
         log_rows = np.flatnonzero(self.controller == LOG)
@@ -144,23 +147,28 @@ class Simulator:
         xy = np.empty((len(rows), len(offsets), 2))
         hd = np.empty((len(rows), len(offsets)))
         arc = np.empty((len(rows), len(offsets)))
-        for k, i in enumerate(rows):
-            path, s_now = self.paths[i], self.s[i]
-            if self.controller[i] == LOG and path is not None:
-                s_now = self.log_arc[i, self.t] if self.log_arc is not None else np.nan
-                path = path if np.isfinite(s_now) else None
-            elif self.controller[i] != SCRIPTED:
-                path = None
-            if path is not None:
-                s = s_now + offsets
-                xy[k], hd[k] = path.at(s)
-                arc[k] = np.where(s <= path.length_m, offsets, np.inf)   # past the end: nothing
-            else:  # constant-velocity extrapolation for agents we cannot read the mind of
-                reach = max(st.speed[i] * CONFLICT_HORIZON_S, 1.0)
-                d = np.array([np.cos(st.heading[i]), np.sin(st.heading[i])])
-                xy[k] = np.array([st.x[i], st.y[i]]) + np.minimum(offsets, reach)[:, None] * d
-                hd[k] = st.heading[i]
-                arc[k] = np.where(offsets <= reach, offsets, np.inf)
+        ctrl = self.controller[rows]
+        has_path = np.isfinite(self._packed.length[rows])
+        s_now = self.s[rows].copy()
+        log = (ctrl == LOG) & has_path
+        if log.any():
+            s_now[log] = self.log_arc[rows[log], self.t] if self.log_arc is not None else np.nan
+        # scripted agents and logs read off their own path follow it; the others are extrapolated
+        on_path = ((ctrl == SCRIPTED) & has_path) | (log & np.isfinite(s_now))
+        k = np.flatnonzero(on_path)
+        if len(k):
+            s = s_now[k][:, None] + offsets
+            xy[k], hd[k] = self._packed.at(rows[k], s)
+            arc[k] = np.where(s <= self._packed.length[rows[k]][:, None], offsets, np.inf)  # past the end: nothing
+        k = np.flatnonzero(~on_path)
+        if len(k):  # constant-velocity extrapolation for agents we cannot read the mind of
+            i = rows[k]
+            reach = np.maximum(st.speed[i] * CONFLICT_HORIZON_S, 1.0)
+            d = np.stack([np.cos(st.heading[i]), np.sin(st.heading[i])], -1)
+            along = np.minimum(offsets, reach[:, None])[..., None] * d[:, None]
+            xy[k] = np.stack([st.x[i], st.y[i]], -1)[:, None] + along
+            hd[k] = st.heading[i][:, None]
+            arc[k] = np.where(offsets <= reach[:, None], offsets, np.inf)
         return xy, arc, hd
 
     def _scripted_accel(self, rows: np.ndarray) -> np.ndarray:
@@ -172,62 +180,47 @@ class Simulator:
         all_win, all_arc, all_h = self._windows(others)              # (O, W, 2), (O, W)
         row_pos = np.searchsorted(others, rows)                      # rows are valid, so they are in others
         win, arc, win_h = all_win[row_pos], all_arc[row_pos], all_h[row_pos]
+        pk = self._packed
 
         # Desired speed: speed limit at the agent, capped by curves ahead (reachable with comfortable braking).
-        v0 = np.empty(len(rows))
-        for k, i in enumerate(rows):
-            path = self.paths[i]
-            assert path is not None
-            lim = self.speed_limits[i]
-            assert lim is not None
-            idx = np.clip(np.searchsorted(path.s, self.s[i] + arc[k][np.isfinite(arc[k])]), 0, len(path.s) - 1)
-            v_curve = np.sqrt(p.lat_accel_mps2[k] / np.maximum(path.curvature[idx], 1e-4))
-            d = arc[k][np.isfinite(arc[k])]
-            v_allowed = np.sqrt(v_curve**2 + 2 * p.decel_mps2[k] * np.maximum(d - half_len[k], 0.0))
-            v0[k] = min(p.speed_factor[k] * lim[idx[0]], float(v_allowed.min()))
-
-        gaps = [np.full(len(rows), np.inf)]
-        obstacle_v = [np.zeros(len(rows))]
+        v0 = kernels.desired_speed(pk.s, pk.curvature, pk.limit, pk.start[rows], pk.end[rows], self.s[rows], arc,
+                                   half_len, p.lat_accel_mps2, p.decel_mps2, p.speed_factor)
 
         # 1. Anything on my path: corners and centre of every other valid box within my corridor.
         boxes = np.stack([st.x[others], st.y[others], st.length[others], st.width[others], st.heading[others]], -1)
         pts = np.concatenate([box_corners(boxes), boxes[:, None, :2]], axis=1)        # (O, 5, 2)
-        lo, hi = _bbox(win, np.isfinite(arc))                                          # (R, 2)
+        lo, hi = kernels.bbox(win, np.isfinite(arc))                                   # (R, 2)
         reach = st.width[rows] / 2 + CORRIDOR_MARGIN_M
-        near = (pts.min(1)[None] <= hi[:, None] + reach[:, None, None]).all(-1) & \
-            (pts.max(1)[None] >= lo[:, None] - reach[:, None, None]).all(-1)         # (R, O)
-        near &= others[None, :] != rows[:, None]
-        lead_gap = np.full(near.shape, np.inf)
-        lead_v = np.zeros(near.shape)
-        on_path = np.zeros(near.shape, dtype=bool)
-        ri, oi = np.nonzero(near)
-        if len(ri):
-            diff = win[ri][:, :, None, :] - pts[oi][:, None, :, :]                      # (P, W, 5, 2)
-            d2 = np.einsum("pwkc,pwkc->pwk", diff, diff)
-            hit = (d2 < (reach[ri] ** 2)[:, None, None]).any(-1) & np.isfinite(arc[ri]) & (arc[ri] > 0)  # (P, W)
-            got = hit.any(1)
-            first = np.argmax(hit, axis=1)
-            gap = np.maximum(arc[ri, first] - half_len[ri] - WINDOW_STEP_M / 2, 0.0)
-            h_at = win_h[ri, first]
-            lv = np.maximum(st.speed[others][oi] * np.cos(st.heading[others][oi] - h_at), 0.0)
-            lead_gap[ri[got], oi[got]] = gap[got]
-            lead_v[ri[got], oi[got]] = lv[got]
-            on_path[ri[got], oi[got]] = True
+        lead_gap, lead_at = kernels.corridor_leads(win, arc, pts, lo, hi, reach, half_len, rows, others,
+                                                   WINDOW_STEP_M)                     # (R, O)
+        on_path = lead_at >= 0
+        gaps = [np.full(len(rows), np.inf)]
+        obstacle_v = [np.zeros(len(rows))]
         if lead_gap.size:
+            k = np.arange(len(rows))
             j = np.argmin(lead_gap, axis=1)
-            gaps.append(lead_gap[np.arange(len(rows)), j])
-            obstacle_v.append(lead_v[np.arange(len(rows)), j])
+            gaps.append(lead_gap[k, j])
+            # the leader's speed along my path where it sits on it (0 where nobody does)
+            got = on_path[k, j]
+            h_at = win_h[k, np.maximum(lead_at[k, j], 0)]
+            o = others[j]
+            lv = np.maximum(st.speed[o] * np.cos(st.heading[o] - h_at), 0.0)
+            obstacle_v.append(np.where(got, lv, 0.0))
 
         # 2. Lights and stop signs on my path; 3. the end of my route.
-        light_states = self.lights.states(self.t * DT_S)
-        stop_gap = np.full(len(rows), np.inf)
+        light_states = self.light_history[-1]          # lights.states(self.t * DT_S), kept by step()
+        s_rows = self.s[rows]
+        fronts = s_rows + half_len
+        stop_gap = self._packed.length[rows] - s_rows - half_len + p.min_gap_m
         for k, i in enumerate(rows):
+            # only the agents with a stop line ahead go through the Python loop below
+            first = bisect.bisect_right(self._stops[i], fronts[k] - 0.5)
+            if first == len(self._stops[i]):
+                continue
             path = self.paths[i]
             assert path is not None
-            front = self.s[i] + half_len[k]
-            stop_gap[k] = path.length_m - self.s[i] - half_len[k] + p.min_gap_m[k]
-            ahead = np.flatnonzero(path.stops > front - 0.5)
-            for q in ahead[:3]:
+            front = fronts[k]
+            for q in range(first, min(first + 3, len(self._stops[i]))):
                 gap = path.stops[q] - front - 0.5
                 light = path.stop_light[q]
                 if light >= 0:
@@ -261,9 +254,8 @@ class Simulator:
         gaps.append(yield_gap)
         obstacle_v.append(np.zeros(len(rows)))
 
-        acc = np.full(len(rows), np.inf)
-        for g, ov in zip(gaps, obstacle_v, strict=True):
-            acc = np.minimum(acc, idm_accel(v, v0, g, v - ov, p))
+        # the most cautious IDM acceleration over every constraint, all in one call
+        acc = idm_accel(v, v0, np.stack(gaps), v - np.stack(obstacle_v), p).min(axis=0)
         return np.clip(acc, -MAX_BRAKE_MPS2, p.accel_mps2)
 
     def _yield_gaps(self, rows, row_pos, others, all_win, all_arc, on_path) -> np.ndarray:
@@ -277,12 +269,12 @@ class Simulator:
         st = self.state
         n = self.num_agents
         step = 2
-        win = all_win[:, ::step]                                          # (O, V, 2)
-        arc = all_arc[:, ::step]
+        win = np.ascontiguousarray(all_win[:, ::step])                  # (O, V, 2)
+        arc = np.ascontiguousarray(all_arc[:, ::step])
         reach = np.maximum(st.speed[others] * CONFLICT_HORIZON_S, 8.0) + st.length[others]
         ok = np.isfinite(arc) & (arc <= reach[:, None])                  # (O, V)
         thr = (st.width[others][:, None] + st.width[others][None, :]) / 2 + CONFLICT_MARGIN_M  # (O, O)
-        lo, hi = _bbox(win, ok)
+        lo, hi = kernels.bbox(win, ok)
         has = (lo[:, None] <= hi[None] + thr[..., None]).all(-1) & (hi[:, None] >= lo[None] - thr[..., None]).all(-1)
         np.fill_diagonal(has, False)
         # only the scripted rows decide (log and external agents do what they do): their decisions alone
@@ -295,17 +287,7 @@ class Simulator:
         follow[row_pos] |= on_path
         follow[:, row_pos] |= on_path.T
         has &= ~follow
-        d_i = np.full(has.shape, np.inf)
-        d_j = np.full(has.shape, np.inf)
-        pi, pj = np.nonzero(has)
-        if len(pi):
-            diff = win[pi][:, :, None, :] - win[pj][:, None, :, :]                    # (P, V, V, 2)
-            d2 = np.einsum("pabc,pabc->pab", diff, diff)
-            close = (d2 < (thr[pi, pj] ** 2)[:, None, None]) & ok[pi][:, :, None] & ok[pj][:, None, :]
-            mine_hit, theirs_hit = close.any(2), close.any(1)                         # (P, V)
-            got = mine_hit.any(1)
-            d_i[pi[got], pj[got]] = arc[pi[got], np.argmax(mine_hit[got], 1)]
-            d_j[pi[got], pj[got]] = arc[pj[got], np.argmax(theirs_hit[got], 1)]
+        d_i, d_j = kernels.conflicts(win, arc, ok, thr, has)
         has &= np.isfinite(d_i)
         v = np.maximum(st.speed[others], 1.0)
         t_i, t_j = d_i / v[:, None], d_j / v[None, :]
@@ -325,11 +307,3 @@ class Simulator:
         self.yielded = new_yield
         return gap[row_pos]
 
-
-def _bbox(points: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-row bounding box (R, 2) lo/hi of points (R, W, 2) where ok (R, W); empty rows get an empty box."""
-    big = np.where(ok[..., None], points, np.nan)
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        lo, hi = np.nanmin(big, axis=1), np.nanmax(big, axis=1)
-    return np.nan_to_num(lo, nan=np.inf), np.nan_to_num(hi, nan=-np.inf)
