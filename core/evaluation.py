@@ -195,8 +195,8 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
                 rows[k] = row
         per_map = {}
         for part in parts:
-            for k, v in part[1].items():
-                per_map[k] = per_map.get(k, 0) + v
+            for map_id, n in part[1].items():
+                per_map[map_id] = per_map.get(map_id, 0) + n
     else:
         assert policy is not None
         rows, per_map = _score(reader, policy_name, policy, route, cases, agents)

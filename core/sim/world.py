@@ -72,7 +72,7 @@ class Simulator:
         self.history: list[AgentState] = [self._copy_state()]
         # all paths in flat arrays: the per-step path reads are one numpy call for all agents (core.sim.packed)
         self._packed = PackedPaths(paths, speed_limits)
-        self._stops = [[] if p is None else p.stops.tolist() for p in paths]   # sorted stop-line arcs
+        self._stops: list[list[float]] = [[] if p is None else p.stops.tolist() for p in paths]  # sorted arcs
         self.light_history: list[np.ndarray] = [lights.states(self.t * DT_S)]
         self._external: AgentState | None = None
 
@@ -197,12 +197,12 @@ class Simulator:
         gaps = [np.full(len(rows), np.inf)]
         obstacle_v = [np.zeros(len(rows))]
         if lead_gap.size:
-            k = np.arange(len(rows))
+            r_all = np.arange(len(rows))
             j = np.argmin(lead_gap, axis=1)
-            gaps.append(lead_gap[k, j])
+            gaps.append(lead_gap[r_all, j])
             # the leader's speed along my path where it sits on it (0 where nobody does)
-            got = on_path[k, j]
-            h_at = win_h[k, np.maximum(lead_at[k, j], 0)]
+            got = on_path[r_all, j]
+            h_at = win_h[r_all, np.maximum(lead_at[r_all, j], 0)]
             o = others[j]
             lv = np.maximum(st.speed[o] * np.cos(st.heading[o] - h_at), 0.0)
             obstacle_v.append(np.where(got, lv, 0.0))
