@@ -129,6 +129,12 @@ def run(host: str, port: int, replicas: int, max_admitted: int, address: str | N
                 raise
             log.warning("ray: the local node did not start in time (a loaded machine?); starting it again")
             ray.shutdown()
+    # ours from here on, replacing the driver's handler ray.init installed (it exits with status 15): a SIGTERM
+    # while the application is still deploying (serve.run answers late on a loaded machine, after the
+    # replicas already serve) must still take it down and exit 0
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
     for attempt in range(PROXY_START_ATTEMPTS):
         try:
             serve.start(http_options={"host": host, "port": port})
@@ -139,9 +145,6 @@ def run(host: str, port: int, replicas: int, max_admitted: int, address: str | N
             log.warning("ray serve: the HTTP proxy is not up after 60 s (a loaded machine?); waiting again")
     serve.run(application(replicas, max_admitted, replica_cpus), name=APP_NAME, route_prefix="/")
     log.info("ray serve: %d replica(s) of the planning service on http://%s:%d", replicas, host, port)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
     stop.wait()
     serve.delete(APP_NAME)
     serve.shutdown()
