@@ -20,6 +20,8 @@ import math
 import numpy as np
 from numba import njit
 
+from core.sim.kernels import project
+
 
 @njit(cache=True)
 def first_contacts(ego, ego_cos, ego_sin, ego_reach, others, oth_cos, oth_sin, oth_reach, valid):
@@ -91,18 +93,6 @@ def settled_by_cells(corners, centres, cells, origin, cell_m, wanted_dense):
 def project_many(points, a, ab, ab2, arc):
     """Arc position (N,) along a polyline of each point (N, 2): ``core.geometry.project_to_polyline``'s
     ``s`` (the nearest segment, the first on ties), given its segments' starts ``a`` (P-1, 2), directions
-    ``ab``, squared lengths ``ab2`` (floored at 1e-12) and the arc length at each vertex ``arc`` (P,)."""
-    n, m = points.shape[0], a.shape[0]
-    out = np.empty(n)
-    for i in range(n):
-        best, best_k, best_t = np.inf, 0, 0.0
-        for k in range(m):
-            apx, apy = points[i, 0] - a[k, 0], points[i, 1] - a[k, 1]
-            t = (apx * ab[k, 0] + apy * ab[k, 1]) / ab2[k]
-            t = min(max(t, 0.0), 1.0)
-            qx, qy = points[i, 0] - (a[k, 0] + t * ab[k, 0]), points[i, 1] - (a[k, 1] + t * ab[k, 1])
-            d2 = qx ** 2 + qy ** 2
-            if d2 < best:
-                best, best_k, best_t = d2, k, t
-        out[i] = arc[best_k] + best_t * math.sqrt(ab2[best_k])
-    return out
+    ``ab``, squared lengths ``ab2`` (floored at 1e-12) and the arc length at each vertex ``arc`` (P,): the
+    scripted world's compiled projection (``core.sim.kernels.project``), its arc positions only."""
+    return project(points, a, ab, ab2, arc)[0]
