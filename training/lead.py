@@ -21,6 +21,14 @@ from typing import NamedTuple
 
 import torch
 
+from core.planning.sign_memory import (
+    ALIGNED_COS,
+    RANGE_M,
+    SIGN_CLEAR_GAP_M,
+    SIGN_CLEAR_MPS,
+    STILL_MPS,
+    STOP_LINE_CORRIDOR_M,
+)
 from core.scene import DT_S
 from core.sim.driver import MAX_BRAKE_MPS2
 from core.sim.world import CONFLICT_HORIZON_S, CONFLICT_MARGIN_M, STOP_SIGN_WAIT_S, WINDOW_M, YIELD_BUFFER_M
@@ -28,9 +36,8 @@ from training.route_frame import RouteState, route_state
 
 LEAD_FEATURES = 6
 CORRIDOR_M = 1.75          # |lateral offset| of a car's centre from the route: the AV's lane (lanes ~3.5 m)
-STOP_LINE_CORRIDOR_M = 1.5
-ALIGNED_COS = 0.7          # a stop line (or a car) within 45 deg of the route's direction is on it
-RANGE_M = 60.0             # beyond this no lead: 4 s at the 50 km/h limit
+# a stop line (or a car) within 45 deg of the route's direction is on it (ALIGNED_COS); beyond RANGE_M (4 s at the
+# 50 km/h limit) no lead; the sign constants live with the service's replay of the same rule
 GAP_SCALE_M = 20.0
 SPEED_SCALE_MPS = 10.0
 _FAR = 1e4
@@ -46,8 +53,7 @@ IDM_ACCEL_MPS2, IDM_DECEL_MPS2, IDM_HEADWAY_S, IDM_MIN_GAP_M = 1.6, 2.0, 1.5, 2.
 IDM_DESIRED_SPEED_MPS = 0.925 * 50 / 3.6
 # stop and yield signs, as the expert treats them (``core.sim.world``): stop at the line, stand still for
 # STOP_SIGN_WAIT_S, then go; a sign counts as stopped at within SIGN_CLEAR_GAP_M of its line below
-# SIGN_CLEAR_MPS, and standing still is below STILL_MPS
-SIGN_CLEAR_GAP_M, SIGN_CLEAR_MPS, STILL_MPS = 2.0, 0.3, 0.1
+# SIGN_CLEAR_MPS, and standing still is below STILL_MPS (all from ``core.planning.sign_memory``)
 SIGN_STATE = 2             # the carried state: [seconds standing still, route arc of the last sign cleared]
 # curves, as the expert takes them: its desired speed is capped by sqrt(a_lat / curvature) of the path ahead,
 # reachable with comfortable braking (a_lat the middle of its [1.8, 2.8] m/s^2, the braking IDM's b)

@@ -22,7 +22,7 @@ from core.geometry import polyline_arclength, project_to_polyline
 from core.scene import DT_S
 from core.sim.world import STOP_SIGN_WAIT_S
 
-# the prior's constants (training.lead; imported there from here would pull torch into core)
+# the prior's constants: ``training.lead`` imports them from here (core may not import torch)
 STILL_MPS = 0.1               # standing still
 SIGN_CLEAR_GAP_M = 2.0        # a line counts as stopped at within this bumper gap ...
 SIGN_CLEAR_MPS = 0.3          # ... below this speed
