@@ -326,6 +326,20 @@ def test_default_model_loads_and_matches_its_run():
     np.testing.assert_allclose(res.log_probs, ref.log_probs[0].numpy(), atol=1e-3, rtol=1e-4)
 
 
+def test_the_default_models_run_is_committed_not_ignored():
+    """The run beside models/default must travel with a clone: a run kept only in the working tree (``/runs/*`` is
+    ignored unless .gitignore lets it through) passes the test above here and fails it on CI's clean clone."""
+    if not (REPO / ".git").exists() or shutil.which("git") is None:
+        pytest.skip("not a git checkout")
+    run = json.loads((DEFAULT / "manifest.json").read_text())["training"]["run"]
+    for name in ("config.json", "checkpoint.pt", "best.pt"):
+        path = f"{run}/{name}"
+        if not (REPO / path).exists() and name == "best.pt":
+            continue
+        ignored = subprocess.run(["git", "-C", str(REPO), "check-ignore", "-q", path], check=False).returncode == 0
+        assert not ignored, f"{path} is git-ignored: a clean clone lacks the default model's run (.gitignore)"
+
+
 @pytest.mark.parametrize(("step", "route_frame", "curvature"),
                          [("fused", True, True), ("fused", True, False), ("fused", False, True),
                           pytest.param("traced", False, True, marks=pytest.mark.slow)])
