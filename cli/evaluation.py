@@ -36,6 +36,11 @@ def configure_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--actions", choices=("sample", "mode"), default="sample",
                    help="a trained run's actions: sampled from the mixture as in the paper (default) or the mean "
                         "of its most likely component (a deterministic reference)")
+    p.add_argument("--policy-route", choices=("goal", "lane_follow"),
+                   help="a trained run's route: the goal route it is judged by or, not told the goal, its own "
+                        "lane ahead and straight on at forks (core.routing.lane_follow: the route-conditioning "
+                        "ablation, judged against the same goal route); default: the run's own (goal, or "
+                        "lane_follow for a run trained with --lane-follow)")
     p.add_argument("--checkpoint-file", choices=("best", "last"), default="best",
                    help="a trained run's best.pt (closed-loop validation; default) or checkpoint.pt (last step)")
     p.add_argument("--url", metavar="URL", help="--policy service: the service's base URL (planner serve)")
@@ -107,14 +112,17 @@ def run_eval(args: argparse.Namespace) -> int:
         from training.closed_loop import LearnedPolicy
 
         batch_policy = LearnedPolicy(args.policy, seed=args.seed, naive=args.encoder == "naive",
-                                     checkpoint=args.checkpoint_file, actions=args.actions)
+                                     checkpoint=args.checkpoint_file, actions=args.actions,
+                                     route_source=args.policy_route)
         name = f"{batch_policy.name} (step {batch_policy.step})"
         if batch_policy.naive:
             name += ", naive encoder"
         if batch_policy.actions == "mode":
             name += ", mode actions"
-    elif args.encoder != "efficient" or args.actions != "sample":
-        raise PlannerError("--encoder and --actions apply to trained runs only")
+        if batch_policy.route_source == "lane_follow":
+            name += ", not told the goal (lane-follow route)"
+    elif args.encoder != "efficient" or args.actions != "sample" or args.policy_route is not None:
+        raise PlannerError("--encoder, --actions and --policy-route apply to trained runs only")
     if served is None:
         report = evaluate(DatasetReader(args.data), name, args.test_set, route=args.route, limit=args.limit,
                           seed=args.seed, workers=args.workers, batch_policy=batch_policy, agents=args.agents)
@@ -122,6 +130,7 @@ def run_eval(args: argparse.Namespace) -> int:
         info = batch_policy.run_info
         report["policy_run"] = {"dir": str(args.policy), "step": batch_policy.step,
                                 "checkpoint_file": batch_policy.checkpoint_file, "actions": batch_policy.actions,
+                                "route_source": batch_policy.route_source,
                                 "config": info.get("config"),
                                 "dataset_id": info.get("dataset_id"), "git_commit": info.get("git_commit"),
                                 "command": info.get("command")}

@@ -100,7 +100,9 @@ def configure_train(p: argparse.ArgumentParser) -> None:
                             "3.25 / 5 m/s^2), else drives through, as the expert does",
               yield_turning="with --yield-prior: the agents' paths bend at their yaw rates (a turning car claims "
                             "no conflict on a route it never reaches)",
-              compile="torch.compile the rollout step (faster closed-loop steps after ~1-2 min of compiling)")
+              compile="torch.compile the rollout step (faster closed-loop steps after ~1-2 min of compiling)",
+              lane_follow="variants without route: not told the goal, the route group, --route-frame and the "
+                          "priors follow the AV's lane, straight on at forks (core.routing.lane_follow)")
     p.add_argument("--init-from", type=Path, metavar="runs/NAME",
                    help="start a fresh run from another policy: a run directory (best.pt, else checkpoint.pt) "
                         "or a .pt file")
@@ -121,7 +123,8 @@ def run_train(args: argparse.Namespace) -> int:
                       yield_prior=args.yield_prior, light_dilemma=args.light_dilemma, yield_turning=args.yield_turning,
                       disc_warmup=args.disc_warmup,
                       agent_corridor=args.agent_corridor, disc_dynamics=args.disc_dynamics,
-                      relative_mgail=args.relative_mgail, init_from=str(args.init_from) if args.init_from else None)
+                      relative_mgail=args.relative_mgail, lane_follow=args.lane_follow,
+                      init_from=str(args.init_from) if args.init_from else None)
     last = train(cfg, ["planner", *sys.argv[1:]])
     if os.environ.get("RANK", "0") != "0":                          # under torchrun, rank 0 speaks
         return 0

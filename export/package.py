@@ -40,6 +40,9 @@ def export_run(run_dir: str | Path, out_dir: str | Path, name: str | None = None
 
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     learned = LearnedPolicy(run_dir)
+    if learned.route_source != "goal":      # /plan conditions every model on the request's goal route
+        raise ModelError(f"{run_dir} was trained not told the goal (--lane-follow, an ablation): the service gives "
+                         "every model the goal route, so it cannot serve it")
     policy, features = learned.policy, learned.features
     report_path = Path(eval_report) if eval_report else Path("reports") / f"{run_dir.name}_unbiased.json"
     if eval_report and not report_path.is_file():

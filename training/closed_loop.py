@@ -23,6 +23,7 @@ import torch
 from core.errors import PlannerError
 from core.features import FeatureConfig, feature_config_from_dict, from_frame, to_frame
 from core.maps import load_map
+from core.routing.lane_follow import without_goal
 from core.scene import CURRENT_STEP, DT_S, SEGMENT_STEPS, RouteRef, Segment
 from core.sim.reactive import ReactiveAgents
 from training.batch import collate, segment_example
@@ -33,13 +34,14 @@ from training.losses import policy_rollout
 from training.model import Policy, PolicyConfig
 
 HORIZON = SEGMENT_STEPS - CURRENT_STEP - 1          # the whole 9 s future
+ROUTE_SOURCES = ("goal", "lane_follow")
 
 
 class LearnedPolicy:
     batch_size = 32
 
     def __init__(self, run_dir: str | Path, seed: int = 0, naive: bool = False, checkpoint: str = "best",
-                 actions: str = "sample"):
+                 actions: str = "sample", route_source: str | None = None):
         run = Path(run_dir)
         if checkpoint not in ("best", "last"):
             raise PlannerError(f"checkpoint must be best or last, got {checkpoint!r}")
@@ -54,23 +56,31 @@ class LearnedPolicy:
         policy = Policy(PolicyConfig(**cfg))
         state = torch.load(ckpt_path, map_location="cpu", weights_only=True)
         policy.load_state_dict(state["policy"])
-        self._setup(run.name, policy, run_features(info), seed, naive, actions)
+        # a run not told the goal (TrainConfig.lane_follow) follows its lane unless the caller says otherwise
+        own = "lane_follow" if info.get("config", {}).get("lane_follow") else "goal"
+        self._setup(run.name, policy, run_features(info), seed, naive, actions, route_source or own)
         self.run_info = info
         self.step = int(state.get("step", 0))
         self.checkpoint_file = ckpt_path.name
 
     @classmethod
-    def live(cls, policy: Policy, features: FeatureConfig, seed: int = 0, name: str = "validation") -> LearnedPolicy:
+    def live(cls, policy: Policy, features: FeatureConfig, seed: int = 0, name: str = "validation",
+             route_source: str = "goal") -> LearnedPolicy:
         """A policy object (e.g. the one being trained) as an evaluation policy; call under ``torch.no_grad``."""
         self = cls.__new__(cls)
-        self._setup(name, policy, features, seed, False, "sample")
+        self._setup(name, policy, features, seed, False, "sample", route_source)
         self.run_info, self.step, self.checkpoint_file = {}, 0, ""
         return self
 
     def _setup(self, name: str, policy: Policy, features: FeatureConfig, seed: int, naive: bool,
-               actions: str) -> None:
+               actions: str, route_source: str) -> None:
         if actions not in ("sample", "mode"):
             raise PlannerError(f"actions must be sample or mode, got {actions!r}")
+        if route_source not in ROUTE_SOURCES:
+            raise PlannerError(f"route_source must be one of {', '.join(ROUTE_SOURCES)}, got {route_source!r}")
+        # goal: the policy follows the goal route it is judged by; lane_follow: it is not told the goal and
+        # follows its lane, straight on at forks (core.routing.lane_follow; the route-conditioning ablation)
+        self.route_source = route_source
         self.name = name
         self.actions = actions      # sample: the paper's evaluation; mode: the best component's mean
         self.naive = naive          # the naive re-encoding encoder form (same parameters; the ablation row)
@@ -84,7 +94,9 @@ class LearnedPolicy:
         None): the AV is stepped inside them, the packed agents they control seen where they are."""
         examples = []
         for seg, route in zip(segments, routes, strict=True):
-            conditioned = dataclasses.replace(seg, logged_route=route)   # the goal route the policy follows
+            conditioned = dataclasses.replace(seg, logged_route=route)   # the goal route the policy follows ...
+            if self.route_source == "lane_follow":                       # ... or, not told it, its lane
+                conditioned = without_goal(conditioned)
             examples.append(segment_example(conditioned, load_map(seg.map_id), HORIZON, self.features))
         batch = collate(examples)
         noise = draw_noise((len(examples), 1, HORIZON), self.policy.cfg.num_components, self.generator)

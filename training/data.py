@@ -30,6 +30,7 @@ from core.data.reader import DatasetReader
 from core.features import FeatureConfig
 from core.maps import load_map
 from core.maps.types import RoadMap
+from core.routing.lane_follow import without_goal
 from training.augment import Dart, Perturbation, dart_example, perturb_example
 from training.batch import SceneBatch, SceneExample, collate, segment_example
 
@@ -108,8 +109,9 @@ class SegmentExamples:
     the default packing is ~60 kB, so 2048 cost ~120 MB per process)."""
 
     def __init__(self, root: str | Path, horizon: int, features: FeatureConfig | None = None,
-                 cache_size: int = 2048, reader: DatasetReader | None = None):
+                 cache_size: int = 2048, reader: DatasetReader | None = None, route_source: str = "goal"):
         self.root, self.horizon = os.fspath(root), horizon
+        self.route_source = route_source      # lane_follow: packed along the lane-follow route, not the goal
         self.features = features or FeatureConfig()
         self.cache_size = cache_size
         self._reader: DatasetReader | None = reader      # an open reader to share (opening maps every shard)
@@ -128,6 +130,8 @@ class SegmentExamples:
             self._cache.move_to_end(index)
             return self._cache[index]
         segment = self.reader[index]
+        if self.route_source == "lane_follow":
+            segment = without_goal(segment)
         if segment.map_id not in self._maps:
             self._maps[segment.map_id] = load_map(segment.map_id)
         example = segment_example(segment, self._maps[segment.map_id], self.horizon, self.features)

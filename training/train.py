@@ -190,7 +190,7 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
     if len(train_pool) == 0:
         raise PlannerError(f"{cfg.data}: no train segments")
     features = cfg.features()
-    examples = SegmentExamples(cfg.data, cfg.horizon, features)
+    examples = SegmentExamples(cfg.data, cfg.horizon, features, route_source=cfg.route_source)
     perturbation = Perturbation(probability=cfg.perturb) if cfg.perturb else None
     dart = Dart(probability=cfg.dart) if cfg.dart else None
     batches = StepBatches(examples, train_pool, cfg.batch_size, cfg.seed, cfg.steps, rank, world, perturbation,
@@ -207,11 +207,11 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
                         yield_turning=cfg.yield_turning)
     base = dataclasses.replace(base, encoder=dataclasses.replace(base.encoder, route_frame=cfg.route_frame,
                                                                  lead_features=cfg.lead_features))
-    policy = Policy(with_route(base, cfg.route))
+    policy = Policy(with_route(base, cfg.path))
     disc_cfg = DiscriminatorConfig()
     if cfg.disc_dynamics:
         disc_cfg = dataclasses.replace(disc_cfg, encoder=dataclasses.replace(disc_cfg.encoder, ego_motion="dynamics"))
-    disc = Discriminator(with_route(disc_cfg, cfg.route)) if cfg.adversarial else None
+    disc = Discriminator(with_route(disc_cfg, cfg.path)) if cfg.adversarial else None
     if cfg.compile:                      # the step is called T times per rollout with the same shapes
         policy.step = torch.compile(policy.step, dynamic=False)  # type: ignore[method-assign]
     opt_policy = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
@@ -310,7 +310,8 @@ def train(cfg: TrainConfig, argv: Sequence[str] | None = None) -> dict[str, Any]
         judged = ema_policy if ema_policy is not None else policy
         with torch.no_grad():
             report = evaluate(reader, "validation", "validation", limit=cfg.val_closed_loop, seed=cfg.seed,
-                              batch_policy=LearnedPolicy.live(judged, features, seed=cfg.seed))
+                              batch_policy=LearnedPolicy.live(judged, features, seed=cfg.seed,
+                                                              route_source=cfg.route_source))
         policy.train()
         m = report["metrics"]
         val = {f"val_{k}": m[k]["mean"] for k in ("success", "offroad", "collision", "route_failure",

@@ -78,6 +78,9 @@ class TrainConfig:
     #                                      for mgail_bc* variants (None: the paper's 2/3)
     ema: float = 0.0                     # Polyak average of the policy's weights, decay per step (0: off);
     #                                      closed-loop validation and best.pt use the average
+    lane_follow: bool = False            # variants without route: the route group, route frame and priors
+    #                                      follow the lane-follow route (core.routing.lane_follow: the AV's lane,
+    #                                      straight on at forks), not the goal, which it is not told
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -103,14 +106,19 @@ class TrainConfig:
             raise PlannerError(f"ema must be in [0, 1), got {self.ema}")
         if self.disc_dynamics and not self.adversarial:
             raise PlannerError("disc_dynamics needs an adversarial (mgail*) variant")
-        if self.agent_corridor < 0 or (self.agent_corridor and not self.route):
-            raise PlannerError("agent_corridor must be >= 0 and needs a route variant (it packs along the route)")
-        if self.lead_features and not (self.route_frame and self.route):
-            raise PlannerError("lead_features needs route-frame features and a route variant")
+        if self.lane_follow and self.route:
+            raise PlannerError("lane_follow is for the variants without route (a route variant follows its goal)")
+        if self.agent_corridor < 0 or (self.agent_corridor and not self.path):
+            raise PlannerError("agent_corridor must be >= 0 and needs a route variant or lane_follow (it packs "
+                               "along the route)")
+        if self.lead_features and not (self.route_frame and self.path):
+            raise PlannerError("lead_features needs route-frame features and a route variant or lane_follow")
+        if self.route_frame and not self.path:
+            raise PlannerError("route_frame needs a route variant or lane_follow (a path to measure against)")
         if self.lane_prior < 0 or (self.lane_prior and not (self.residual_actions and self.route_frame
-                                                             and self.route)):
+                                                             and self.path)):
             raise PlannerError("lane_prior must be >= 0 and needs residual actions, route-frame features and a "
-                               "route variant")
+                               "route variant or lane_follow")
         if self.idm_prior and not (self.lane_prior and self.lead_features):
             raise PlannerError("idm_prior needs lane_prior and lead_features")
         if self.lane_prior_rate < 0 or (self.lane_prior_rate and not self.lane_prior):
@@ -125,6 +133,16 @@ class TrainConfig:
         return self.variant.endswith("_route")
 
     @property
+    def path(self) -> bool:
+        """Whether the policy follows a path: its goal route, or (lane_follow) the lane-follow route."""
+        return self.route or self.lane_follow
+
+    @property
+    def route_source(self) -> str:
+        """What the policy is conditioned on (``training.closed_loop.ROUTE_SOURCES``)."""
+        return "lane_follow" if self.lane_follow else "goal"
+
+    @property
     def adversarial(self) -> bool:
         return self.variant.startswith("mgail")
 
@@ -134,9 +152,9 @@ class TrainConfig:
         return self.adversarial or "_traj" in self.variant
 
     def features(self) -> FeatureConfig:
-        """Route variants pack the roadgraph along the route corridor too; the others never see the route,
-        not even through which roadgraph points are packed."""
-        if not self.route:
+        """Route variants pack the roadgraph along the route corridor too (lane_follow: along its path); the
+        others never see the route, not even through which roadgraph points are packed."""
+        if not self.path:
             return FeatureConfig(roadgraph_corridor_m=0.0)
         return FeatureConfig(max_signs=SIGN_SLOTS if self.sign_prior else 0, agent_corridor_m=self.agent_corridor)
 
