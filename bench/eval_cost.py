@@ -6,7 +6,7 @@
    re-spawning an episode (once per episode and process).
 2. ``planner eval`` itself, wall time of the whole command (set-up included), for Playback and for a trained
    run, each with ``--agents log`` and ``--agents scripted`` on the same N Interactive segments with
-   ``--workers 2`` (trained runs evaluate in one process: ``--workers`` does not apply to them),
+   ``--workers 2`` (trained runs too: each worker a block of the batches, the same draws as one process),
    extrapolated to 2,000 segments (wall / N x 2,000: set-up included, so an upper bound) and as ratios
    against the log-agent run. With ``--baseline-tree`` (a checkout of the code before the change) the
    scripted runs are repeated with the old code and their reports compared: per-segment columns and
@@ -129,8 +129,8 @@ def planner_eval(tree: Path, policy: str, agents: str, args, out: Path, setup: f
 
 def idle_estimate_min(e: dict, setup: float) -> float:
     """Minutes for 2,000 segments on an idle 2-core machine from the run's CPU seconds: each process sets up
-    once (``setup``), the rest scales with the segments; ``--workers 2`` runs on both cores, a trained run
-    (one process, OMP_NUM_THREADS=1) on one."""
+    once (``setup``), the rest scales with the segments; ``--workers 2`` runs on both cores (OMP_NUM_THREADS=1
+    in each), one process on one."""
     procs = e["workers"]
     per_segment = max(e["cpu_seconds"] - procs * setup, 0.0) / e["segments"]
     return round((procs * setup + per_segment * BUDGET_SEGMENTS) / min(procs, 2) / 60, 1)
@@ -225,7 +225,7 @@ def markdown(r: dict) -> str:
              "2,000 segments: from this run's wall time with the set-up counted once, and (the budget verdict, "
              "since the shared machine's other jobs stretch wall time) on an idle 2-core machine from the CPU "
              "seconds: each process's set-up once plus the per-segment CPU x 2,000, over 2 cores with "
-             "`--workers 2`, over 1 for a trained run (one process, `--workers` does not apply).", "",
+             "the run's workers (at most 2).", "",
              "| policy | agents | code | segments | workers | wall s | CPU s | 2,000 segments: idle 2 cores (min) | "
              "from wall, set-up once (min) | wall vs log agents | load after |",
              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|"]

@@ -125,17 +125,31 @@ def _score_chunk(root: str, policy_name: str, route: str, cases: list[TestCase],
     return _score(DatasetReader(root), policy_name, POLICIES[policy_name], route, cases, agents)
 
 
-# segments, goal routes and (reactive agents) one world per segment or None -> rollouts
+# segments, goal routes and (reactive agents) one world per segment or None -> rollouts; for --workers it also
+# has ``factory`` (a picklable zero-argument callable that builds it again, in a worker process) and
+# ``skip(n)`` (advance its noise stream past n segments' draws)
 BatchPolicy = Callable[[list[Segment], list[RouteRef], list[ReactiveAgents | None]], list[Segment]]
 
 
+def _score_batched_block(root: str, factory: Callable[[], BatchPolicy], route: str, cases: list[TestCase],
+                         batch_size: int, agents: str, only: range) -> tuple[list, dict[str, int]]:
+    """Worker-process entry for a trained run: its own policy, a contiguous block of the batches."""
+    return _score_batched(DatasetReader(root), factory(), route, cases, batch_size, agents, only)
+
+
 def _score_batched(reader: DatasetReader, policy: BatchPolicy, route: str, cases: list[TestCase],
-                   batch_size: int, agents: str = "log") -> tuple[list, dict[str, int]]:
-    """Learned policies roll out many segments at once (batched inference), then score each."""
+                   batch_size: int, agents: str = "log", only: range | None = None) -> tuple[list, dict[str, int]]:
+    """Learned policies roll out many segments at once (batched inference), then score each. ``only``: the
+    batches (by number) to score; the others only advance the policy's noise stream (``skip``), so a worker
+    scoring a block draws what one process scoring all of them would."""
     rows = []
     per_map: dict[str, int] = {}
-    for k in range(0, len(cases), batch_size):
+    for b, k in enumerate(range(0, len(cases), batch_size)):
         chunk = cases[k:k + batch_size]
+        if only is not None and b not in only:
+            if b < only.start:
+                policy.skip(len(chunk))  # type: ignore[attr-defined]
+            continue
         segs = [reader[c.index] for c in chunk]
         goals = [goal_route(s, route) for s in segs]
         worlds = [_world(s, c, agents) for s, c in zip(segs, chunk, strict=True)]
@@ -151,7 +165,8 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
              batch_policy: BatchPolicy | None = None, batch_size: int = 32, agents: str = "log") -> dict:
     """Score ``policy`` (or the named built-in, or a ``batch_policy`` such as a trained run) on ``test_set``;
     returns the report dict. ``workers`` > 1 scores built-in policies in that many processes
-    (order-independent: the pooled numbers are the same). ``agents``: how the other road users move
+    (order-independent: the pooled numbers are the same), and trained runs too (the same draws as one
+    process). ``agents``: how the other road users move
     (``core.sim.reactive``): ``log`` playback, or ``scripted`` for the Interactive set's 8 chosen agents."""
     if agents not in AGENT_KINDS:
         raise PlannerError(f"unknown agent kind {agents!r}; known: {', '.join(AGENT_KINDS)}")
@@ -174,7 +189,9 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
     if not cases:
         raise PlannerError(f"test set {test_set!r} is empty in {reader.root}")
     per_map: dict[str, int]
-    if batch_policy is not None:
+    if batch_policy is not None and workers > 1:
+        rows, per_map = _score_batched_in_workers(reader, batch_policy, route, cases, batch_size, agents, workers)
+    elif batch_policy is not None:
         rows, per_map = _score_batched(reader, batch_policy, route, cases, batch_size, agents)
     elif workers > 1 and policy_name in POLICIES:
         from concurrent.futures import ProcessPoolExecutor
@@ -202,7 +219,34 @@ def evaluate(reader: DatasetReader, policy_name: str, test_set: str, route: str 
         rows, per_map = _score(reader, policy_name, policy, route, cases, agents)
     return report_from_rows(policy_name, test_set, route, rows, per_map, reader, cases,
                             time.perf_counter() - t0, agents=agents, cpu_seconds=_cpu_s() - cpu0,
-                            workers=workers if batch_policy is None else 1)
+                            workers=workers)
+
+
+def _score_batched_in_workers(reader: DatasetReader, policy: BatchPolicy, route: str, cases: list[TestCase],
+                              batch_size: int, agents: str, workers: int) -> tuple[list, dict[str, int]]:
+    """A trained run in ``workers`` processes, each a contiguous block of the batches in the one-process order:
+    the same batches, the same noise, so the same report as one process (tested). Spawned, not forked: the
+    parent holds torch's thread pools."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    factory = getattr(policy, "factory", None)
+    if factory is None or not hasattr(policy, "skip"):
+        raise PlannerError("--workers > 1 needs a policy that can be rebuilt in a worker (a trained run directory)")
+    n_batches = -(-len(cases) // batch_size)
+    workers = min(workers, n_batches)
+    bounds = [n_batches * w // workers for w in range(workers + 1)]
+    blocks = [range(bounds[w], bounds[w + 1]) for w in range(workers)]
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        parts = list(pool.map(_score_batched_block, [str(reader.root)] * workers, [factory] * workers,
+                              [route] * workers, [cases] * workers, [batch_size] * workers, [agents] * workers,
+                              blocks))
+    rows = [row for part in parts for row in part[0]]
+    per_map: dict[str, int] = {}
+    for part in parts:
+        for map_id, n in part[1].items():
+            per_map[map_id] = per_map.get(map_id, 0) + n
+    return rows, per_map
 
 
 def score_segment(rollout: Segment, logged: Segment, route: RouteRef) -> dict:

@@ -487,3 +487,22 @@ def test_a_run_not_told_the_goal_follows_its_lane_whatever_the_goal(dataset, tmp
         export_run(out, tmp_path / "model")
     with pytest.raises(PlannerError, match="without route"):
         TrainConfig("bc_route", "d", "o", lane_follow=True)
+
+
+def test_a_trained_run_scores_the_same_in_worker_processes(dataset, tmp_path):
+    """evaluate(workers=2) on a trained run: each worker a block of the batches, the noise stream advanced past
+    the others' (LearnedPolicy.skip), so every segment's rollout and metrics are one process's, bit for bit."""
+    from core.data import DatasetReader
+    from core.evaluation import evaluate
+    from training.closed_loop import LearnedPolicy
+
+    out = tmp_path / "bc_route"
+    train(TrainConfig("bc_route", str(dataset), str(out), steps=1, batch_size=2, horizon=4, eval_every=1,
+                      val_segments=2))
+    reader = DatasetReader(dataset)
+    one = evaluate(reader, "r", "unbiased", batch_policy=LearnedPolicy(out, seed=3), batch_size=2)
+    two = evaluate(reader, "r", "unbiased", batch_policy=LearnedPolicy(out, seed=3), batch_size=2, workers=2)
+    assert one["n_segments"] >= 5 and two["workers"] == 2                     # at least three batches to split
+    assert one["per_segment"] == two["per_segment"] and one["metrics"] == two["metrics"]
+    other = evaluate(reader, "r", "unbiased", batch_policy=LearnedPolicy(out, seed=4), batch_size=2)
+    assert other["per_segment"] != one["per_segment"]                         # the seed's noise shows in them

@@ -14,6 +14,7 @@ runs made before it was recorded used the radius-only packing).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
 
@@ -59,6 +60,8 @@ class LearnedPolicy:
         # a run not told the goal (TrainConfig.lane_follow) follows its lane unless the caller says otherwise
         own = "lane_follow" if info.get("config", {}).get("lane_follow") else "goal"
         self._setup(run.name, policy, run_features(info), seed, naive, actions, route_source or own)
+        # rebuilds this policy in an evaluation worker (core.evaluation, --workers)
+        self.factory = functools.partial(LearnedPolicy, run, seed, naive, checkpoint, actions, self.route_source)
         self.run_info = info
         self.step = int(state.get("step", 0))
         self.checkpoint_file = ckpt_path.name
@@ -87,6 +90,10 @@ class LearnedPolicy:
         self.policy = policy.eval()
         self.generator = torch.Generator().manual_seed(seed)
         self.features = features
+
+    def skip(self, n: int) -> None:
+        """Advance the noise stream past a call on ``n`` segments (what a worker scoring later batches skips)."""
+        draw_noise((n, 1, HORIZON), self.policy.cfg.num_components, self.generator)
 
     def __call__(self, segments: list[Segment], routes: list[RouteRef],
                  worlds: list[ReactiveAgents | None] | None = None) -> list[Segment]:
