@@ -9,7 +9,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from core.maps.lane_index import ON_OUTLINE_M, LaneIndex, _distance_to_outline
-from core.metrics.checks import OFFROAD_TOLERANCE_M
+from core.metrics.checks import OFFROAD_TOLERANCE_M, ROUTE_TOLERANCE_M
+from core.metrics.lane_grid import LaneGrid
 
 
 class FastLaneQuery:
@@ -96,6 +97,14 @@ class FastLaneQuery:
         self.cells = cells.reshape(nx, ny)
         self.sample_dense = dense
         self.seg_dense = np.searchsorted(self.lane_ids_sorted, self.seg_lane)
+
+    def exact_grid(self) -> LaneGrid:
+        """The compiled exact test's per-map grid (``core.metrics.lane_grid``) for the verification's
+        tolerances, built on first use (the service builds it at start-up)."""
+        grid = self.__dict__.get("_exact_grid")
+        if grid is None:
+            grid = self._exact_grid = LaneGrid(self, max(OFFROAD_TOLERANCE_M, ROUTE_TOLERANCE_M))
+        return grid
 
     def _cell_lanes(self, pts: np.ndarray) -> np.ndarray:
         """(N,) dense lane index settling each point's cell, -1 where none (or outside the grid)."""
