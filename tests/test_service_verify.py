@@ -135,7 +135,7 @@ def test_lane_checks_equal_core_checks_per_candidate():
     y = base[1] + np.cumsum(step * np.sin(heading), axis=1)
     boxes = np.stack([x, y, np.full((s, t), 4.5), np.full((s, t), 2.0), heading], axis=-1)
     road = frozenset([lane.id, *lane.successors])
-    off, route = lane_checks(boxes, fast, road, chunk_steps=7)
+    off, route = lane_checks(boxes, fast, road)
     ref_off = np.array([first_true(offroad_steps(b, index)) for b in boxes])
     ref_route = np.array([first_true(route_failure_steps(b[:, :2], road, index)) for b in boxes])
     np.testing.assert_array_equal(off, ref_off)

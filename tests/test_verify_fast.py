@@ -11,7 +11,7 @@ import zlib
 import numpy as np
 import pytest
 
-from core.geometry import box_corners, project_to_polyline
+from core.geometry import project_to_polyline
 from core.maps import load_map
 from core.maps.lane_index import LaneIndex
 from core.metrics.lane_query import FastLaneQuery
@@ -149,17 +149,45 @@ def test_verify_equals_todays_implementation_field_by_field(map_id):
 
 
 @pytest.mark.maps
-def test_lane_checks_settle_most_points_by_the_grid_and_equal_the_reference():
+def test_lane_checks_equal_the_reference_on_candidates_leaving_the_road_and_route():
     road_map, lanes = _town("carla_Town03")
     rng = np.random.default_rng(5)
-    poses, _, road = _candidates_on(road_map, rng, 32, 90)
-    boxes = fast.ego_boxes(poses[:, 1:], 4.5, 2.0)
-    for chunk in (7, 15, 30, 90):
-        got = fast.lane_checks(boxes, lanes, road, chunk_steps=chunk)
+    hits = np.zeros(2, int)
+    for _ in range(3):
+        poses, _, road = _candidates_on(road_map, rng, 32, 90)
+        boxes = fast.ego_boxes(poses[:, 1:], 4.5, 2.0)
+        got = fast.lane_checks(boxes, lanes, road)
         want = ref.lane_checks(boxes, lanes, road)
         np.testing.assert_array_equal(got[0], want[0])
         np.testing.assert_array_equal(got[1], want[1])
-    corners = box_corners(boxes)
-    on, _ = kernels.settled_by_cells(corners, np.ascontiguousarray(boxes[..., :2]), lanes.cells, lanes.cell_origin,
-                                     lanes.CELL_M, lanes._wanted_dense(road))
-    assert on.shape == (32, 90, 4) and on.mean() > 0.3, on.mean()
+        hits += [(want[0] >= 0).sum(), (want[1] >= 0).sum()]
+    assert (hits > 0).all() and (hits < 3 * 32).all(), hits
+
+
+def test_kinematics_equal_the_reference_on_jittery_braking_reversing_and_turning_candidates():
+    rng = np.random.default_rng(7)
+    s, t = 40, 90
+    v = rng.uniform(-2.0, 15.0, (s, 1)) + rng.normal(0, 0.6, (s, t)) + np.cumsum(rng.normal(0, 0.3, (s, t)), 1)
+    yaw = np.cumsum(rng.normal(0, 0.03, (s, t)) + rng.normal(0, 0.02, (s, 1)), axis=1)
+    h = np.concatenate([np.full((s, 1), 3.1), 3.1 + yaw], axis=1)          # across the +-pi wrap
+    x = np.concatenate([np.zeros((s, 1)), np.cumsum(v / 15 * np.cos(h[:, :-1]), 1)], axis=1)
+    y = np.concatenate([np.zeros((s, 1)), np.cumsum(v / 15 * np.sin(h[:, :-1]), 1)], axis=1)
+    poses = np.stack([x, y, h], axis=-1)
+    poses[3, 40:, :2] = np.nan                                             # a broken rollout stays broken alike
+    for limits in (fast.KinematicLimits(), fast.KinematicLimits(smooth_steps=1, max_curvature_1pm=0.05),
+                   fast.KinematicLimits(smooth_steps=200)):
+        for p in (poses, poses[:, :2]):                                    # 90 steps, and one
+            want = ref.kinematics(p, 4.0, ref.KinematicLimits(**dataclasses.asdict(limits)))
+            got = fast.kinematics(p, 4.0, limits)
+            assert want.keys() == got.keys()
+            for key in want:
+                if key == "reason":
+                    assert got[key] == want[key]
+                else:
+                    np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+        reasons = set(ref.kinematics(poses, 4.0, ref.KinematicLimits(**dataclasses.asdict(limits)))["reason"])
+        assert len(reasons) >= 3, reasons                                  # several checks fire, and none
+    args = (np.ascontiguousarray(poses[:4]), np.cos(poses[:4, :-1, 2]), np.sin(poses[:4, :-1, 2]),
+            np.zeros((4, t)), 3.0, 1 / 15, 8, 4.0, 8.0, 6.0, 0.25, 2.0, 0.5)
+    for a, b in zip(kernels.kinematic_series(*args), kernels.kinematic_series.py_func(*args), strict=True):
+        np.testing.assert_array_equal(a, b)

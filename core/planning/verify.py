@@ -27,11 +27,12 @@ checked: the AV is where it is), A other agents. Boxes ``(..., 5)`` = [x, y, len
   smoothed yaw rate, curvature = smoothed yaw rate / smoothed speed (only above
   ``curvature_min_speed_mps``); reversing faster than ``max_reverse_mps`` (smoothed speed).
 
-Speed (``bench/verify.py``): the loops that dominated are compiled (``core.planning.verify_kernels``):
-the first contact of each (candidate, agent) pair without the (S, A, T) cube, the lane grid looked up for
-every box corner and centre in one pass (only the points it does not settle go to the exact
-``FastLaneQuery.lane_flags``), and the progress projection. The results are those of today's numpy
-implementation, kept as ``tests/verify_reference.py`` and tested equal on recorded requests.
+Speed (``bench/verify.py``): the checks are compiled (``core.planning.verify_kernels``): the first
+contact of each (candidate, agent) pair without the (S, A, T) cube, windows of steps whose centre boxes are
+too far apart for the circle test skipped; the kinematic series; the off-road and off-route tests of every
+box corner and centre in one pass (the grid of settled cells, then the exact test of
+``core.metrics.lane_grid``, no Python per point); and the progress projection. The results are those of
+the numpy implementation, kept as ``tests/verify_reference.py`` and tested equal on recorded requests.
 """
 
 from __future__ import annotations
@@ -41,14 +42,13 @@ from typing import Any
 
 import numpy as np
 
-from core.geometry import _check_polyline, box_corners, boxes_overlap, polyline_arclength, wrap_angle
+from core.geometry import _check_polyline, boxes_overlap, polyline_arclength, wrap_angle
 from core.metrics.checks import OFFROAD_TOLERANCE_M, ROUTE_TOLERANCE_M
 from core.metrics.lane_query import FastLaneQuery
-from core.planning.verify_kernels import first_contacts, project_many, settled_by_cells
+from core.planning.verify_kernels import first_contacts, kinematic_series, lane_steps, project_many
 from core.scene import DT_S
 
 NO_FAILURE = -1
-LANE_CHUNK_STEPS = 30          # 2 s of the points the grid does not settle per exact query
 STOPPED_SPEED_MPS = 0.05       # nuPlan's stopped threshold for the fault rules
 COLLISION_RULES = ("at_fault", "any")
 
@@ -211,43 +211,24 @@ def speeds_from_boxes(boxes: np.ndarray, valid: np.ndarray, dt_s: float = DT_S) 
     return np.concatenate([v[:, :1], v], axis=1)
 
 
+KINEMATIC_REASONS = ("acceleration", "deceleration", "lateral acceleration", "curvature", "reversing")
+
+
 def kinematics(poses: np.ndarray, speed0_mps: float, limits: KinematicLimits, dt_s: float = DT_S) -> dict:
-    """Per-candidate kinematic quantities from poses (S, T + 1, 3); see the module docstring."""
-    d = np.diff(poses[..., :2], axis=1)                                       # (S, T, 2)
+    """Per-candidate kinematic quantities from poses (S, T + 1, 3); see the module docstring. The series and
+    first failures are compiled (``verify_kernels.kinematic_series``); the trigonometry, the angle wrap and
+    the means stay numpy's (their rounding is numpy's own)."""
     h_prev = poses[:, :-1, 2]
-    v = (d[..., 0] * np.cos(h_prev) + d[..., 1] * np.sin(h_prev)) / dt_s      # (S, T) signed speed
-    speed = np.concatenate([np.full((len(poses), 1), speed0_mps), v], axis=1)  # (S, T + 1)
-    yaw_rate = wrap_angle(np.diff(poses[..., 2], axis=1)) / dt_s              # (S, T)
-    k = max(1, min(limits.smooth_steps, speed.shape[1]))
-
-    def smooth(x: np.ndarray) -> np.ndarray:
-        """Trailing moving average (causal; the first k-1 values average what exists)."""
-        c = np.cumsum(np.pad(x, ((0, 0), (k, 0)), mode="edge"), axis=1)
-        return (c[:, k:] - c[:, :-k]) / k
-
-    v_s = smooth(speed)                                                       # (S, T + 1)
-    accel = smooth(np.diff(v_s, axis=1) / dt_s)                               # (S, T): triangular filter
-    jerk = np.diff(accel, axis=1) / dt_s if accel.shape[1] > 1 else np.zeros_like(accel)
-    yaw_s = smooth(yaw_rate)
-    v_mid = v_s[:, 1:]
-    lat = np.abs(v_mid * yaw_s)
-    curv = np.where(np.abs(v_mid) >= limits.curvature_min_speed_mps, np.abs(yaw_s) / np.maximum(np.abs(v_mid), 1e-6),
-                    0.0)
-    fails = {
-        "acceleration": accel > limits.max_accel_mps2,
-        "deceleration": -accel > limits.max_decel_mps2,
-        "lateral acceleration": lat > limits.max_lateral_accel_mps2,
-        "curvature": curv > limits.max_curvature_1pm,
-        "reversing": v_s[:, 1:] < -limits.max_reverse_mps,
-    }
-    step = np.full(len(poses), NO_FAILURE)
-    reason: list[str | None] = [None] * len(poses)
-    for name, f in fails.items():
-        first = first_true(f)
-        better = (first != NO_FAILURE) & ((step == NO_FAILURE) | (first < step))
-        step = np.where(better, first, step)
-        for s in np.flatnonzero(better).tolist():
-            reason[s] = name
+    yaw_rate = np.ascontiguousarray(wrap_angle(np.diff(poses[..., 2], axis=1)) / dt_s)        # (S, T)
+    k = max(1, min(limits.smooth_steps, poses.shape[1]))
+    speed, accel, jerk, lat, curv, step, code = kinematic_series(
+        np.ascontiguousarray(poses), np.ascontiguousarray(np.cos(h_prev)), np.ascontiguousarray(np.sin(h_prev)),
+        yaw_rate, float(speed0_mps), float(dt_s), k, float(limits.max_accel_mps2), float(limits.max_decel_mps2),
+        float(limits.max_lateral_accel_mps2), float(limits.max_curvature_1pm), float(limits.curvature_min_speed_mps),
+        float(limits.max_reverse_mps))
+    if accel.shape[1] < 2:
+        jerk = np.zeros_like(accel)
+    reason: list[str | None] = [None if c < 0 else KINEMATIC_REASONS[c] for c in code.tolist()]
     return {
         "step": step, "reason": reason, "speed": speed,
         "max_accel": np.maximum(accel.max(axis=1), 0.0), "max_decel": np.maximum(-accel.min(axis=1), 0.0),
@@ -256,53 +237,23 @@ def kinematics(poses: np.ndarray, speed0_mps: float, limits: KinematicLimits, dt
     }
 
 
-def lane_checks(boxes: np.ndarray, lanes: FastLaneQuery, road_lanes: frozenset[int],
-                chunk_steps: int = LANE_CHUNK_STEPS) -> tuple[np.ndarray, np.ndarray]:
-    """First off-road and first off-route step (S,) of boxes (S, T, 5). The grid of settled cells is looked
-    up for every corner and centre at once (``verify_kernels.settled_by_cells``: ``lane_flags``' own first
-    step); the points it leaves go to the exact ``lanes.lane_flags`` in chunks of ``chunk_steps``, and a
-    candidate leaves a check's queries once it has failed it (only the first failure is reported)."""
+def lane_checks(boxes: np.ndarray, lanes: FastLaneQuery, road_lanes: frozenset[int]) -> tuple[np.ndarray, np.ndarray]:
+    """First off-road and first off-route step (S,) of boxes (S, T, 5), ``lanes.lane_flags``' definitions
+    compiled in one pass (``verify_kernels.lane_steps``): each corner and centre is looked up in the grid
+    of settled cells, the points it leaves are tested exactly (``lanes.exact_grid()``), and a candidate
+    leaves a check once it has failed it (only the first failure is reported)."""
     s, t = boxes.shape[:2]
-    offroad_step = np.full(s, NO_FAILURE)
-    route_step = np.full(s, NO_FAILURE)
     if s == 0 or t == 0:
-        return offroad_step, route_step
-    corners = box_corners(boxes)                                                  # (S, T, 4, 2)
-    centres = np.ascontiguousarray(boxes[..., :2])
-    cells = getattr(lanes, "cells", None)
-    if cells is not None and OFFROAD_TOLERANCE_M >= lanes.CELL_TOLERANCE_M and ROUTE_TOLERANCE_M >= \
-            lanes.CELL_TOLERANCE_M:
-        corner_ok, centre_ok = settled_by_cells(corners, centres, cells, lanes.cell_origin, float(lanes.CELL_M),
-                                                lanes._wanted_dense(road_lanes))
-    else:
-        corner_ok, centre_ok = np.zeros((s, t, 4), bool), np.zeros((s, t), bool)
-    one_query = OFFROAD_TOLERANCE_M == ROUTE_TOLERANCE_M
-    for lo in range(0, t, chunk_steps):
-        hi = min(t, lo + chunk_steps)
-        off_rows = np.flatnonzero(offroad_step == NO_FAILURE)
-        route_rows = np.flatnonzero(route_step == NO_FAILURE)
-        if len(off_rows) == 0 and len(route_rows) == 0:
-            break
-        corner_in = corner_ok[off_rows, lo:hi].copy()                            # (s', c, 4) settled so far
-        centre_in = centre_ok[route_rows, lo:hi].copy()
-        oi, ot, oc = np.nonzero(~corner_in)
-        ri, rt = np.nonzero(~centre_in)
-        if len(oi) or len(ri):
-            pts_c = corners[off_rows[oi], lo + ot, oc]                            # the corners left, (n, 2)
-            pts_r = centres[route_rows[ri], lo + rt]
-            if one_query:
-                pts = np.concatenate([pts_c, pts_r])
-                need_road = np.r_[np.ones(len(pts_c), bool), np.zeros(len(pts_r), bool)]
-                on_road, in_route = lanes.lane_flags(pts, OFFROAD_TOLERANCE_M, road_lanes, need_road)
-                c_on, r_in = on_road[:len(pts_c)], in_route[len(pts_c):]
-            else:
-                c_on, _ = lanes.lane_flags(pts_c, OFFROAD_TOLERANCE_M)
-                _, r_in = lanes.lane_flags(pts_r, ROUTE_TOLERANCE_M, road_lanes, np.zeros(len(pts_r), bool))
-            corner_in[oi, ot, oc] = c_on
-            centre_in[ri, rt] = r_in
-        offroad_step[off_rows] = first_true(~corner_in.all(axis=-1), offset=lo + 1)
-        route_step[route_rows] = first_true(~centre_in, offset=lo + 1)
-    return offroad_step, route_step
+        return np.full(s, NO_FAILURE), np.full(s, NO_FAILURE)
+    grid = lanes.exact_grid()
+    if max(OFFROAD_TOLERANCE_M, ROUTE_TOLERANCE_M) > grid.reach_m:
+        raise ValueError(f"the lane grid reaches {grid.reach_m} m, less than the checks' tolerances")
+    use_cells = min(OFFROAD_TOLERANCE_M, ROUTE_TOLERANCE_M) >= lanes.CELL_TOLERANCE_M   # lane_flags' own rule
+    cells = lanes.cells if use_cells else np.full((0, 0), -1, dtype=lanes.cells.dtype)
+    boxes = np.ascontiguousarray(boxes, dtype=np.float64)
+    return lane_steps(boxes, np.cos(boxes[..., 4]), np.sin(boxes[..., 4]), cells, lanes.cell_origin,
+                      float(lanes.CELL_M), lanes._wanted_dense(road_lanes), float(OFFROAD_TOLERANCE_M),
+                      float(ROUTE_TOLERANCE_M), *grid.arrays())
 
 
 def route_progress_m(poses: np.ndarray, route_polyline: np.ndarray) -> np.ndarray:

@@ -63,7 +63,9 @@ class MapBundle:
         return bundle
 
     def warm_up(self) -> None:
-        """Compile the router's numba kernels now, not in the first request."""
+        """Compile the router's numba kernels and build the verification's exact lane grid now, not in the
+        first request."""
+        self.lanes.exact_grid()
         node = int(self.graph.num_nodes // 2)
         pose = (float(self.graph.xy[node, 0]), float(self.graph.xy[node, 1]), float(self.graph.heading[node]))
         try:
