@@ -14,7 +14,8 @@ A coarse grid (``CELL_M``) lists, per cell, the lanes that can contain a point o
   has the status of the run's first centre) contains every point of the cell.
 
 The two differ from the staged query only where rounding decides (a point at the tolerance to within
-~1e-15 m), which ``tests/test_lane_grid.py`` checks does not occur on random points near the lanes.
+~1e-15 m, a cell centre exactly on an outline, or a segment centre -> p through a piece's end), which
+``tests/test_lane_grid.py`` checks does not occur on random points near the lanes.
 """
 
 from __future__ import annotations
