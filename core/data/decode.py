@@ -61,35 +61,32 @@ def _leaves(arr: pa.Array, dtype: type) -> np.ndarray:
 
 
 class _Column:
-    """A list column as rows ``offsets[i]:offsets[i+1]`` of ``values`` (``width`` leaves each).
+    """A list column as rows ``offsets[i]:offsets[i+1]`` of ``values`` ((n,) or (n, width) numpy, no copy).
 
-    ``depth`` 2: list<list<..>>, ``inner`` then holds the inner lists' offsets into ``values``."""
+    ``depth`` 2: list<list<..>>, ``inner`` then holds the inner lists' offsets into ``values``. Offsets are Python
+    ints and ``values`` is shaped once per block: a row is then one slice and one copy (numpy scalar indexing
+    and a reshape per row cost more than the copy, ``bench/dataset.py``'s profile)."""
 
     def __init__(self, arr: pa.Array, dtype: type, width: int = 1, depth: int = 1):
-        self.offsets = _offsets(arr)
+        self.offsets: list[int] = _offsets(arr).tolist()
         child = arr.values                       # the whole child: the offsets index it as they are
-        self.inner: np.ndarray | None = None
+        self.inner: list[int] | None = None
         if depth == 2:
-            self.inner = _offsets(child)
+            self.inner = _offsets(child).tolist()
             child = child.values
-        self.base = 0
         if width > 1:                            # fixed_size_list<.., width>: element e is leaves[(off + e) * w:]
-            self.base = child.offset * width
-            child = child.values
-        self.values = _leaves(child, dtype)
-        self.width = width
+            first, n = child.offset, len(child)
+            self.values = _leaves(child.values, dtype)[first * width:(first + n) * width].reshape(n, width)
+        else:
+            self.values = _leaves(child, dtype)
 
     def rows(self, i: int) -> np.ndarray:
-        lo, hi = self.base + self.offsets[i] * self.width, self.base + self.offsets[i + 1] * self.width
-        out = self.values[lo:hi]
-        return np.array(out.reshape(-1, self.width) if self.width > 1 else out)
+        return np.array(self.values[self.offsets[i]:self.offsets[i + 1]])
 
     def nested(self, r: int) -> np.ndarray:
         """Inner list ``r`` (depth 2): its (n,) or (n, width) values."""
         assert self.inner is not None
-        lo, hi = self.base + self.inner[r] * self.width, self.base + self.inner[r + 1] * self.width
-        out = self.values[lo:hi]
-        return np.array(out.reshape(-1, self.width) if self.width > 1 else out)
+        return np.array(self.values[self.inner[r]:self.inner[r + 1]])
 
 
 class Block:
@@ -112,9 +109,9 @@ class Block:
         lanes, polys, sc = self._lanes, self._polys, self._scalars
         if not 0 <= i < self.num_rows:
             raise IndexError(f"row {i} of {self.num_rows}")
-        r0, r1 = int(lanes.offsets[i]), int(lanes.offsets[i + 1])
-        p0 = int(polys.offsets[i])
-        if r1 - r0 != int(polys.offsets[i + 1]) - p0 or r1 == r0:
+        r0, r1 = lanes.offsets[i], lanes.offsets[i + 1]
+        p0 = polys.offsets[i]
+        if r1 - r0 != polys.offsets[i + 1] - p0 or r1 == r0:
             raise ValueError(f"row {i}: route lane ids and polylines disagree, or no logged route")
         routes = [RouteRef(lane_ids=lanes.nested(r), polyline=polys.nested(p0 + r - r0)) for r in range(r0, r1)]
         agents = AgentTrajectories(**{name: c.rows(i) for name, c in self._states.items()}, valid=self._valid.rows(i))
@@ -123,7 +120,7 @@ class Block:
             start_step=int(sc["start_step"][i]), agents=agents, agent_ids=self._flat["agent_ids"].rows(i),
             agent_type=self._flat["agent_type"].rows(i), fully_observed=self._flat["fully_observed"].rows(i),
             ego_index=int(sc["ego_index"][i]), light_ids=self._flat["light_ids"].rows(i),
-            light_states=self._light_states.rows(i).reshape(-1, T), logged_route=routes[0],
+            light_states=self._light_states.rows(i), logged_route=routes[0],
             alternative_routes=tuple(routes[1:]), meta=json.loads(sc["meta"][i]),
         )
 
