@@ -56,12 +56,13 @@ class DatasetReader:
     def _reset(self) -> None:
         self._pid = os.getpid()
         self._files: OrderedDict[int, pq.ParquetFile] = OrderedDict()
+        self._footers: dict[int, pq.FileMetaData] = {}   # kept after a file is closed: a reopen parses none
         self._groups: OrderedDict[tuple[int, int], Block] = OrderedDict()
         self._group_starts: dict[int, np.ndarray] = {}
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        for k in ("_files", "_groups", "_group_starts", "fs"):
+        for k in ("_files", "_footers", "_groups", "_group_starts", "fs"):
             state.pop(k)
         return state
 
@@ -98,15 +99,18 @@ class DatasetReader:
             self._files.move_to_end(k)
             return self._files[k]
         info = self.shards[k]
-        pf = open_parquet(self.fs, f"{self._path}/{info.file}", shard=info.name)
-        if pf.metadata.num_rows != info.num_segments or pf.metadata.num_row_groups != info.num_row_groups:
-            raise DatasetError(f"{pf.metadata.num_rows} rows in {pf.metadata.num_row_groups} row groups, the "
-                               f"manifest says {info.num_segments} in {info.num_row_groups}", shard=info.name,
-                               file=info.file)
-        rows = [pf.metadata.row_group(g).num_rows for g in range(pf.metadata.num_row_groups)]
-        self._group_starts[k] = np.concatenate([[0], np.cumsum(rows)]).astype(np.int64)
+        footer = self._footers.get(k)
+        pf = open_parquet(self.fs, f"{self._path}/{info.file}", shard=info.name, metadata=footer)
+        if footer is None:
+            md = pf.metadata
+            if md.num_rows != info.num_segments or md.num_row_groups != info.num_row_groups:
+                raise DatasetError(f"{md.num_rows} rows in {md.num_row_groups} row groups, the manifest says "
+                                   f"{info.num_segments} in {info.num_row_groups}", shard=info.name, file=info.file)
+            rows = [md.row_group(g).num_rows for g in range(md.num_row_groups)]
+            self._group_starts[k] = np.concatenate([[0], np.cumsum(rows)]).astype(np.int64)
+            self._footers[k] = md
         self._files[k] = pf
-        while len(self._files) > MAX_OPEN_SHARDS:       # the group starts (a few ints) stay
+        while len(self._files) > MAX_OPEN_SHARDS:       # the footers and group starts stay
             self._files.popitem(last=False)
         return pf
 

@@ -344,11 +344,14 @@ _FLOAT_ENCODING = {**{f"{n}.list.element.list.element": "BYTE_STREAM_SPLIT" for 
 # ---------------------------------------------------------------------------------------------------- checking
 
 
-def open_parquet(fs: fsspec.AbstractFileSystem, path: str, *, shard: str) -> pq.ParquetFile:
-    """A Parquet file with page-checksum verification on; a local file is memory-mapped."""
+def open_parquet(fs: fsspec.AbstractFileSystem, path: str, *, shard: str,
+                 metadata: pq.FileMetaData | None = None) -> pq.ParquetFile:
+    """A Parquet file with page-checksum verification on; a local file is memory-mapped. ``metadata``: its footer,
+    parsed when it was opened before (a reopen then reads no footer)."""
     try:
         source = pa.memory_map(path) if is_local(fs) else fs.open(path, "rb")
-        return pq.ParquetFile(source, page_checksum_verification=True, pre_buffer=not is_local(fs))
+        return pq.ParquetFile(source, metadata=metadata, page_checksum_verification=True,
+                              pre_buffer=not is_local(fs))
     except FileNotFoundError:
         raise DatasetError("file is missing", shard=shard, file=f"{SHARDS_DIR}/{shard}{SHARD_SUFFIX}") from None
     except (OSError, pa.ArrowException) as e:
