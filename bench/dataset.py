@@ -1,7 +1,11 @@
 """Benchmark the dataset store: the format-1 .npy store (before issue 15) vs the Parquet store, same segments.
 
-    nice -n 19 python bench/dataset.py --source /work/main/data/full --shards 12 --batches 24 \
+    nice -n 19 python bench/dataset.py --source /work/main/data/full --shards 120 --batches 24 --random 200 \
         --out bench/results/dataset.json
+
+``--shards`` should exceed the shards both readers keep open (``MAX_OPEN_SHARDS``, 32 each) as ``data/full``'s
+332 train shards do: with 12 the old reader keeps every shard memory-mapped, which training on ``data/full``
+never sees (each miss re-maps ~24 ``.npy`` files; more are not kept open because each holds a descriptor).
 
 The source is a format-1 root or a Parquet root (finalized or still being generated: only complete shards are
 read, a format-1 shard directory with its ``shard.json``, a Parquet shard under ``shards/``, which is complete
@@ -18,7 +22,10 @@ module, so both stores run in this one process on the same segments in memory:
   ``StepBatches`` uses now; the new store's reader then keeps ``cache_groups`` decoded row groups). The
   headline ratio is new store + grouped order over old store + uniform order (training now vs before);
   ``--batches`` should cover a window (``WINDOW_GROUPS`` row groups = 512 segments = 16 batches of 32) so the
-  grouped order reaches its steady state;
+  grouped order reaches its steady state; every shard is touched once before timing (one-time costs such as the
+  old reader's per-shard meta JSON, kept forever, are not timed);
+* the same batches built by one DataLoader worker process ahead of the loop (``planner train --workers 1``):
+  old store uniform, new store grouped; wall segments/s as the loop receives them, CPU of both processes;
 * random access by segment id: ``reader[index_of[id]]`` for ``--random`` ids drawn uniformly, p50 / p90 ms.
 Both roots are read right after writing (page cache warm for both). ``--variants`` also writes the Parquet store
 with other zstd levels / row-group sizes (size and random-access p50 only).
@@ -166,6 +173,9 @@ def training_reads(readers: dict, batches: int, batch_size: int, horizon: int) -
         load_map(town)
     for ex in examples.values():
         ex.batch(np.array(sorted(first_of_town.values())))
+    for reader in readers.values():        # one-time costs untimed: every shard touched once (old: its meta JSON)
+        for k in range(len(reader.shards)):
+            reader[int(reader._starts[k])]
     _drop_caches(readers)                                               # no row group decoded before timing
     clocks = {run: {"batch_wall": 0.0, "batch_cpu": 0.0, "raw_wall": 0.0, "raw_cpu": 0.0} for run in runs}
     for step in range(batches):
@@ -187,12 +197,43 @@ def training_reads(readers: dict, batches: int, batch_size: int, horizon: int) -
             clocks[run]["raw_cpu"] += time.process_time() - c
     n = batches * batch_size
     out: dict = {"segments": n, "pool": len(pool), "window_groups": sampler.window,
-                 "cache_row_groups_grouped": readers["new_grouped"].cache_row_groups}
-    for (store, order), c in clocks.items():
+                 "cache_row_groups_grouped": readers["new_grouped"].cache_row_groups, "shards": len(first.shards),
+                 "open_shards_kept": {"old": sys.modules[type(first).__module__].MAX_OPEN_SHARDS,
+                                      "new": sys.modules[type(readers["new"]).__module__].MAX_OPEN_SHARDS}}
+    for (store, order), clock in clocks.items():
         out.setdefault(store, {})[order] = {
             f"{k.replace('_wall', '').replace('_cpu', '')}_segments_per_{'cpu_s' if k.endswith('cpu') else 's'}":
-                n / v for k, v in c.items()}
+                n / v for k, v in clock.items()}
     return out
+
+
+def worker_batches(reader, order: str, batches: int, batch_size: int, horizon: int) -> dict:
+    """``StepBatches`` (seed 1, ``order``) built by one DataLoader worker process ahead of the loop
+    (``step_loader(.., workers=1)``, ``planner train --workers 1``): wall segments/s as the loop receives them,
+    and CPU per segment of both processes (the worker's from ``RUSAGE_CHILDREN`` once it has exited)."""
+    import resource
+
+    from core.maps import load_map
+    from training.data import SegmentExamples, StepBatches, step_loader
+
+    pool = reader.split_indices("train")
+    if len(pool) == 0:
+        pool = np.arange(len(reader))
+    examples = SegmentExamples("unused", horizon, cache_size=0, reader=reader)
+    for town in sorted({str(reader[int(i)].map_id) for i in pool[:: max(len(pool) // 64, 1)]}):
+        examples._maps[town] = load_map(town)                       # inherited by the forked worker
+    _drop_caches({"r": reader})
+    step_batches = StepBatches(examples, pool, batch_size, seed=1, steps=batches, order=order)
+
+    def children_cpu() -> float:
+        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return ru.ru_utime + ru.ru_stime
+
+    w, c, cc = time.perf_counter(), time.process_time(), children_cpu()
+    got = sum(len(b.segment_ids) for b in step_loader(step_batches, 0, workers=1))
+    wall, cpu = time.perf_counter() - w, time.process_time() - c + children_cpu() - cc
+    return {"segments": got, "batch_segments_per_s": got / wall, "batch_segments_per_cpu_s": got / cpu,
+            "wall_s": wall, "cpu_s": cpu}
 
 
 def _drop_caches(readers: dict) -> None:
@@ -258,6 +299,9 @@ def main() -> None:
         access = random_access_ms({k: readers[k] for k in ("old", "new")}, ids)
         training = training_reads(readers, args.batches, args.batch_size, args.horizon)
         result["training_setup"] = {k: training.pop(k) for k in list(training) if k not in ("old", "new")}
+        for name, order in (("old", "uniform"), ("new", "grouped")):     # what training used before / uses now
+            training[name]["worker"] = worker_batches(readers[name], order, args.batches, args.batch_size,
+                                                      args.horizon)
         for name in ("old", "new"):
             reader = readers[name]
             size = int(reader.manifest["bytes_on_disk"])
@@ -272,6 +316,8 @@ def main() -> None:
            for order in ("uniform", "grouped") for k in o["training"][order]},
         **{f"training_now_over_before_{k}": w["training"]["grouped"][k] / o["training"]["uniform"][k]
            for k in o["training"]["uniform"]},
+        **{f"training_worker_{k}": w["training"]["worker"][k] / o["training"]["worker"][k]
+           for k in ("batch_segments_per_s", "batch_segments_per_cpu_s")},
         "random_access_p50": w["random_access"]["p50_ms"] / o["random_access"]["p50_ms"],
         "random_access_cpu_p50": w["random_access"]["cpu_p50_ms"] / max(o["random_access"]["cpu_p50_ms"], 1e-6),
     }
@@ -302,6 +348,11 @@ def markdown(r: dict) -> str:
                                 ("raw_segments_per_s", "raw reads, segments/s"),
                                 ("raw_segments_per_cpu_s", "raw reads, segments per CPU s"))
                for order in ("uniform", "grouped")),
+             *(f"| training batches in 1 worker process, {label} (old uniform, new grouped) | "
+               f"{o['training']['worker'][k]:.1f} | {w['training']['worker'][k]:.1f} | "
+               f"{q[f'training_worker_{k}']:.2f} |"
+               for k, label in (("batch_segments_per_s", "segments/s"),
+                                ("batch_segments_per_cpu_s", "segments per CPU s (both processes)"))),
              f"| random access by id, p50 ms (p90) | {o['random_access']['p50_ms']:.2f} "
              f"({o['random_access']['p90_ms']:.2f}) | {w['random_access']['p50_ms']:.2f} "
              f"({w['random_access']['p90_ms']:.2f}) | {q['random_access_p50']:.2f} |",
@@ -315,7 +366,10 @@ def markdown(r: dict) -> str:
              f"{r['training_setup']['segments']} segments per run of a train pool of {r['training_setup']['pool']}; "
              "grouped order: windows of "
              f"{r['training_setup']['window_groups']} row groups, the new reader keeping "
-             f"{r['training_setup']['cache_row_groups_grouped']} decoded.",
+             f"{r['training_setup']['cache_row_groups_grouped']} decoded. {r['training_setup']['shards']} shards; the "
+             f"readers keep {r['training_setup']['open_shards_kept']['old']} (old) and "
+             f"{r['training_setup']['open_shards_kept']['new']} (new) shards open, every shard touched once before "
+             "timing (one-time costs untimed).",
              "", "Wall-clock rows depend on the machine's load (shared; the stores alternate read by read and batch "
              "by batch, so both see the same load); the CPU rows are this process's CPU time."]
     if "variants" in r:
