@@ -1,7 +1,7 @@
 """Benchmark the dataset store: the format-1 .npy store (before issue 15) vs the Parquet store, same segments.
 
-    nice -n 19 python bench/dataset.py --source /work/main/data/full --shards 120 --batches 24 --random 200 \
-        --out bench/results/dataset.json
+    nice -n 19 python bench/dataset.py --source /work/main/data/full --shards 120 --batches 16 --random 100 \
+        --out bench/results/dataset_120shards.json
 
 ``--shards`` should exceed the shards both readers keep open (``MAX_OPEN_SHARDS``, 32 each) as ``data/full``'s
 332 train shards do: with 12 the old reader keeps every shard memory-mapped, which training on ``data/full``
