@@ -35,8 +35,7 @@ def lane_follow_route(graph: LaneGraph, x: float, y: float, heading: float,
                       length_m: float = LANE_FOLLOW_M) -> RouteRef:
     """From the waypoint matched to the pose (``LaneGraph.match_pose``, OffMapError off the map) along its lane;
     at a fork the successor whose heading ``TURN_PREVIEW_M`` in is nearest this lane's end (straight on; ties by
-    lane id);
-    until ``length_m`` from the pose, a dead end, or a lane already taken (a loop)."""
+    lane id); until ``length_m`` from the pose, a dead end, or a lane already taken (a loop)."""
     node = graph.match_pose(x, y, heading)
     lane = int(graph.lane[node])
     nodes = list(range(node, graph.lane_first[lane] + graph.lane_count[lane]))
