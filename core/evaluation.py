@@ -25,7 +25,7 @@ from core.errors import PlannerError
 from core.maps import load_map
 from core.maps.lane_index import LaneIndex
 from core.metrics import aggregate, evaluate_segment
-from core.routing import LaneGraph
+from core.routing.lane_graph import LaneGraph, lane_graph_for_map
 from core.scene import RouteRef, Segment
 from core.sim.reactive import AGENT_KINDS, ReactiveAgents, react_to
 
@@ -79,8 +79,7 @@ CLOSED_LOOP = {"rule"}
 
 @functools.lru_cache(maxsize=8)
 def _map_context(map_id: str) -> tuple[LaneGraph, LaneIndex]:
-    road_map = load_map(map_id)
-    return LaneGraph(road_map), LaneIndex(road_map)
+    return lane_graph_for_map(map_id), LaneIndex(load_map(map_id))
 
 
 @functools.lru_cache(maxsize=8)

@@ -18,8 +18,8 @@ import numpy as np
 
 from core.errors import PlannerError
 from core.geometry import project_to_polyline
-from core.maps import load_map
 from core.routing import AlternativeBounds, LaneGraph, Route, Router
+from core.routing.lane_graph import lane_graph_for_map
 from core.scene import CURRENT_STEP, SEGMENT_STEPS, AgentTrajectories, RouteRef, Segment
 from core.sim.scenario import Scenario, ScenarioConfig, spawn_scenario
 
@@ -39,7 +39,7 @@ class EpisodeConfig:
 @functools.lru_cache(maxsize=8)
 def router_for_map(map_id: str) -> Router:
     """One lane graph + router per map per process (landmark preprocessing is the slow part)."""
-    return Router(LaneGraph(load_map(map_id)), cost="time")
+    return Router(lane_graph_for_map(map_id), cost="time")
 
 
 def _spawn(map_id: str, seed: int, config: EpisodeConfig) -> tuple[Scenario, np.random.Generator]:

@@ -11,13 +11,11 @@ the logged route, it measures what the route conditioning buys (the paper's rout
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import numpy as np
 
 from core.geometry import interpolate_polyline, wrap_angle
-from core.maps import load_map
-from core.routing.lane_graph import LaneGraph
+from core.routing.lane_graph import LaneGraph, lane_graph_for_map
 from core.scene import CURRENT_STEP, RouteRef, Segment
 
 LANE_FOLLOW_M = 250.0          # more than the route group reaches (160 m) and a 9 s horizon at the limit
@@ -54,15 +52,10 @@ def lane_follow_route(graph: LaneGraph, x: float, y: float, heading: float,
     return RouteRef(np.asarray(lanes, dtype=np.int64), graph.xy[np.asarray(nodes)].astype(np.float32))
 
 
-@functools.lru_cache(maxsize=8)
-def _graph(map_id: str) -> LaneGraph:
-    return LaneGraph(load_map(map_id))
-
-
 def without_goal(segment: Segment) -> Segment:
     """The segment as a policy not told the goal sees it: its route is the lane-follow route from the AV's pose
     at the current step (training and evaluation both condition through this; the goal stays the judge)."""
     t, e = segment.agents, segment.ego_index
-    route = lane_follow_route(_graph(segment.map_id), float(t.x[e, CURRENT_STEP]), float(t.y[e, CURRENT_STEP]),
-                              float(t.heading[e, CURRENT_STEP]))
+    route = lane_follow_route(lane_graph_for_map(segment.map_id), float(t.x[e, CURRENT_STEP]),
+                              float(t.y[e, CURRENT_STEP]), float(t.heading[e, CURRENT_STEP]))
     return dataclasses.replace(segment, logged_route=route)

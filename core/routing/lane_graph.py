@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -337,6 +338,15 @@ class LaneGraph:
 
     def with_config(self, **changes) -> LaneGraph:
         return LaneGraph(self.road_map, dataclasses.replace(self.config, **changes))
+
+
+@functools.lru_cache(maxsize=8)
+def lane_graph_for_map(map_id: str) -> LaneGraph:
+    """One default lane graph per map per process, shared by evaluation, routers and the lane-follow route (it
+    is read, never changed)."""
+    from core.maps import load_map
+
+    return LaneGraph(load_map(map_id))
 
 
 def _check_finite(*values: float) -> None:
